@@ -1,0 +1,265 @@
+"""The real training panoramas, fetched from the package registries (DESIGN.md).
+
+- Debian ``blender-data``: 8 studio-light worlds, 1024x512 float EXR, CC0 (Poly Haven);
+- npm ``@pmndrs/assets@1.7.0``: 17 base64-embedded EXRs, 512x256 half float, CC0 (``sky`` has no
+  ground and is left out; ``sunrise`` is the same scene as Blender's and shares its scene id);
+- PyPI ``open3d==0.20.0``: 9 HDR skybox cubemaps (KTX1, R11G11B10F, 256^2 faces; the gradient
+  ``default_skybox`` is left out), resampled to 1024x512 equirectangular.
+
+34 files, 33 distinct scenes. ``fetch_panoramas`` is idempotent: files whose checksum matches the
+manifest are not fetched again.
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+
+import json
+import math
+import shutil
+import subprocess
+import sys
+import tarfile
+import tempfile
+import zipfile
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["fetch_panoramas", "decode_ktx_cubemap", "cubemap_to_equirect", "read_manifest"]
+
+MANIFEST = "manifest.json"
+
+BLENDER_SCENES = ["city", "courtyard", "forest", "interior", "night", "studio", "sunrise",
+                  "sunset"]
+PMNDRS_SCENES = ["apartment", "bridge", "city", "dawn", "esplanade", "forest", "hall", "lab",
+                 "lobby", "night", "park", "studio", "sunrise", "sunset", "venice", "warehouse",
+                 "workshop"]
+OPEN3D_SCENES = ["brightday", "crossroads", "hall", "konzerthaus", "nightlights", "park2", "park",
+                 "pillars", "streetlamp"]
+# Files of one scene published twice; they share the scene id so no split holds both.
+SAME_SCENE = {"pmndrs-sunrise": "blender-sunrise"}
+
+
+@dataclass
+class PanoramaRecord:
+    file: str
+    scene: str
+    source: str  # registry and package
+    version: str
+    licence: str
+    width: int
+    height: int
+    sha256: str
+    original: str  # path inside the package
+
+
+def read_manifest(folder: str | Path) -> list[dict]:
+    path = Path(folder) / MANIFEST
+    if not path.exists():
+        raise ValueError(f"{folder}: no {MANIFEST} (run 'photocal data fetch {folder}' first)")
+    return json.loads(path.read_text())["panoramas"]
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _run(cmd: list[str], cwd: Path) -> None:
+    try:
+        subprocess.run(cmd, cwd=cwd, check=True, capture_output=True, text=True)
+    except FileNotFoundError:
+        raise RuntimeError(f"'{cmd[0]}' is not installed (needed for: {' '.join(cmd)})") from None
+    except subprocess.CalledProcessError as exc:
+        tail = (exc.stderr or exc.stdout or "").strip().splitlines()[-1:]
+        raise RuntimeError(f"'{' '.join(cmd)}' failed: {' '.join(tail)}") from None
+
+
+def _download(cache: Path, pattern: str, cmd: list[str]) -> Path:
+    found = sorted(cache.glob(pattern))
+    if not found:
+        _run(cmd, cache)
+        found = sorted(cache.glob(pattern))
+    if not found:
+        raise RuntimeError(f"download by '{' '.join(cmd)}' produced no {pattern}")
+    return found[-1]
+
+
+def _write_exr(path: Path, image: np.ndarray) -> None:
+    from ..imageio import write_image
+
+    write_image(path, image)
+
+
+# --------------------------------------------------------------------------- KTX cubemaps
+def _unpack_float(bits: np.ndarray, mantissa_bits: int) -> np.ndarray:
+    m = (bits & ((1 << mantissa_bits) - 1)).astype(np.float32)
+    e = (bits >> mantissa_bits).astype(np.int32)
+    scale = float(1 << mantissa_bits)
+    normal = np.ldexp(1.0 + m / scale, e - 15)
+    denormal = np.ldexp(m / scale, -14)
+    out = np.where(e == 0, denormal, normal).astype(np.float32)
+    return np.where(e == 31, 0.0, out).astype(np.float32)  # inf / nan -> 0
+
+
+def decode_ktx_cubemap(data: bytes) -> np.ndarray:
+    """Decode a KTX1 R11G11B10F cubemap into ``(6, S, S, 3)`` float32 faces (+X,-X,+Y,-Y,+Z,-Z)."""
+    if data[:12] != b"\xabKTX 11\xbb\r\n\x1a\n":
+        raise ValueError("not a KTX1 file")
+    header = np.frombuffer(data[12:64], dtype="<u4")
+    gl_type, width, height, faces, kv_bytes = (int(header[1]), int(header[6]), int(header[7]),
+                                               int(header[10]), int(header[12]))
+    if gl_type != 35898 or faces != 6:
+        raise ValueError(f"unsupported KTX (glType {gl_type}, {faces} faces): need R11G11B10F cube")
+    offset = 64 + kv_bytes
+    face_size = int(np.frombuffer(data[offset:offset + 4], "<u4")[0])
+    offset += 4
+    if face_size != width * height * 4:
+        raise ValueError("unexpected KTX face size")
+    texels = np.frombuffer(data[offset:offset + 6 * face_size], dtype="<u4").reshape(6, height,
+                                                                                      width)
+    r = _unpack_float(texels & 0x7FF, 6)
+    g = _unpack_float((texels >> 11) & 0x7FF, 6)
+    b = _unpack_float((texels >> 22) & 0x3FF, 5)
+    return np.stack([r, g, b], -1)
+
+
+def cubemap_to_equirect(faces: np.ndarray, width: int = 1024) -> np.ndarray:
+    """Resample OpenGL-ordered cube faces into an equirectangular image (DESIGN.md axes)."""
+    import cv2
+
+    height = width // 2
+    size = faces.shape[1]
+    lon = (np.arange(width) + 0.5) / width * 2 * math.pi - math.pi
+    lat = math.pi / 2 - (np.arange(height) + 0.5) / height * math.pi
+    lon, lat = np.meshgrid(lon, lat)
+    x, y, z = np.cos(lat) * np.sin(lon), np.sin(lat), np.cos(lat) * np.cos(lon)
+    ax, ay, az = np.abs(x), np.abs(y), np.abs(z)
+    face = np.where((ax >= ay) & (ax >= az), np.where(x > 0, 0, 1),
+                    np.where(ay >= az, np.where(y > 0, 2, 3), np.where(z > 0, 4, 5)))
+    # OpenGL cube map face coordinates (sc, tc, ma) per face.
+    sc = np.select([face == 0, face == 1, face == 2, face == 3, face == 4], [-z, z, x, x, x], -x)
+    tc = np.select([face == 0, face == 1, face == 2, face == 3, face == 4], [-y, -y, z, -z, -y], -y)
+    ma = np.select([face <= 1, face <= 3], [ax, ay], az)
+    s = (sc / ma + 1) / 2 * size - 0.5
+    t = (tc / ma + 1) / 2 * size - 0.5
+    # Sample each face with a one-texel border taken by clamping (faces meet at the edges).
+    out = np.zeros((height, width, 3), np.float32)
+    for f in range(6):
+        sel = face == f
+        sample = cv2.remap(faces[f], s.astype(np.float32), t.astype(np.float32),
+                           cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        out[sel] = sample[sel]
+    return out
+
+
+# --------------------------------------------------------------------------- the sources
+def _blender(cache: Path) -> Iterator[tuple[str, str, str, str, Callable[[], np.ndarray]]]:
+    deb = _download(cache, "blender-data_*.deb", ["apt-get", "download", "blender-data"])
+    version = deb.name.split("_")[1]
+    root = cache / "blender-data"
+    world = root / "usr/share/blender/datafiles/studiolights/world"
+    if not world.exists():
+        _run(["dpkg-deb", "-x", str(deb), str(root)], cache)
+    from ..panorama import read_image_file
+
+    for name in BLENDER_SCENES:
+        path = world / f"{name}.exr"
+        yield (f"blender-{name}", "debian:blender-data", version, "CC0-1.0 (Poly Haven)",
+               str(path.relative_to(root)), lambda p=path: read_image_file(p)[0])
+
+
+def _pmndrs(cache: Path):
+    tgz = _download(cache, "pmndrs-assets-1.7.0.tgz", ["npm", "pack", "@pmndrs/assets@1.7.0"])
+    from ..panorama import _read_exr
+
+    def decode(member: str) -> np.ndarray:
+        with tarfile.open(tgz) as tar:
+            text = tar.extractfile(member).read().decode()
+        payload = text.split("base64,", 1)[1].rsplit("'", 1)[0]
+        with tempfile.NamedTemporaryFile(suffix=".exr") as tmp:
+            tmp.write(base64.b64decode(payload))
+            tmp.flush()
+            return _read_exr(Path(tmp.name))
+
+    for name in PMNDRS_SCENES:
+        member = f"package/hdri/{name}.exr.js"
+        yield (f"pmndrs-{name}", "npm:@pmndrs/assets", "1.7.0", "CC0-1.0 (Poly Haven)", member,
+               lambda m=member: decode(m))
+
+
+def _open3d(cache: Path):
+    wheel = _download(cache, "open3d-0.20.0-*.whl",
+                      [sys.executable, "-m", "pip", "download", "--no-deps", "--only-binary=:all:",
+                       "open3d==0.20.0", "-d", "."])
+
+    def decode(member: str) -> np.ndarray:
+        with zipfile.ZipFile(wheel) as zf:
+            return cubemap_to_equirect(decode_ktx_cubemap(zf.read(member)))
+
+    for name in OPEN3D_SCENES:
+        member = f"open3d/resources/{name}_skybox.ktx"
+        yield (f"open3d-{name}", "pypi:open3d", "0.20.0", "MIT (Open3D)", member,
+               lambda m=member: decode(m))
+
+
+SOURCES = {"blender": _blender, "pmndrs": _pmndrs, "open3d": _open3d}
+
+
+def fetch_panoramas(folder: str | Path, sources=tuple(SOURCES), cache: str | Path | None = None,
+                    progress: bool = True) -> list[dict]:
+    """Fetch and decode the training panoramas into ``folder`` as EXR, with a manifest.
+
+    Downloads go to ``cache`` (default ``folder/.downloads``) and are reused. Files already in the
+    manifest with a matching checksum are skipped. Returns the manifest records.
+    """
+    from tqdm import tqdm
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    cache = Path(cache) if cache else folder / ".downloads"
+    cache.mkdir(parents=True, exist_ok=True)
+    manifest_path = folder / MANIFEST
+    old = {}
+    if manifest_path.exists():
+        old = {r["file"]: r for r in json.loads(manifest_path.read_text())["panoramas"]}
+    records = []
+    expected = {"blender": len(BLENDER_SCENES), "pmndrs": len(PMNDRS_SCENES),
+                "open3d": len(OPEN3D_SCENES)}
+    bar = tqdm(total=sum(expected[s] for s in sources), desc="panoramas", unit="pano",
+               disable=not progress, file=sys.stderr)
+    for source in sources:
+        ids = {"blender": BLENDER_SCENES, "pmndrs": PMNDRS_SCENES, "open3d": OPEN3D_SCENES}[source]
+        done = [f"{source}-{n}.exr" for n in ids]
+        if all(f in old and (folder / f).exists() and _sha256(folder / f) == old[f]["sha256"]
+               for f in done):
+            records += [old[f] for f in done]
+            bar.update(len(done))
+            continue
+        for file_id, package, version, licence, original, load in SOURCES[source](cache):
+            out = folder / f"{file_id}.exr"
+            rec = old.get(out.name)
+            if rec and out.exists() and _sha256(out) == rec["sha256"]:
+                records.append(rec)
+                bar.update(1)
+                continue
+            image = load()
+            _write_exr(out, image)
+            records.append(asdict(PanoramaRecord(
+                file=out.name, scene=SAME_SCENE.get(file_id, file_id), source=package,
+                version=version, licence=licence, width=image.shape[1], height=image.shape[0],
+                sha256=_sha256(out), original=original)))
+            bar.update(1)
+    bar.close()
+    manifest_path.write_text(json.dumps({"panoramas": records}, indent=1) + "\n")
+    return records
+
+
+def clear_cache(folder: str | Path) -> None:
+    shutil.rmtree(Path(folder) / ".downloads", ignore_errors=True)
+
+
+

@@ -1,0 +1,100 @@
+"""Reading and writing photos: EXIF orientation, HEIC, size limits, one-line errors."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, ImageOps
+
+__all__ = ["read_rgb", "open_photo", "write_image", "MAX_PIXELS", "IMAGE_SUFFIXES"]
+
+MAX_PIXELS = 400_000_000
+IMAGE_SUFFIXES = {
+    ".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp", ".heic", ".heif", ".exr",
+}
+
+_heif_registered = False
+
+
+def _register_heif() -> None:
+    global _heif_registered
+    if not _heif_registered:
+        try:
+            import pillow_heif
+
+            pillow_heif.register_heif_opener()
+        except ImportError:  # optional: HEIC then fails with a clear message
+            pass
+        _heif_registered = True
+
+
+def open_photo(path: str | Path) -> Image.Image:
+    """Open a photo with PIL, upright (EXIF orientation applied), fully decoded, in RGB.
+
+    Raises ``ValueError`` with a one-line message naming the problem.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"{path}: no such file")
+    if path.is_dir():
+        raise ValueError(f"{path}: is a folder, not an image")
+    if path.stat().st_size == 0:
+        raise ValueError(f"{path}: empty file")
+    _register_heif()
+    Image.MAX_IMAGE_PIXELS = MAX_PIXELS
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            img = Image.open(path)
+            if img.width * img.height > MAX_PIXELS:
+                raise ValueError(
+                    f"{path}: image too large ({img.width}x{img.height} pixels, "
+                    f"limit {MAX_PIXELS // 1_000_000} megapixels)"
+                )
+            img.load()
+    except ValueError:
+        raise
+    except (Image.DecompressionBombError, Image.DecompressionBombWarning):
+        raise ValueError(f"{path}: image too large (over {MAX_PIXELS // 1_000_000} megapixels)")
+    except OSError as exc:
+        msg = str(exc)
+        if "truncated" in msg.lower():
+            raise ValueError(f"{path}: truncated image file") from None
+        raise ValueError(f"{path}: not a readable image ({msg})") from None
+    except Exception as exc:  # PIL raises assorted errors on garbage input
+        raise ValueError(f"{path}: not a readable image ({type(exc).__name__}: {exc})") from None
+    img = ImageOps.exif_transpose(img)
+    if img.mode != "RGB":
+        img = img.convert("RGB")
+    return img
+
+
+def read_rgb(path: str | Path) -> np.ndarray:
+    """A photo as an ``(H, W, 3)`` uint8 array, upright."""
+    return np.asarray(open_photo(path))
+
+
+def write_image(path: str | Path, image: np.ndarray, quality: int = 95) -> None:
+    """Write an ``(H, W, 3)`` image: uint8 / float in [0, 1] to JPEG/PNG, float to EXR."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix.lower() == ".exr":
+        import OpenEXR
+
+        header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+        data = np.ascontiguousarray(image, dtype=np.float32)
+        with OpenEXR.File(header, {"RGB": data}) as f:
+            f.write(str(path))
+        return
+    if image.dtype != np.uint8:
+        image = np.clip(np.round(np.asarray(image, float) * 255.0), 0, 255).astype(np.uint8)
+    pil = Image.fromarray(image)
+    suffix = path.suffix.lower()
+    if suffix in (".jpg", ".jpeg"):
+        pil.save(path, quality=quality)
+    elif suffix in (".png", ".tif", ".tiff", ".bmp", ".webp"):
+        pil.save(path)
+    else:
+        raise ValueError(f"{path}: unsupported output format '{suffix}' (use .png, .jpg or .exr)")

@@ -1,0 +1,121 @@
+"""Random cameras following the paper's Table 1.
+
+- focal length (mm): lognormal, s = 0.8, loc = 14, scale = 17, on a 36x24 mm full-frame sensor
+  whose 24 mm side is the image height: ``vfov = 2 atan(12 / f_mm)`` (DESIGN.md);
+- horizon: normal, mu = 0.046, sigma = 0.6, in the paper's image units (half-heights, DESIGN.md),
+  the perpendicular offset rho of the horizon from the image centre; pitch follows from it and the
+  vfov;
+- roll (rad): Cauchy, x0 = 0, gamma 0.001 or 0.1 with probabilities 0.33 and 0.66 (renormalised);
+- aspect ratio: 1:1, 5:4, 4:3, 3:2, 16:9 with probabilities 0.1, 0.1, 0.6, 0.1, 0.1, drawn in
+  portrait orientation with probability ``portrait_prob``.
+
+The sampler draws the distribution as it is (no truncation); the dataset builder rejects cameras a
+source cannot resolve and reports how far its accepted distribution departs from Table 1.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from .camera import rho_to_pitch
+
+__all__ = ["CameraSample", "SamplerConfig", "sample_cameras", "focal_mm_to_vfov", "vfov_to_focal_mm"]
+
+SENSOR_HALF_HEIGHT_MM = 12.0
+
+
+def focal_mm_to_vfov(focal_mm):
+    """Full-frame focal length (mm) to vertical field of view (rad), 24 mm image height."""
+    return 2.0 * np.arctan(SENSOR_HALF_HEIGHT_MM / np.asarray(focal_mm, dtype=float))
+
+
+def vfov_to_focal_mm(vfov):
+    return SENSOR_HALF_HEIGHT_MM / np.tan(np.asarray(vfov, dtype=float) / 2.0)
+
+
+@dataclass(frozen=True)
+class SamplerConfig:
+    focal_s: float = 0.8
+    focal_loc_mm: float = 14.0
+    focal_scale_mm: float = 17.0
+    horizon_mu: float = 0.046  # half-heights
+    horizon_sigma: float = 0.6
+    roll_gammas: tuple[float, ...] = (0.001, 0.1)
+    roll_probs: tuple[float, ...] = (0.33, 0.66)
+    aspects: tuple[float, ...] = (1.0, 5 / 4, 4 / 3, 3 / 2, 16 / 9)
+    aspect_probs: tuple[float, ...] = (0.1, 0.1, 0.6, 0.1, 0.1)
+    portrait_prob: float = 0.2
+
+
+@dataclass(frozen=True)
+class CameraSample:
+    """One drawn camera: angles in radians; ``aspect`` = width / height of the image."""
+
+    vfov: float
+    pitch: float
+    roll: float
+    aspect: float
+    focal_mm: float
+    rho: float  # drawn horizon offset, half-heights
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def sample_cameras(n: int, rng: np.random.Generator, config: SamplerConfig | None = None):
+    """Draw ``n`` cameras; returns a dict of arrays (``vfov``, ``pitch``, ``roll``, ``aspect``,
+    ``focal_mm``, ``rho``, ``portrait``)."""
+    c = config or SamplerConfig()
+    focal_mm = c.focal_loc_mm + c.focal_scale_mm * np.exp(c.focal_s * rng.standard_normal(n))
+    vfov = focal_mm_to_vfov(focal_mm)  # DESIGN.md: 24 mm is the image height, every aspect
+    rho = rng.normal(c.horizon_mu, c.horizon_sigma, n)
+    probs = np.asarray(c.roll_probs) / np.sum(c.roll_probs)
+    gamma = np.asarray(c.roll_gammas)[rng.choice(len(probs), size=n, p=probs)]
+    roll = gamma * rng.standard_cauchy(n)
+    aspect_probs = np.asarray(c.aspect_probs) / np.sum(c.aspect_probs)
+    aspect = np.asarray(c.aspects)[rng.choice(len(aspect_probs), size=n, p=aspect_probs)]
+    portrait = rng.random(n) < c.portrait_prob
+    aspect = np.where(portrait, 1.0 / aspect, aspect)
+    pitch = rho_to_pitch(rho, vfov)
+    return {
+        "vfov": vfov,
+        "pitch": pitch,
+        "roll": roll,
+        "aspect": aspect,
+        "focal_mm": focal_mm,
+        "rho": rho,
+        "portrait": portrait,
+    }
+
+
+def iter_cameras(rng: np.random.Generator, config: SamplerConfig | None = None, chunk: int = 256):
+    """An endless stream of :class:`CameraSample`."""
+    while True:
+        draws = sample_cameras(chunk, rng, config)
+        for i in range(chunk):
+            yield CameraSample(
+                vfov=float(draws["vfov"][i]),
+                pitch=float(draws["pitch"][i]),
+                roll=float(draws["roll"][i]),
+                aspect=float(draws["aspect"][i]),
+                focal_mm=float(draws["focal_mm"][i]),
+                rho=float(draws["rho"][i]),
+            )
+
+
+def table1_summary() -> dict:
+    """Table 1 as data (for reports)."""
+    c = SamplerConfig()
+    return {
+        "focal_mm": {"dist": "lognormal", "s": c.focal_s, "loc": c.focal_loc_mm,
+                     "scale": c.focal_scale_mm},
+        "horizon_half_heights": {"dist": "normal", "mu": c.horizon_mu, "sigma": c.horizon_sigma},
+        "roll_rad": {"dist": "cauchy mixture", "gammas": list(c.roll_gammas),
+                     "probs": list(c.roll_probs)},
+        "aspect": {"values": list(c.aspects), "probs": list(c.aspect_probs),
+                   "portrait_prob": c.portrait_prob},
+        "vfov_median_deg": math.degrees(float(focal_mm_to_vfov(c.focal_loc_mm + c.focal_scale_mm))),
+    }
