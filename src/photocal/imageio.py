@@ -12,7 +12,7 @@ __all__ = ["read_rgb", "open_photo", "write_image", "MAX_PIXELS", "IMAGE_SUFFIXE
 
 MAX_PIXELS = 400_000_000
 IMAGE_SUFFIXES = {
-    ".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp", ".heic", ".heif", ".exr",
+    ".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp", ".heic", ".heif",
 }
 
 _heif_registered = False
@@ -30,8 +30,13 @@ def _register_heif() -> None:
         _heif_registered = True
 
 
-def open_photo(path: str | Path) -> Image.Image:
+def open_photo(path: str | Path, draft_height: int | None = None, with_exif: bool = False):
     """Open a photo with PIL, upright (EXIF orientation applied), fully decoded, in RGB.
+
+    ``draft_height`` lets JPEG decoding skip resolution the caller does not need (the smaller
+    side stays at least that large); then the result is ``(image, (width, height), exif)`` with
+    the original's upright size and the EXIF tags (IFD0 merged with the Exif IFD). Without it
+    and ``with_exif`` the image alone is returned.
 
     Raises ``ValueError`` with a one-line message naming the problem.
     """
@@ -53,11 +58,19 @@ def open_photo(path: str | Path) -> Image.Image:
                     f"{path}: image too large ({img.width}x{img.height} pixels, "
                     f"limit {MAX_PIXELS // 1_000_000} megapixels)"
                 )
+            size = img.size
+            exif = {}
+            if with_exif:
+                raw = img.getexif()
+                exif = {**dict(raw), **dict(raw.get_ifd(0x8769))}
+            if draft_height and img.format == "JPEG":
+                img.draft("RGB", (draft_height, draft_height))
             img.load()
     except ValueError:
         raise
     except (Image.DecompressionBombError, Image.DecompressionBombWarning):
-        raise ValueError(f"{path}: image too large (over {MAX_PIXELS // 1_000_000} megapixels)")
+        raise ValueError(
+            f"{path}: image too large (over {MAX_PIXELS // 1_000_000} megapixels)") from None
     except OSError as exc:
         msg = str(exc)
         if "truncated" in msg.lower():
@@ -65,10 +78,15 @@ def open_photo(path: str | Path) -> Image.Image:
         raise ValueError(f"{path}: not a readable image ({msg})") from None
     except Exception as exc:  # PIL raises assorted errors on garbage input
         raise ValueError(f"{path}: not a readable image ({type(exc).__name__}: {exc})") from None
+    orientation = img.getexif().get(0x0112, 1)
     img = ImageOps.exif_transpose(img)
     if img.mode != "RGB":
         img = img.convert("RGB")
-    return img
+    if draft_height is None and not with_exif:
+        return img
+    if orientation in (5, 6, 7, 8):
+        size = (size[1], size[0])
+    return img, size, exif
 
 
 def read_rgb(path: str | Path) -> np.ndarray:

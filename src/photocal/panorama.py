@@ -176,8 +176,10 @@ def crop_from_panorama(
         norm = np.sqrt(u**2 + v**2 + camera.focal_px**2)
         footprint = np.sqrt(camera.focal_px / norm**3)
         ppr = pano.pixels_per_radian()
-        # Pano pixels covered: vertically footprint * ppr, horizontally / cos(lat) more.
-        texels = footprint * ppr / np.maximum(np.cos(lat), 1.0 / pano.width)
+        # Pano pixels covered: vertically footprint * ppr, horizontally 1 / cos(lat) more.
+        # Isotropic filtering takes the larger, but near the poles that would blur the
+        # latitude direction without bound: the longitude stretch counts up to 4x.
+        texels = footprint * ppr * np.minimum(1.0 / np.maximum(np.cos(lat), 1e-6), 4.0)
         lod = np.clip(np.log2(np.maximum(texels, 1e-12)), 0.0, pano.num_levels - 1)
     else:
         lod = np.zeros(lon.shape)

@@ -22,7 +22,8 @@ import numpy as np
 
 from .camera import rho_to_pitch
 
-__all__ = ["CameraSample", "SamplerConfig", "sample_cameras", "focal_mm_to_vfov", "vfov_to_focal_mm"]
+__all__ = ["CameraSample", "SamplerConfig", "sample_cameras", "iter_cameras", "focal_mm_to_vfov",
+           "vfov_to_focal_mm"]
 
 SENSOR_HALF_HEIGHT_MM = 12.0
 

@@ -1,0 +1,132 @@
+"""``photocal calibrate PATH...``: files, folders (recursive) and globs.
+
+Default output is a table on stdout; ``--json`` prints JSON Lines on stdout and nothing else
+there (progress and logs go to stderr). A failed input is reported (a line on stderr, or an
+``{"path", "error"}`` object) and skipped; the exit status is 1 if any input failed.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import math
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+__all__ = ["add_calibrate_parser", "expand_inputs"]
+
+
+def expand_inputs(paths: list[str]) -> tuple[list[Path], list[tuple[str, str]]]:
+    """Files, folders (searched recursively for images) and globs -> (images, errors)."""
+    from .imageio import IMAGE_SUFFIXES
+
+    files, errors = [], []
+    for raw in paths:
+        p = Path(raw)
+        if p.is_dir():
+            found = sorted(q for q in p.rglob("*") if q.is_file()
+                           and q.suffix.lower() in IMAGE_SUFFIXES and not q.name.startswith("."))
+            if not found:
+                errors.append((raw, f"{raw}: no images found in this folder"))
+            files += found
+        elif p.exists():
+            files.append(p)
+        elif glob.has_magic(raw):
+            found = sorted(Path(q) for q in glob.glob(raw, recursive=True) if Path(q).is_file())
+            if not found:
+                errors.append((raw, f"{raw}: no files match this pattern"))
+            files += found
+        else:
+            errors.append((raw, f"{raw}: no such file or folder"))
+    return files, errors
+
+
+def _fmt(v, digits=1) -> str:
+    return "-" if v is None else f"{v:.{digits}f}"
+
+
+def _table_row(d: dict) -> str:
+    return (f"{d['path']}  {d['width']}x{d['height']}  vfov {_fmt(d['vfov_deg'])}"
+            f"±{_fmt(d['vfov_std_deg'])}°  pitch {_fmt(d['pitch_deg'])}"
+            f"±{_fmt(d['pitch_std_deg'])}°  roll {_fmt(d['roll_deg'])}±{_fmt(d['roll_std_deg'])}°"
+            f"  focal {_fmt(d['focal_px'], 0)} px  horizon {_fmt(d['horizon_offset'], 3)} h")
+
+
+def _cmd_calibrate(args) -> int:
+    import torch
+    from tqdm import tqdm
+
+    from .calibrator import Calibrator
+    from .overlay import write_overlay
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    for name in ("vfov_deg", "focal_px"):
+        v = getattr(args, name)
+        if v is not None and not (v > 0 and math.isfinite(v)) or (
+                name == "vfov_deg" and v is not None and v >= 180):
+            print(f"photocal: error: --{name.replace('_', '-')} {v} is impossible", file=sys.stderr)
+            return 2
+    files, errors = expand_inputs(args.paths)
+    failed = 0
+    for raw, msg in errors:
+        failed += 1
+        if args.json:
+            print(json.dumps({"path": raw, "error": msg}), flush=True)
+        else:
+            print(f"photocal: error: {msg}", file=sys.stderr)
+    if not files:
+        return 1
+    calib = Calibrator.load(args.model)
+    vfov = math.radians(args.vfov_deg) if args.vfov_deg else None
+    overlay_dir = Path(args.overlay) if args.overlay else None
+
+    def run(path: Path):
+        try:
+            est = calib.calibrate(path, use_exif=args.use_exif, vfov=vfov,
+                                  focal_px=args.focal_px)
+            if overlay_dir is not None:
+                write_overlay(path, est, overlay_dir / (path.stem + ".jpg"))
+            return est.to_json(), None
+        except (ValueError, OSError) as exc:
+            return None, str(exc)
+
+    bar = tqdm(total=len(files), desc="calibrating", unit="img", file=sys.stderr,
+               disable=args.quiet or len(files) < 2)
+    # Decoding runs in threads (PIL releases the GIL); the network batches one image at a time.
+    with ThreadPoolExecutor(max_workers=max(1, args.threads or 2)) as pool:
+        for path, (result, error) in zip(files, pool.map(run, files)):
+            bar.update(1)
+            if error:
+                failed += 1
+                if args.json:
+                    print(json.dumps({"path": str(path), "error": error}), flush=True)
+                else:
+                    bar.write(f"photocal: error: {error}", file=sys.stderr)
+                continue
+            if args.json:
+                print(json.dumps(result), flush=True)
+            else:
+                print(_table_row(result), flush=True)
+                for w in result["warnings"]:
+                    bar.write(f"photocal: warning: {path}: {w}", file=sys.stderr)
+    bar.close()
+    return 1 if failed else 0
+
+
+def add_calibrate_parser(sub) -> None:
+    c = sub.add_parser("calibrate", help="estimate field of view, pitch, roll and horizon",
+                       description="Estimate each photo's vertical field of view, pitch, roll "
+                                   "and horizon line.")
+    c.add_argument("paths", nargs="+", metavar="PATH", help="images, folders or glob patterns")
+    c.add_argument("--json", action="store_true", help="JSON Lines on stdout")
+    c.add_argument("--overlay", metavar="DIR", help="write each image with its horizon drawn")
+    c.add_argument("--model", help="a .safetensors checkpoint (default: the shipped model)")
+    c.add_argument("--use-exif", action="store_true",
+                   help="use the EXIF focal length as the field of view when present")
+    c.add_argument("--vfov-deg", type=float, help="known vertical field of view (degrees)")
+    c.add_argument("--focal-px", type=float, help="known focal length in pixels")
+    c.add_argument("--threads", type=int, default=0, help="CPU threads (default: all)")
+    c.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    c.set_defaults(func=_cmd_calibrate)

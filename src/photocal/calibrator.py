@@ -1,0 +1,226 @@
+"""The public calibration API.
+
+>>> from photocal import Calibrator                     # doctest: +SKIP
+>>> calib = Calibrator.load()                           # the shipped default model
+>>> est = calib.calibrate("photo.jpg")                  # a CameraEstimate
+>>> est.vfov_deg, est.pitch_deg, est.roll_deg
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .bins import Bins
+from .camera import Camera, horizon_endpoints, rho_to_pitch, vfov_to_focal
+from .decode import decode_distributions
+from .exif import exif_crop_warning, exif_vfov
+from .imageio import open_photo
+from .model import HEADS, load_checkpoint
+
+__all__ = ["Calibrator", "CameraEstimate", "default_model_path"]
+
+WIDE_VFOV = math.radians(95.0)
+
+
+def default_model_path() -> Path:
+    return Path(__file__).parent / "models" / "default.safetensors"
+
+
+@dataclass
+class CameraEstimate:
+    """A camera estimated from one image; angles in radians, lengths in pixels of the image.
+
+    ``pitch`` (and the horizon) are ``None`` when the horizon lies beyond what the network can
+    express (camera pointing far up or down); ``warnings`` says why.
+    """
+
+    width: int
+    height: int
+    vfov: float
+    pitch: float | None
+    roll: float
+    vfov_std: float
+    pitch_std: float | None
+    roll_std: float
+    rho: float
+    warnings: list[str] = field(default_factory=list)
+    distributions: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
+    path: str | None = None
+    vfov_source: str = "network"
+
+    @property
+    def focal_px(self) -> float:
+        return float(vfov_to_focal(self.vfov, self.height))
+
+    @property
+    def vfov_deg(self) -> float:
+        return math.degrees(self.vfov)
+
+    @property
+    def pitch_deg(self) -> float | None:
+        return None if self.pitch is None else math.degrees(self.pitch)
+
+    @property
+    def roll_deg(self) -> float:
+        return math.degrees(self.roll)
+
+    @property
+    def camera(self) -> Camera | None:
+        if self.pitch is None:
+            return None
+        return Camera(self.width, self.height, self.focal_px, self.pitch, self.roll)
+
+    @property
+    def horizon_offset(self) -> float | None:
+        """Signed distance of the horizon from the centre in image heights, > 0 above."""
+        return None if self.pitch is None else -self.focal_px * math.tan(self.pitch) / self.height
+
+    def horizon_endpoints(self):
+        """``((0, v_left), (width, v_right))`` in pixels, or None."""
+        if self.pitch is None or abs(math.cos(self.roll)) < 1e-6:
+            return None
+        (x0, y0), (x1, y1) = horizon_endpoints(self.pitch, self.roll, self.focal_px, self.width,
+                                               self.height)
+        return (float(x0), float(y0)), (float(x1), float(y1))
+
+    def to_json(self) -> dict:
+        """The JSON object of DESIGN.md (degrees at the edge, never NaN)."""
+        ends = self.horizon_endpoints()
+        cam = self.camera
+        f = self.focal_px
+        k = [[f, 0.0, self.width / 2.0], [0.0, f, self.height / 2.0], [0.0, 0.0, 1.0]]
+        out = {
+            "path": self.path,
+            "width": self.width,
+            "height": self.height,
+            "vfov_deg": round(self.vfov_deg, 4),
+            "pitch_deg": None if self.pitch is None else round(self.pitch_deg, 4),
+            "roll_deg": round(self.roll_deg, 4),
+            "focal_px": round(f, 3),
+            "horizon_offset": None if self.pitch is None else round(self.horizon_offset, 5),
+            "horizon_left_px": None if ends is None else [round(v, 2) for v in ends[0]],
+            "horizon_right_px": None if ends is None else [round(v, 2) for v in ends[1]],
+            "K": k,
+            "R": None if cam is None else np.round(cam.R, 6).tolist(),
+            "vfov_std_deg": round(math.degrees(self.vfov_std), 4),
+            "pitch_std_deg": None if self.pitch_std is None
+            else round(math.degrees(self.pitch_std), 4),
+            "roll_std_deg": round(math.degrees(self.roll_std), 4),
+            "vfov_source": self.vfov_source,
+            "warnings": list(self.warnings),
+        }
+        if self.warnings:
+            out["warning"] = "; ".join(self.warnings)
+        return out
+
+
+def _gaussian_on_bins(bins: Bins, mean: float, sigma: float) -> np.ndarray:
+    p = np.exp(-0.5 * ((bins.centers - mean) / sigma) ** 2) * np.diff(bins.edges)
+    return p / p.sum() if p.sum() > 0 else np.full(bins.n, 1.0 / bins.n)
+
+
+class Calibrator:
+    """Loads a checkpoint and estimates cameras from images."""
+
+    def __init__(self, model, bins: dict[str, Bins], preprocess, info: dict | None = None,
+                 device: str | torch.device = "cpu"):
+        self.model, self.bins, self.preprocess = model, bins, preprocess
+        self.info, self.device = info or {}, torch.device(device)
+
+    @classmethod
+    def load(cls, path: str | Path | None = None, device: str = "cpu") -> Calibrator:
+        """The shipped default model, or a ``.safetensors`` checkpoint from ``photocal train``."""
+        path = Path(path) if path else default_model_path()
+        model, bins, pre, info = load_checkpoint(path, device)
+        return cls(model, bins, pre, info, device)
+
+    # ------------------------------------------------------------------ inputs
+    def _load(self, image):
+        """-> (uint8 image, original width, height, EXIF vfov or None, path or None, warnings)."""
+        if isinstance(image, np.ndarray):
+            if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+                raise ValueError(f"expected an (H, W, 3) uint8 RGB array, got {image.shape} "
+                                 f"{image.dtype}")
+            return image, image.shape[1], image.shape[0], None, None, []
+        if hasattr(image, "convert") and hasattr(image, "size"):  # a PIL image
+            arr = np.asarray(image.convert("RGB"))
+            return arr, arr.shape[1], arr.shape[0], None, None, []
+        path = Path(image)
+        target = 4 * self.preprocess.effective_height
+        pil, (w, h), exif = open_photo(path, draft_height=target, with_exif=True)
+        notes = [m for m in [exif_crop_warning(exif, w, h)] if m]
+        return np.asarray(pil), w, h, exif_vfov(exif, w, h), str(path), notes
+
+    # ------------------------------------------------------------------ inference
+    @torch.no_grad()
+    def predict_distributions(self, images: Sequence[np.ndarray]) -> dict[str, np.ndarray]:
+        """uint8 RGB images -> softmax distributions ``{head: (B, n)}``."""
+        batch = torch.from_numpy(np.stack([self.preprocess(im) for im in images]))
+        logits = self.model(batch.to(self.device))
+        return {k: torch.softmax(logits[k].float(), -1).cpu().numpy() for k in HEADS}
+
+    def calibrate(self, image, use_exif: bool = False, vfov: float | None = None,
+                  focal_px: float | None = None) -> CameraEstimate:
+        """One image (path, PIL image or uint8 RGB array) -> :class:`CameraEstimate`.
+
+        ``use_exif`` takes the focal length from the photo's EXIF as a prior when it has one;
+        ``vfov`` (radians) or ``focal_px`` fix the field of view.
+        """
+        return self.calibrate_batch([image], use_exif=use_exif, vfov=vfov, focal_px=focal_px)[0]
+
+    def calibrate_batch(self, images: Iterable, use_exif: bool = False,
+                        vfov: float | None = None,
+                        focal_px: float | None = None) -> list[CameraEstimate]:
+        loaded = [self._load(im) for im in images]
+        if not loaded:
+            return []
+        probs = self.predict_distributions([x[0] for x in loaded])
+        out = []
+        for i, (_, w, h, exif_v, path, notes) in enumerate(loaded):
+            p = {k: v[i:i + 1] for k, v in probs.items()}
+            prior, source = None, "network"
+            if focal_px is not None:
+                prior, source = 2 * math.atan(h / (2 * focal_px)), "given"
+            elif vfov is not None:
+                prior, source = vfov, "given"
+            elif use_exif and exif_v is not None:
+                prior, source = exif_v, "exif"
+            out.append(self._estimate(p, w, h, prior, source, path, notes))
+        return out
+
+    def _estimate(self, probs, w, h, prior, source, path, notes) -> CameraEstimate:
+        warnings = list(notes)
+        if prior is not None:
+            if not 0 < prior < math.pi:
+                raise ValueError(f"field of view prior {math.degrees(prior):g} deg is impossible")
+            probs = dict(probs)
+            probs["vfov"] = _gaussian_on_bins(self.bins["vfov"], prior, 1e-3)[None]
+        d = decode_distributions(probs, self.bins)
+        vfov = float(prior) if prior is not None else float(d["vfov"][0])
+        pitch_std = float(d["pitch_std"][0])
+        pitch = float(rho_to_pitch(d["rho"][0], vfov))
+        if bool(d["rho_saturated"][0]):
+            side = "up" if d["rho"][0] < 0 else "down"
+            warnings.append(f"the horizon lies far outside the image (camera pointing far {side}):"
+                            " pitch cannot be estimated from the horizon")
+            pitch, pitch_std = None, None
+        if vfov > WIDE_VFOV:
+            warnings.append("very wide field of view: the lens may be strongly distorted "
+                            "(fisheye), where the pinhole model does not hold")
+        aspect = w / h
+        if not 1 / 2.4 <= aspect <= 2.4:
+            warnings.append(f"unusual aspect ratio {aspect:.2f}: the photo looks cropped or "
+                            "stitched, so its principal point may not be at the centre")
+        return CameraEstimate(
+            width=w, height=h, vfov=vfov, pitch=pitch, roll=float(d["roll"][0]),
+            vfov_std=0.0 if prior is not None else float(d["vfov_std"][0]),
+            pitch_std=pitch_std, roll_std=float(d["roll_std"][0]), rho=float(d["rho"][0]),
+            warnings=warnings, distributions={k: v[0] for k, v in probs.items()}, path=path,
+            vfov_source=source)
+

@@ -1,0 +1,59 @@
+"""Photometric treatment of crops: tone mapping of HDR radiance and training augmentations.
+
+None of these change the camera, except the horizontal flip, which negates the roll.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+__all__ = ["tonemap", "display_encode", "degrade", "colour_jitter"]
+
+
+def display_encode(linear: np.ndarray) -> np.ndarray:
+    """Linear radiance -> display values in [0, 1] with the sRGB transfer curve (no exposure)."""
+    x = np.clip(linear, 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+
+
+def tonemap(linear: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """HDR crop -> uint8 photo-like image: random exposure, curve and gamma."""
+    lum = linear @ np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
+    ref = float(np.percentile(lum, 50)) + 1e-6
+    key = float(np.exp(rng.uniform(np.log(0.08), np.log(0.4))))
+    x = linear * (key / ref)
+    if rng.random() < 0.5:  # Reinhard shoulder, as many cameras roll off highlights
+        white = float(np.exp(rng.uniform(np.log(1.0), np.log(8.0))))
+        x = x * (1.0 + x / white**2) / (1.0 + x)
+    gamma = rng.uniform(1.8, 2.6)
+    out = np.power(np.clip(x, 0.0, 1.0), 1.0 / gamma)
+    return np.round(out * 255.0).astype(np.uint8)
+
+
+def colour_jitter(image: np.ndarray, rng: np.random.Generator, strength: float = 0.2) -> np.ndarray:
+    """Random brightness, contrast, saturation and per-channel gain on a uint8 image."""
+    x = image.astype(np.float32) / 255.0
+    x = x * rng.uniform(1 - strength, 1 + strength)  # brightness
+    mean = x.mean()
+    x = (x - mean) * rng.uniform(1 - strength, 1 + strength) + mean  # contrast
+    grey = x.mean(-1, keepdims=True)
+    x = (x - grey) * rng.uniform(1 - 2 * strength, 1 + strength) + grey  # saturation
+    x = x * rng.uniform(1 - strength / 2, 1 + strength / 2, size=3)  # white balance
+    return np.clip(np.round(x * 255.0), 0, 255).astype(np.uint8)
+
+
+def degrade(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Camera-like degradations at the crop's effective resolution: blur, noise, JPEG."""
+    x = image
+    if rng.random() < 0.3:
+        x = cv2.GaussianBlur(x, (0, 0), sigmaX=rng.uniform(0.3, 1.0))
+    if rng.random() < 0.5:
+        sigma = rng.uniform(1.0, 6.0)
+        x = np.clip(x.astype(np.float32) + rng.normal(0, sigma, x.shape), 0, 255).astype(np.uint8)
+    if rng.random() < 0.6:
+        quality = int(rng.integers(40, 96))
+        ok, buf = cv2.imencode(".jpg", x, [cv2.IMWRITE_JPEG_QUALITY, quality])
+        if ok:
+            x = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED).reshape(x.shape)
+    return x

@@ -1,0 +1,330 @@
+"""The training-dataset builder: perspective crops with labels, in shards split by scene.
+
+Layout of a built dataset::
+
+    OUT/config.json            the resolved build config (with the panorama manifest)
+    OUT/splits.json            scene -> split
+    OUT/{split}-{k:05d}.tar    shards: NNNNNNN.png (uint8 crop) + NNNNNNN.json (its label)
+    OUT/summary.json           counts, speed, size, and the accepted distribution vs Table 1
+
+Every crop is drawn from Table 1 (``sampling.py``) and then accepted only if the source can
+resolve it at the largest effective resolution (so sharpness stays independent of the camera),
+its vfov lies in the network's bin range and its roll within +-90 deg. It is rendered at an
+effective height drawn log-uniformly from ``effective_heights`` independently of the camera,
+tone-mapped with random exposure when the source is HDR, and stored at that resolution; the
+shared preprocessing letterboxes it to the network's input at load time.
+
+Shards are written whole (to a temporary name, then renamed) and each is seeded from
+``(seed, split, shard index)``: a rerun skips finished shards and gives identical bytes.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import sys
+import tarfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..camera import Camera, pitch_to_rho
+from ..panorama import Panorama, crop_from_panorama, load_panorama
+from ..sampling import SamplerConfig, iter_cameras, sample_cameras
+from .augment import tonemap
+from .sources import read_manifest
+
+__all__ = ["BuildConfig", "build_dataset", "assign_splits", "export_labelled_folder",
+           "iter_shard", "list_shards"]
+
+SPLITS = ("train", "val", "test")
+
+
+@dataclass
+class BuildConfig:
+    seed: int = 0
+    crops_per_panorama: dict = field(default_factory=lambda: {"train": 7, "val": 100,
+                                                               "test": 100})
+    val_scenes: int = 4
+    test_scenes: int = 4
+    shard_size: int = 1000
+    effective_heights: tuple[int, int] = (24, 56)
+    vfov_range: tuple[float, float] = (0.2, 1.8)  # radians, the vFoV bins' range
+    max_abs_roll: float = math.pi / 2
+    rho_limit: float = 1.6  # labels beyond are clipped and marked saturated
+    sampler: SamplerConfig = field(default_factory=SamplerConfig)
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["effective_heights"] = list(self.effective_heights)
+        d["vfov_range"] = list(self.vfov_range)
+        return d
+
+
+def assign_splits(records: list[dict], val_scenes: int, test_scenes: int, seed: int) -> dict:
+    """Scene -> split, stratified by source so each split sees every kind of panorama."""
+    scenes = sorted({r["scene"] for r in records})
+    if val_scenes + test_scenes >= len(scenes):
+        raise ValueError(f"{len(scenes)} scenes cannot give {val_scenes} validation and "
+                         f"{test_scenes} test scenes and still leave some for training")
+    rng = np.random.default_rng(seed)
+    by_source: dict[str, list[str]] = {}
+    for s in scenes:
+        by_source.setdefault(s.split("-")[0], []).append(s)
+    order = []
+    for group in by_source.values():
+        rng.shuffle(group)
+    # Interleave the sources so the first picks spread over them.
+    while any(by_source.values()):
+        for group in by_source.values():
+            if group:
+                order.append(group.pop())
+    split = {}
+    for i, s in enumerate(order):
+        split[s] = "test" if i < test_scenes else "val" if i < test_scenes + val_scenes else "train"
+    return split
+
+
+def _supported(cam_vfov: float, pano: Panorama, max_height: int) -> bool:
+    """True when the panorama has at least one source pixel per crop pixel at ``max_height``."""
+    focal = max_height / (2.0 * math.tan(cam_vfov / 2.0))
+    return focal <= pano.pixels_per_radian()
+
+
+def _make_crop(pano: Panorama, rng: np.random.Generator, cfg: BuildConfig, cameras, stats):
+    lo, hi = cfg.effective_heights
+    while True:
+        c = next(cameras)
+        stats["drawn"] += 1
+        if not (cfg.vfov_range[0] <= c.vfov <= cfg.vfov_range[1]):
+            stats["rejected_vfov_range"] += 1
+            continue
+        if abs(c.roll) >= cfg.max_abs_roll:
+            stats["rejected_roll"] += 1
+            continue
+        if not _supported(c.vfov, pano, hi):
+            stats["rejected_resolution"] += 1
+            continue
+        break
+    height = int(round(math.exp(rng.uniform(math.log(lo), math.log(hi)))))
+    width = max(8, int(round(height * c.aspect)))
+    yaw = float(rng.uniform(-math.pi, math.pi))
+    cam = Camera.from_vfov(width, height, c.vfov, c.pitch, c.roll)
+    crop = crop_from_panorama(pano, cam, yaw)
+    image = tonemap(crop, rng) if pano.hdr else np.round(crop * 255).astype(np.uint8)
+    rho = float(pitch_to_rho(c.pitch, c.vfov))
+    label = {
+        "vfov": c.vfov, "pitch": c.pitch, "roll": c.roll, "yaw": yaw,
+        "width": width, "height": height, "aspect": c.aspect, "focal_mm": c.focal_mm,
+        "rho": rho, "rho_clipped": float(np.clip(rho, -cfg.rho_limit, cfg.rho_limit)),
+        "rho_saturated": bool(abs(rho) > cfg.rho_limit),
+        "source_density": pano.pixels_per_radian() / cam.focal_px,
+    }
+    return image, label
+
+
+def _png_bytes(image: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(image[..., ::-1]))
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def _add(tar: tarfile.TarFile, name: str, data: bytes) -> None:
+    info = tarfile.TarInfo(name)
+    info.size = len(data)
+    info.mtime = 0
+    tar.addfile(info, io.BytesIO(data))
+
+
+class _PanoramaCache:
+    def __init__(self, folder: Path):
+        self.folder, self.cache = folder, {}
+
+    def __call__(self, file: str) -> Panorama:
+        if file not in self.cache:
+            self.cache[file] = load_panorama(self.folder / file)
+        return self.cache[file]
+
+
+def _shard_plan(records, split_of, cfg: BuildConfig) -> dict[str, list[list[tuple[int, int]]]]:
+    """split -> list of shards, each a list of (record index, crop index)."""
+    plan = {}
+    for split in SPLITS:
+        items = [(i, k) for i, r in enumerate(records) if split_of[r["scene"]] == split
+                 for k in range(int(cfg.crops_per_panorama[split]))]
+        rng = np.random.default_rng([cfg.seed, SPLITS.index(split), 999])
+        order = rng.permutation(len(items))  # shards mix panoramas for streaming shuffles
+        items = [items[j] for j in order]
+        plan[split] = [items[s:s + cfg.shard_size] for s in range(0, len(items), cfg.shard_size)]
+    return plan
+
+
+def _write_shard(path: Path, items, records, panos: _PanoramaCache, cfg: BuildConfig, seed_key,
+                 stats) -> int:
+    rng = np.random.default_rng(seed_key)
+    cameras = iter_cameras(rng, cfg.sampler)
+    tmp = path.with_suffix(".tmp")
+    with tarfile.open(tmp, "w") as tar:
+        for n, (ri, k) in enumerate(items):
+            rec = records[ri]
+            image, label = _make_crop(panos(rec["file"]), rng, cfg, cameras, stats)
+            label.update({"file": rec["file"], "scene": rec["scene"], "crop": k})
+            key = f"{n:07d}"
+            _add(tar, key + ".png", _png_bytes(image))
+            _add(tar, key + ".json", json.dumps(label).encode())
+    os.replace(tmp, path)
+    return len(items)
+
+
+def build_dataset(panoramas: str | Path, out: str | Path, cfg: BuildConfig | None = None,
+                  progress: bool = True) -> dict:
+    """Build (or finish building) a dataset; returns the summary."""
+    from tqdm import tqdm
+
+    cfg = cfg or BuildConfig()
+    panoramas, out = Path(panoramas), Path(out)
+    records = read_manifest(panoramas)
+    if not records:
+        raise ValueError(f"{panoramas}: the manifest lists no panoramas")
+    for r in records:
+        if not (panoramas / r["file"]).exists():
+            raise ValueError(f"{panoramas / r['file']}: listed in the manifest but missing")
+    split_of = assign_splits(records, cfg.val_scenes, cfg.test_scenes, cfg.seed)
+    out.mkdir(parents=True, exist_ok=True)
+    config = {"build": cfg.to_json(), "panoramas": records}
+    cfg_path = out / "config.json"
+    if cfg_path.exists() and json.loads(cfg_path.read_text()) != json.loads(json.dumps(config)):
+        raise ValueError(f"{out}: holds a dataset built with another config or panorama set; "
+                         "choose a new --out folder")
+    cfg_path.write_text(json.dumps(config, indent=1) + "\n")
+    (out / "splits.json").write_text(json.dumps(split_of, indent=1, sort_keys=True) + "\n")
+
+    plan = _shard_plan(records, split_of, cfg)
+    panos = _PanoramaCache(panoramas)
+    stats = {"drawn": 0, "rejected_vfov_range": 0, "rejected_roll": 0, "rejected_resolution": 0}
+    total = sum(len(s) for shards in plan.values() for s in shards)
+    bar = tqdm(total=total, desc="crops", unit="crop", disable=not progress, file=sys.stderr,
+               smoothing=0.05)
+    made, t0 = 0, time.perf_counter()
+    for split, shards in plan.items():
+        for k, items in enumerate(shards):
+            path = out / f"{split}-{k:05d}.tar"
+            if path.exists():
+                bar.update(len(items))
+                continue
+            made += _write_shard(path, items, records, panos, cfg,
+                                 [cfg.seed, SPLITS.index(split), k], stats)
+            bar.update(len(items))
+    bar.close()
+    elapsed = time.perf_counter() - t0
+    summary = _summarise(out, plan, split_of, cfg)
+    if made:
+        summary["last_run"] = {"crops_made": made, "seconds": round(elapsed, 1),
+                               "crops_per_second": round(made / max(elapsed, 1e-9), 1),
+                               "sampler": stats}
+    elif (out / "summary.json").exists():
+        summary["last_run"] = json.loads((out / "summary.json").read_text()).get("last_run")
+    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    return summary
+
+
+def list_shards(folder: str | Path, split: str) -> list[Path]:
+    return sorted(Path(folder).glob(f"{split}-*.tar"))
+
+
+def iter_shard(path: str | Path):
+    """Yield ``(image uint8 RGB, label dict)`` from one shard, in order."""
+    with tarfile.open(path) as tar:
+        pending = {}
+        for member in tar:
+            key, ext = member.name.rsplit(".", 1)
+            data = tar.extractfile(member).read()
+            pending.setdefault(key, {})[ext] = data
+            if len(pending[key]) == 2:
+                item = pending.pop(key)
+                img = cv2.imdecode(np.frombuffer(item["png"], np.uint8), cv2.IMREAD_COLOR)
+                yield img[..., ::-1].copy(), json.loads(item["json"])
+
+
+def _shard_labels(path: Path) -> list[dict]:
+    with tarfile.open(path) as tar:
+        return [json.loads(tar.extractfile(m).read()) for m in tar if m.name.endswith(".json")]
+
+
+def _summarise(out: Path, plan, split_of, cfg: BuildConfig) -> dict:
+    labels = {s: [lab for p in list_shards(out, s) for lab in _shard_labels(p)] for s in SPLITS}
+    all_labels = [x for v in labels.values() for x in v]
+    summary = {
+        "splits": {s: {"crops": len(labels[s]),
+                       "scenes": sorted({x["scene"] for x in labels[s]}),
+                       "shards": len(list_shards(out, s))} for s in SPLITS},
+        "size_bytes": sum(p.stat().st_size for p in out.glob("*.tar")),
+    }
+    if all_labels:
+        summary["distribution_vs_table1"] = _departure(all_labels, cfg)
+    return summary
+
+
+def _departure(labels: list[dict], cfg: BuildConfig) -> dict:
+    """Quantiles of the accepted cameras beside those of Table 1's raw draws."""
+    ref = sample_cameras(100_000, np.random.default_rng(12345), cfg.sampler)
+    qs = [0.05, 0.25, 0.5, 0.75, 0.95]
+    out = {}
+    for key, scale in (("vfov", 180 / math.pi), ("pitch", 180 / math.pi), ("roll", 180 / math.pi)):
+        got = np.array([x[key] for x in labels]) * scale
+        want = ref[key] * scale
+        out[f"{key}_deg"] = {"quantiles": qs,
+                             "dataset": np.round(np.quantile(got, qs), 2).tolist(),
+                             "table1": np.round(np.quantile(want, qs), 2).tolist()}
+    asp = np.array([x["aspect"] for x in labels])
+    out["portrait_share"] = {"dataset": round(float(np.mean(asp < 1)), 3),
+                             "table1": cfg.sampler.portrait_prob}
+    out["rho_saturated_share"] = round(float(np.mean([x["rho_saturated"] for x in labels])), 4)
+    return out
+
+
+def export_labelled_folder(panoramas: str | Path, dataset: str | Path, out: str | Path,
+                           split: str = "test", long_side: int = 640,
+                           progress: bool = True) -> int:
+    """Write a split's cameras as unsquashed JPEG crops plus ``labels.json`` (DESIGN.md).
+
+    The crops repeat the cameras and yaws of the split's shards, rendered at ``long_side`` pixels
+    on the long side (upsampled and thus soft where the panorama is small).
+    """
+    from tqdm import tqdm
+
+    from ..imageio import write_image
+
+    panoramas, dataset, out = Path(panoramas), Path(dataset), Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    panos = _PanoramaCache(panoramas)
+    labels = []
+    shards = list_shards(dataset, split)
+    if not shards:
+        raise ValueError(f"{dataset}: no {split} shards (build the dataset first)")
+    items = [lab for path in shards for lab in _shard_labels(path)]
+    for n, lab in enumerate(tqdm(items, desc="export", unit="crop", disable=not progress,
+                                 file=sys.stderr)):
+        aspect = lab["aspect"]
+        w, h = (long_side, round(long_side / aspect)) if aspect >= 1 else (
+            round(long_side * aspect), long_side)
+        name = f"{n:06d}_{Path(lab['file']).stem}.jpg"
+        labels.append({"file": name, "vfov_deg": math.degrees(lab["vfov"]),
+                       "pitch_deg": math.degrees(lab["pitch"]),
+                       "roll_deg": math.degrees(lab["roll"]), "scene": lab["scene"]})
+        if (out / name).exists():
+            continue
+        pano = panos(lab["file"])
+        cam = Camera.from_vfov(w, h, lab["vfov"], lab["pitch"], lab["roll"])
+        crop = crop_from_panorama(pano, cam, lab["yaw"])
+        rng = np.random.default_rng([n, 7])
+        image = tonemap(crop, rng) if pano.hdr else crop
+        write_image(out / name, image, quality=92)
+    (out / "labels.json").write_text(json.dumps(labels, indent=1) + "\n")
+    return len(labels)

@@ -1,0 +1,94 @@
+"""Streaming the dataset shards into training batches (torch ``IterableDataset``)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import IterableDataset, get_worker_info
+
+from ..bins import Bins
+from ..preprocess import Preprocess, letterbox, to_tensor_layout
+from .augment import colour_jitter, degrade
+from .build import iter_shard, list_shards
+
+__all__ = ["ShardStream", "encode_targets"]
+
+
+def encode_targets(labels: list[dict], bins: dict[str, Bins], smoothing: float) -> dict:
+    """Target distributions of the three heads for a list of labels (roll = horizon slope psi)."""
+    values = {
+        "psi": np.array([x["roll"] for x in labels]),
+        "rho": np.array([x["rho_clipped"] for x in labels]),
+        "vfov": np.array([x["vfov"] for x in labels]),
+    }
+    return {k: torch.from_numpy(bins[k].encode(v, smoothing).astype(np.float32))
+            for k, v in values.items()}
+
+
+class ShardStream(IterableDataset):
+    """Samples from a split's shards: ``(image (3, S, S), label dict)``.
+
+    ``augment`` turns on colour jitter, camera-like degradations and horizontal flips (which
+    negate the roll). With ``shuffle`` the shard order changes every epoch and samples pass a
+    shuffle buffer. ``skip`` drops the first samples of the epoch (to resume mid-epoch).
+    """
+
+    def __init__(self, folder: str | Path, split: str, preprocess: Preprocess, augment: bool,
+                 shuffle: bool, seed: int = 0, buffer: int = 2000):
+        self.shards = list_shards(folder, split)
+        if not self.shards:
+            raise ValueError(f"{folder}: no '{split}' shards (build the dataset first)")
+        self.pre, self.augment, self.shuffle = preprocess, augment, shuffle
+        self.seed, self.buffer, self.epoch, self.skip = seed, buffer, 0, 0
+
+    def _prepare(self, image: np.ndarray, label: dict, rng: np.random.Generator):
+        label = dict(label)
+        if self.augment:
+            image = colour_jitter(image, rng)
+            image = degrade(image, rng)
+            if rng.random() < 0.5:
+                image = image[:, ::-1]
+                label["roll"] = -label["roll"]
+            interp = (cv2.INTER_LINEAR, cv2.INTER_CUBIC, cv2.INTER_AREA)[int(rng.integers(3))]
+        else:
+            interp = cv2.INTER_LINEAR
+        x = letterbox(np.ascontiguousarray(image), self.pre.input_size, interp)
+        return torch.from_numpy(to_tensor_layout(x, self.pre.mean, self.pre.std)), label
+
+    def __iter__(self):
+        info = get_worker_info()
+        wid, nw = (info.id, info.num_workers) if info else (0, 1)
+        rng = np.random.default_rng([self.seed, self.epoch, wid])
+        order = rng.permutation(len(self.shards)) if self.shuffle else np.arange(len(self.shards))
+        mine = [self.shards[i] for i in order[wid::nw]]
+        skip = int(math.ceil(self.skip / nw))
+
+        def raw():
+            for shard in mine:
+                yield from iter_shard(shard)
+
+        buf = []
+        for image, label in raw():
+            if skip > 0:
+                skip -= 1
+                continue
+            if not self.shuffle:
+                yield self._prepare(image, label, rng)
+                continue
+            buf.append((image, label))
+            if len(buf) >= self.buffer:
+                j = int(rng.integers(len(buf)))
+                buf[j], buf[-1] = buf[-1], buf[j]
+                yield self._prepare(*buf.pop(), rng)
+        rng.shuffle(buf)
+        for item in buf:
+            yield self._prepare(*item, rng)
+
+
+def collate(batch):
+    images = torch.stack([b[0] for b in batch])
+    return images, [b[1] for b in batch]

@@ -1,0 +1,61 @@
+"""Image preprocessing shared by training and inference (its settings travel in the checkpoint).
+
+A photo is first brought to a fixed *effective resolution* (its height in pixels) by area
+downsampling, then letterboxed into the square network input: scaled to fit, aspect kept, centred
+on a neutral grey. Training crops are rendered at a random effective resolution drawn independently
+of their camera and go through the same letterbox, so image sharpness carries no information about
+the field of view (the trap described in the model issue), and the horizon's slope in the input is
+the photo's true roll (squashing to a square would change it by the aspect ratio).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import cv2
+import numpy as np
+
+__all__ = ["Preprocess", "to_effective_resolution", "letterbox", "to_tensor_layout"]
+
+
+@dataclass(frozen=True)
+class Preprocess:
+    input_size: int = 96
+    effective_height: int = 48  # inference: photos are area-downsampled to this height first
+    mean: float = 0.5
+    std: float = 0.5
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        """uint8 ``(H, W, 3)`` RGB photo -> float32 ``(3, S, S)`` network input."""
+        small = to_effective_resolution(image, self.effective_height)
+        return to_tensor_layout(letterbox(small, self.input_size), self.mean, self.std)
+
+
+def to_effective_resolution(image: np.ndarray, height: int) -> np.ndarray:
+    """Area-downsample so the image is ``height`` pixels tall (never upsample)."""
+    h, w = image.shape[:2]
+    if h <= height:
+        return image
+    width = max(1, int(round(w * height / h)))
+    return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
+
+
+def letterbox(image: np.ndarray, size: int, interpolation: int = cv2.INTER_LINEAR) -> np.ndarray:
+    """Scale to fit a ``size x size`` square keeping the aspect, centre on grey (uint8 128)."""
+    h, w = image.shape[:2]
+    scale = size / max(h, w)
+    nw, nh = max(1, int(round(w * scale))), max(1, int(round(h * scale)))
+    resized = cv2.resize(image, (nw, nh), interpolation=interpolation)
+    out = np.full((size, size, 3), 128, dtype=np.uint8)
+    y0, x0 = (size - nh) // 2, (size - nw) // 2
+    out[y0:y0 + nh, x0:x0 + nw] = resized.reshape(nh, nw, -1)[..., :3]
+    return out
+
+
+def to_tensor_layout(image: np.ndarray, mean: float = 0.5, std: float = 0.5) -> np.ndarray:
+    """uint8 HWC -> normalised float32 CHW."""
+    x = image.astype(np.float32) / 255.0
+    return np.ascontiguousarray(((x - mean) / std).transpose(2, 0, 1))

@@ -1,0 +1,227 @@
+"""Training: streaming shards, KL loss over three heads, Adam, early stopping, resumable.
+
+The paper's optimiser settings are the defaults: Adam, lr 0.001 with decay 0.0002 per step
+(``lr / (1 + decay * step)``), mini-batches of 42, early stopping on the validation split.
+
+A run folder holds::
+
+    config.json        the resolved config (defaults < --config file < key=value overrides)
+    last.pt            full state (model, optimiser, step, epoch, position, best score): resume
+    best.safetensors   the best model by validation score, half precision, with preprocessing
+    metrics.jsonl      one line per validation: step, epoch, losses, errors in degrees
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .bins import default_bins
+from .decode import decode_distributions
+from .model import HEADS, CalibrationNet, kl_loss, save_checkpoint
+from .preprocess import Preprocess
+
+__all__ = ["TrainConfig", "train", "evaluate_split", "resolve_config"]
+
+
+@dataclass
+class TrainConfig:
+    data: str = ""
+    out: str = ""
+    backbone: str = "efficientnet-lite0"
+    pretrained: bool = True
+    input_size: int = 96
+    effective_height: int = 48  # inference preprocessing (training crops carry their own)
+    batch_size: int = 42
+    lr: float = 1e-3
+    lr_decay: float = 2e-4
+    epochs: int = 10
+    patience: int = 4  # validations without improvement before stopping
+    val_every: int = 0  # steps between validations; 0 = once an epoch
+    checkpoint_every: int = 100  # steps
+    label_smoothing: float = 1.0  # Gaussian, in bins
+    workers: int = 1
+    threads: int = 0  # torch threads; 0 = torch's default
+    seed: int = 0
+    max_minutes: float = 0.0  # stop (resumably) after this long; 0 = no limit
+
+
+def resolve_config(overrides: list[str], config_file: str | None = None, **given) -> TrainConfig:
+    """Defaults, then a JSON config file, then keyword arguments, then ``key=value`` strings."""
+    values = {}
+    if config_file:
+        values.update(json.loads(Path(config_file).read_text()))
+    values.update({k: v for k, v in given.items() if v is not None})
+    types = {f.name: f.type for f in fields(TrainConfig)}
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"override '{item}' is not key=value")
+        key, raw = item.split("=", 1)
+        if key not in types:
+            raise ValueError(f"unknown config key '{key}' (known: {', '.join(types)})")
+        values[key] = json.loads(raw) if types[key] != "str" else raw
+    unknown = set(values) - set(types)
+    if unknown:
+        raise ValueError(f"unknown config keys: {', '.join(sorted(unknown))}")
+    return TrainConfig(**values)
+
+
+def _lr_lambda(decay: float):
+    return lambda step: 1.0 / (1.0 + decay * step)
+
+
+@torch.no_grad()
+def evaluate_split(model: CalibrationNet, loader, bins) -> dict:
+    """Loss and errors in degrees over a loader of ``(images, labels)``."""
+    from .data.dataset import encode_targets
+
+    model.eval()
+    losses, errs = [], {"roll": [], "pitch": [], "vfov": []}
+    for images, labels in loader:
+        logits = model(images)
+        loss, _ = kl_loss(logits, encode_targets(labels, bins, 0.0))
+        losses.append(float(loss) * len(labels))
+        probs = {k: torch.softmax(logits[k], -1).numpy() for k in HEADS}
+        est = decode_distributions(probs, bins)
+        for key in errs:
+            truth = np.array([x[key] for x in labels])
+            errs[key].append(np.degrees(np.abs(est[key] - truth)))
+    n = sum(len(e) for e in errs["roll"])
+    out = {"loss": sum(losses) / max(n, 1), "n": n}
+    for key, parts in errs.items():
+        e = np.concatenate(parts)
+        out[f"{key}_median_deg"] = float(np.median(e))
+        out[f"{key}_mean_deg"] = float(np.mean(e))
+    out["score"] = out["roll_median_deg"] + out["pitch_median_deg"] + out["vfov_median_deg"]
+    return out
+
+
+def train(cfg: TrainConfig, progress: bool = True) -> dict:
+    """Train (or resume) a run; returns the best validation metrics."""
+    from torch.utils.data import DataLoader
+    from tqdm import tqdm
+
+    from .data.dataset import ShardStream, collate, encode_targets
+
+    if not cfg.data or not cfg.out:
+        raise ValueError("training needs a dataset folder (--data) and a run folder (--out)")
+    data, out = Path(cfg.data), Path(cfg.out)
+    if not (data / "config.json").exists():
+        raise ValueError(f"{data}: not a photocal dataset (no config.json; run 'photocal data "
+                         "build' first)")
+    out.mkdir(parents=True, exist_ok=True)
+    cfg_path = out / "config.json"
+    if cfg_path.exists():
+        saved = json.loads(cfg_path.read_text())
+        changed = {k for k in ("backbone", "input_size", "data") if saved.get(k) != getattr(cfg, k)}
+        if changed:
+            raise ValueError(f"{out}: holds a run with other {', '.join(sorted(changed))}; "
+                             "choose a new --out folder")
+    cfg_path.write_text(json.dumps(asdict(cfg), indent=1) + "\n")
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+
+    bins = default_bins()
+    pre = Preprocess(input_size=cfg.input_size, effective_height=cfg.effective_height)
+    model = CalibrationNet(cfg.backbone, pretrained=cfg.pretrained)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(cfg.lr_decay))
+    state = {"step": 0, "epoch": 0, "seen_in_epoch": 0, "best": math.inf, "best_metrics": None,
+             "bad_validations": 0, "seconds": 0.0}
+    last = out / "last.pt"
+    if last.exists():
+        ck = torch.load(last, map_location="cpu", weights_only=False)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        sched.load_state_dict(ck["scheduler"])
+        state = ck["state"]
+        print(f"resuming {out} at step {state['step']} (epoch {state['epoch']})", file=sys.stderr)
+
+    train_ds = ShardStream(data, "train", pre, augment=True, shuffle=True, seed=cfg.seed)
+    val_ds = ShardStream(data, "val", pre, augment=False, shuffle=False)
+    val_loader = DataLoader(val_ds, batch_size=64, collate_fn=collate, num_workers=0)
+    n_train = json.loads((data / "summary.json").read_text())["splits"]["train"]["crops"]
+    steps_per_epoch = math.ceil(n_train / cfg.batch_size)
+    val_every = cfg.val_every or steps_per_epoch
+
+    def save_last():
+        torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(),
+                    "scheduler": sched.state_dict(), "state": state}, out / "last.tmp")
+        (out / "last.tmp").replace(last)
+
+    def validate():
+        metrics = evaluate_split(model, val_loader, bins)
+        metrics.update(step=state["step"], epoch=state["epoch"], lr=sched.get_last_lr()[0],
+                       train_minutes=round(state["seconds"] / 60, 2))
+        improved = metrics["score"] < state["best"]
+        if improved:
+            state["best"], state["best_metrics"], state["bad_validations"] = (
+                metrics["score"], metrics, 0)
+            save_checkpoint(out / "best.safetensors", model, bins, pre,
+                            info={"train_config": asdict(cfg), "validation": metrics})
+        else:
+            state["bad_validations"] += 1
+        with open(out / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(metrics) + "\n")
+        print(f"step {state['step']} epoch {state['epoch']}: val roll "
+              f"{metrics['roll_median_deg']:.2f} pitch {metrics['pitch_median_deg']:.2f} vfov "
+              f"{metrics['vfov_median_deg']:.2f} deg (median){' *' if improved else ''}",
+              file=sys.stderr)
+        model.train()
+
+    t_start = time.perf_counter()
+    seconds_at_start = state["seconds"]
+    stop = False
+    while state["epoch"] < cfg.epochs and not stop:
+        if state["bad_validations"] >= cfg.patience:
+            print(f"early stop: {cfg.patience} validations without improvement", file=sys.stderr)
+            break
+        train_ds.epoch, train_ds.skip = state["epoch"], state["seen_in_epoch"]
+        loader = DataLoader(train_ds, batch_size=cfg.batch_size, collate_fn=collate,
+                            num_workers=cfg.workers, persistent_workers=False)
+        model.train()
+        bar = tqdm(total=steps_per_epoch, initial=state["seen_in_epoch"] // cfg.batch_size,
+                   desc=f"epoch {state['epoch'] + 1}/{cfg.epochs}", unit="step",
+                   disable=not progress, file=sys.stderr)
+        for images, labels in loader:
+            logits = model(images)
+            loss, parts = kl_loss(logits, encode_targets(labels, bins, cfg.label_smoothing))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            state["step"] += 1
+            state["seen_in_epoch"] += len(labels)
+            state["seconds"] = seconds_at_start + time.perf_counter() - t_start
+            bar.update(1)
+            bar.set_postfix(loss=f"{float(loss):.3f}")
+            if state["step"] % val_every == 0:
+                validate()
+                if state["bad_validations"] >= cfg.patience:
+                    stop = True
+            if state["step"] % cfg.checkpoint_every == 0 or stop:
+                save_last()
+            if cfg.max_minutes and (time.perf_counter() - t_start) / 60 > cfg.max_minutes:
+                print(f"time budget of {cfg.max_minutes} min reached; rerun to resume",
+                      file=sys.stderr)
+                save_last()
+                bar.close()
+                return state["best_metrics"] or {}
+            if stop:
+                break
+        bar.close()
+        if not stop:
+            if state["step"] % val_every != 0:
+                validate()
+            state["epoch"] += 1
+            state["seen_in_epoch"] = 0
+            save_last()
+    return state["best_metrics"] or {}
