@@ -1,3 +1,4 @@
+import json
 import math
 from pathlib import Path
 
@@ -19,3 +20,30 @@ def two_colour_pano():
 
 def deg(x):
     return math.radians(x)
+
+
+def _pano(seed: int, w: int = 512) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    img = np.zeros((w // 2, w, 3), np.float32)
+    img[: w // 4] = rng.uniform(0.5, 4.0, 3)  # HDR sky
+    img[w // 4:] = rng.uniform(0.05, 0.5, 3)  # ground
+    img += rng.uniform(0, 0.2, img.shape).astype(np.float32)
+    return img
+
+
+@pytest.fixture(scope="module")
+def pano_folder(tmp_path_factory):
+    from photocal.imageio import write_image
+
+    folder = tmp_path_factory.mktemp("panos")
+    records = []
+    for i in range(6):
+        name = f"synth-{i}.exr"
+        write_image(folder / name, _pano(i, 512 if i % 2 else 1024))
+        records.append({"file": name, "scene": f"synth-{i}", "source": "test", "version": "0",
+                        "licence": "CC0-1.0", "width": 0, "height": 0, "sha256": "",
+                        "original": name})
+    (folder / "manifest.json").write_text(json.dumps({"panoramas": records}))
+    return folder
+
+

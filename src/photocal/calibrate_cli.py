@@ -68,7 +68,16 @@ def _cmd_calibrate(args) -> int:
                 name == "vfov_deg" and v is not None and v >= 180):
             print(f"photocal: error: --{name.replace('_', '-')} {v} is impossible", file=sys.stderr)
             return 2
-    files, errors = expand_inputs(args.paths)
+    paths = list(args.paths)
+    if args.example:
+        from .calibrator import example_photo_path
+
+        paths.insert(0, str(example_photo_path()))
+    if not paths:
+        print("photocal calibrate: error: give images, folders or globs (or --example)",
+              file=sys.stderr)
+        return 2
+    files, errors = expand_inputs(paths)
     failed = 0
     for raw, msg in errors:
         failed += 1
@@ -119,7 +128,9 @@ def add_calibrate_parser(sub) -> None:
     c = sub.add_parser("calibrate", help="estimate field of view, pitch, roll and horizon",
                        description="Estimate each photo's vertical field of view, pitch, roll "
                                    "and horizon line.")
-    c.add_argument("paths", nargs="+", metavar="PATH", help="images, folders or glob patterns")
+    c.add_argument("paths", nargs="*", metavar="PATH", help="images, folders or glob patterns")
+    c.add_argument("--example", action="store_true",
+                   help="also calibrate the bundled example photo")
     c.add_argument("--json", action="store_true", help="JSON Lines on stdout")
     c.add_argument("--overlay", metavar="DIR", help="write each image with its horizon drawn")
     c.add_argument("--model", help="a .safetensors checkpoint (default: the shipped model)")

@@ -23,13 +23,19 @@ from .exif import exif_crop_warning, exif_vfov
 from .imageio import open_photo
 from .model import HEADS, load_checkpoint
 
-__all__ = ["Calibrator", "CameraEstimate", "default_model_path"]
+__all__ = ["Calibrator", "CameraEstimate", "default_model_path", "example_photo_path"]
 
 WIDE_VFOV = math.radians(95.0)
 
 
 def default_model_path() -> Path:
     return Path(__file__).parent / "models" / "default.safetensors"
+
+
+def example_photo_path() -> Path:
+    """The bundled example: a 800x600 crop of a CC0 panorama held out from training (Blender's
+    'courtyard' world, Poly Haven), vfov 55, pitch 8, roll -4 degrees."""
+    return Path(__file__).parent / "assets" / "example.jpg"
 
 
 @dataclass

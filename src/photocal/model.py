@@ -45,6 +45,7 @@ def _efficientnet_lite0(pretrained: bool) -> tuple[nn.Module, int]:
     class Features(nn.Module):
         def __init__(self, net):
             super().__init__()
+            net._fc = nn.Identity()  # the ImageNet classifier is not used
             self.net = net
 
         def forward(self, x):
@@ -153,8 +154,10 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu"):
     if "backbone" not in meta:
         raise ValueError(f"{path}: not a photocal checkpoint (no backbone in its metadata)")
     model = CalibrationNet(meta["backbone"], pretrained=False, num_bins=int(meta["num_bins"]))
+    # Checkpoints from before the ImageNet classifier was dropped still carry it: skip it.
     state = {k[6:]: v.float() if v.is_floating_point() else v
-             for k, v in tensors.items() if k.startswith("model.")}
+             for k, v in tensors.items()
+             if k.startswith("model.") and not k.startswith("model.backbone.net._fc.")}
     model.load_state_dict(state)
     model.eval().to(device)
     bins = {k[5:]: Bins(v.numpy()) for k, v in tensors.items() if k.startswith("bins.")}

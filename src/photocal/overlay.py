@@ -17,13 +17,14 @@ def draw_estimate(image, est):
     draw = ImageDraw.Draw(img)
     w, h = img.size
     scale = max(1, round(max(w, h) / 640))
+    line = max(2, round(max(w, h) / 300))
     ends = est.horizon_endpoints()
     sx, sy = w / est.width, h / est.height
     if ends is not None:
         (x0, y0), (x1, y1) = ends
         pts = [(x0 * sx, y0 * sy), (x1 * sx, y1 * sy)]
-        draw.line(pts, fill=(0, 0, 0), width=4 * scale)
-        draw.line(pts, fill=(255, 220, 0), width=2 * scale)
+        draw.line(pts, fill=(0, 0, 0), width=2 * line)
+        draw.line(pts, fill=(255, 220, 0), width=line)
     pitch = "n/a" if est.pitch is None else f"{est.pitch_deg:+.1f}"
     text = (f"vfov {est.vfov_deg:.1f}  pitch {pitch}  roll {est.roll_deg:+.1f} deg"
             f"  f {est.focal_px:.0f} px")

@@ -202,7 +202,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             state["seen_in_epoch"] += len(labels)
             state["seconds"] = seconds_at_start + time.perf_counter() - t_start
             bar.update(1)
-            bar.set_postfix(loss=f"{float(loss):.3f}")
+            bar.set_postfix(loss=f"{loss.item():.3f}")
             if state["step"] % val_every == 0:
                 validate()
                 if state["bad_validations"] >= cfg.patience:

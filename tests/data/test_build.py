@@ -1,0 +1,93 @@
+import hashlib
+import json
+import math
+
+import numpy as np
+import pytest
+
+from photocal.data.build import (
+    BuildConfig,
+    assign_splits,
+    build_dataset,
+    export_labelled_folder,
+    iter_shard,
+    list_shards,
+)
+
+
+def _cfg():
+    return BuildConfig(seed=3, crops_per_panorama={"train": 30, "val": 10, "test": 10},
+                       val_scenes=1, test_scenes=1, shard_size=40)
+
+
+def _digest(folder):
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in folder.glob("*.tar")}
+
+
+def test_build_splits_labels_and_resume(pano_folder, tmp_path):
+    out = tmp_path / "ds"
+    summary = build_dataset(pano_folder, out, _cfg(), progress=False)
+    splits = summary["splits"]
+    assert splits["train"]["crops"] == 120 and splits["val"]["crops"] == 10
+    scenes = [set(splits[s]["scenes"]) for s in ("train", "val", "test")]
+    assert not (scenes[0] & scenes[1] or scenes[0] & scenes[2] or scenes[1] & scenes[2])
+    lo, hi = _cfg().effective_heights
+    n = 0
+    for shard in list_shards(out, "train"):
+        for image, label in iter_shard(shard):
+            n += 1
+            assert image.dtype == np.uint8 and image.shape == (label["height"], label["width"], 3)
+            assert lo <= label["height"] <= hi
+            assert 0.2 <= label["vfov"] <= 1.8 and abs(label["roll"]) < math.pi / 2
+            # The source resolves the crop at the largest effective height.
+            assert label["source_density"] * hi / label["height"] >= 1.0 - 1e-9
+            assert label["rho_clipped"] == pytest.approx(np.clip(label["rho"], -1.6, 1.6))
+    assert n == 120
+    assert "distribution_vs_table1" in summary and summary["last_run"]["crops_per_second"] > 0
+
+    # Rerun: nothing is redone; deleting one shard rebuilds exactly the same bytes.
+    before = _digest(out)
+    again = build_dataset(pano_folder, out, _cfg(), progress=False)
+    assert again["splits"] == summary["splits"]
+    victim = sorted(before)[0]
+    (out / victim).unlink()
+    build_dataset(pano_folder, out, _cfg(), progress=False)
+    assert _digest(out) == before
+
+
+def test_build_refuses_other_config_in_same_folder(pano_folder, tmp_path):
+    out = tmp_path / "ds"
+    build_dataset(pano_folder, out, _cfg(), progress=False)
+    other = _cfg()
+    other.seed = 4
+    with pytest.raises(ValueError, match="another config"):
+        build_dataset(pano_folder, out, other, progress=False)
+
+
+def test_export_labelled_folder(pano_folder, tmp_path):
+    out = tmp_path / "ds"
+    build_dataset(pano_folder, out, _cfg(), progress=False)
+    n = export_labelled_folder(pano_folder, out, tmp_path / "test", long_side=200,
+                               progress=False)
+    labels = json.loads((tmp_path / "test" / "labels.json").read_text())
+    assert n == len(labels) == 10
+    from PIL import Image
+
+    for lab in labels:
+        assert {"file", "vfov_deg", "pitch_deg", "roll_deg", "scene"} <= set(lab)
+        with Image.open(tmp_path / "test" / lab["file"]) as im:
+            assert max(im.size) == 200
+
+
+def test_splits_keep_duplicate_files_of_a_scene_together():
+    records = [{"scene": s} for s in ["a-1", "a-2", "b-1", "b-2", "c-1", "c-1", "c-2"]]
+    split = assign_splits(records, 1, 1, seed=0)
+    assert set(split) == {"a-1", "a-2", "b-1", "b-2", "c-1", "c-2"}
+    assert sorted(split.values()).count("val") == 1
+    with pytest.raises(ValueError, match="scenes"):
+        assign_splits(records, 3, 3, seed=0)
+
+
+def test_missing_manifest(tmp_path):
+    with pytest.raises(ValueError, match="manifest"):
+        build_dataset(tmp_path, tmp_path / "out", _cfg(), progress=False)

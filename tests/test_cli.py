@@ -1,0 +1,161 @@
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from photocal.cli import main
+
+KEYS = {"path", "width", "height", "vfov_deg", "pitch_deg", "roll_deg", "focal_px",
+        "horizon_offset", "horizon_left_px", "horizon_right_px", "K", "R", "vfov_std_deg",
+        "pitch_std_deg", "roll_std_deg"}
+
+
+def _photo(path, w=320, h=240, seed=0, exif=None):
+    rng = np.random.default_rng(seed)
+    img = np.zeros((h, w, 3), np.uint8)
+    img[: h // 2] = (120, 160, 230)
+    img[h // 2:] = (90, 80, 60)
+    img = np.clip(img + rng.integers(0, 30, img.shape), 0, 255).astype(np.uint8)
+    pil = Image.fromarray(img)
+    pil.save(path, exif=exif) if exif is not None else pil.save(path)
+    return path
+
+
+def _run(args, capsys):
+    code = main(args)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_json_lines_and_overlay(tmp_path, capsys):
+    a = _photo(tmp_path / "a.jpg")
+    b = _photo(tmp_path / "b.png", 200, 300, seed=1)
+    code, out, err = _run(["calibrate", str(a), str(b), "--json", "--overlay",
+                           str(tmp_path / "ov"), "-q"], capsys)
+    assert code == 0
+    rows = [json.loads(line) for line in out.strip().splitlines()]
+    assert len(rows) == 2
+    for row in rows:
+        assert KEYS <= set(row)
+        assert 0 < row["vfov_deg"] < 180
+        f = row["focal_px"]
+        assert math.isclose(row["vfov_deg"], math.degrees(2 * math.atan(row["height"] / (2 * f))),
+                            rel_tol=1e-3)
+        assert np.allclose(np.array(row["K"]), [[f, 0, row["width"] / 2],
+                                                [0, f, row["height"] / 2], [0, 0, 1]], atol=1e-2)
+        r = np.array(row["R"])
+        assert np.allclose(r @ r.T, np.eye(3), atol=1e-5)
+    assert (rows[1]["width"], rows[1]["height"]) == (200, 300)
+    for name in ("a.jpg", "b.jpg"):
+        with Image.open(tmp_path / "ov" / name) as im:
+            assert im.size in ((320, 240), (200, 300))
+    assert "NaN" not in out
+
+
+def test_table_output_folder_recursive_and_corrupt_file(tmp_path, capsys):
+    (tmp_path / "sub" / "deeper").mkdir(parents=True)
+    _photo(tmp_path / "sub" / "one.jpg")
+    _photo(tmp_path / "sub" / "deeper" / "two.jpg", seed=2)
+    (tmp_path / "sub" / "broken.jpg").write_bytes(b"\xff\xd8\xff\xe0 definitely not an image")
+    good = tmp_path / "sub" / "trunc.jpg"
+    _photo(good, 640, 480, seed=3)
+    good.write_bytes(good.read_bytes()[:2000])  # truncated JPEG
+    code, out, err = _run(["calibrate", str(tmp_path / "sub"), "-q"], capsys)
+    assert code == 1  # something failed
+    lines = out.strip().splitlines()
+    assert len(lines) == 2 and all("vfov" in x for x in lines)  # the good ones went on
+    assert "broken.jpg" in err and "trunc.jpg" in err and "truncated" in err
+    code, out, _ = _run(["calibrate", str(tmp_path / "sub"), "--json", "-q"], capsys)
+    rows = [json.loads(x) for x in out.strip().splitlines()]
+    errors = [r for r in rows if "error" in r]
+    assert len(rows) == 4 and len(errors) == 2
+    assert all(set(r) == {"path", "error"} for r in errors)
+
+
+def test_empty_folder_missing_file_and_glob(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    code, out, err = _run(["calibrate", str(tmp_path / "empty")], capsys)
+    assert code == 1 and "no images found" in err and out == ""
+    code, out, err = _run(["calibrate", str(tmp_path / "nope.jpg")], capsys)
+    assert code == 1 and "no such file" in err
+    _photo(tmp_path / "g1.jpg")
+    _photo(tmp_path / "g2.jpg", seed=4)
+    code, out, _ = _run(["calibrate", str(tmp_path / "g*.jpg"), "--json", "-q"], capsys)
+    assert code == 0 and len(out.strip().splitlines()) == 2
+
+
+def test_exif_rotation_is_honoured(tmp_path, capsys):
+    exif = Image.Exif()
+    exif[0x0112] = 6  # rotate 90 degrees clockwise to display
+    path = _photo(tmp_path / "rot.jpg", 320, 240, exif=exif)
+    code, out, _ = _run(["calibrate", str(path), "--json", "-q"], capsys)
+    row = json.loads(out)
+    assert code == 0 and (row["width"], row["height"]) == (240, 320)
+
+
+def test_exif_focal_length_prior(tmp_path, capsys):
+    exif = Image.Exif()
+    exif.get_ifd(0x8769)[0xA405] = 50  # 35 mm equivalent
+    path = _photo(tmp_path / "exif.jpg", 360, 240, exif=exif)
+    code, out, _ = _run(["calibrate", str(path), "--json", "--use-exif", "-q"], capsys)
+    row = json.loads(out)
+    assert row["vfov_source"] == "exif"
+    assert row["vfov_deg"] == pytest.approx(math.degrees(2 * math.atan(12 / 50)), abs=0.05)
+    code, out, _ = _run(["calibrate", str(path), "--json", "--vfov-deg", "30", "-q"], capsys)
+    assert json.loads(out)["vfov_deg"] == pytest.approx(30, abs=0.05)
+
+
+def test_usage_errors(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["calibrate", "--no-such-flag", "x.jpg"])
+    assert exc.value.code == 2
+    assert _run(["calibrate"], capsys)[0] == 2
+    assert _run(["calibrate", "x.jpg", "--vfov-deg", "200"], capsys)[0] == 2
+
+
+def test_data_crop_cli(tmp_path, capsys):
+    from photocal.imageio import write_image
+
+    img = np.zeros((256, 512, 3), np.float32)
+    img[:128] = 1.0
+    write_image(tmp_path / "pano.png", img)
+    code, _, err = _run(["data", "crop", str(tmp_path / "pano.png"), "--vfov-deg", "60",
+                         "--pitch-deg", "10", "--roll-deg", "0", "--yaw-deg", "0", "--size",
+                         "160x120", "-o", str(tmp_path / "crop.png")], capsys)
+    assert code == 0, err
+    crop = np.asarray(Image.open(tmp_path / "crop.png"))
+    assert crop.shape == (120, 160, 3)
+    # Pitch up 10 deg: horizon at row 60 + f tan(10 deg), f = 60 / tan(30 deg).
+    row = 60 + 60 / math.tan(math.radians(30)) * math.tan(math.radians(10))
+    col = crop[:, 80, 0].astype(float)
+    assert col[int(row) - 2] > 200 and col[int(row) + 2] < 50
+    code, _, err = _run(["data", "crop", str(tmp_path / "pano.png"), "--vfov-deg", "0",
+                         "-o", str(tmp_path / "x.png")], capsys)
+    assert code == 1 and "field of view" in err
+    code, _, err = _run(["data", "crop", str(tmp_path / "missing.exr"), "--vfov-deg", "50",
+                         "-o", str(tmp_path / "x.png")], capsys)
+    assert code == 1 and "no such file" in err
+    with pytest.raises(SystemExit) as exc:
+        main(["data", "crop", str(tmp_path / "pano.png"), "--vfov-deg", "50", "--size", "big",
+              "-o", str(tmp_path / "x.png")])
+    assert exc.value.code == 2
+
+
+def test_console_script_runs():
+    out = subprocess.run([sys.executable, "-m", "photocal.cli", "--version"], capture_output=True,
+                         text=True, check=True)
+    assert out.stdout.startswith("photocal ")
+
+
+def test_heic_input(tmp_path, capsys):
+    pillow_heif = pytest.importorskip("pillow_heif")
+    pillow_heif.register_heif_opener()
+    src = _photo(tmp_path / "src.png", 300, 200)
+    Image.open(src).save(tmp_path / "photo.heic")
+    code, out, _ = _run(["calibrate", str(tmp_path / "photo.heic"), "--json", "-q"], capsys)
+    row = json.loads(out)
+    assert code == 0 and (row["width"], row["height"]) == (300, 200)

@@ -1,0 +1,72 @@
+import numpy as np
+import pytest
+import torch
+
+from photocal.bins import default_bins
+from photocal.model import HEADS, CalibrationNet, kl_loss, load_checkpoint, save_checkpoint
+from photocal.preprocess import Preprocess
+
+
+@pytest.fixture(scope="module")
+def bins():
+    return default_bins()
+
+
+def _targets(bins, n, seed=0):
+    rng = np.random.default_rng(seed)
+    values = {"psi": rng.uniform(-0.3, 0.3, n), "rho": rng.uniform(-1, 1, n),
+              "vfov": rng.uniform(0.5, 1.3, n)}
+    return {k: torch.from_numpy(bins[k].encode(v, 1.0).astype(np.float32))
+            for k, v in values.items()}
+
+
+@pytest.mark.parametrize("backbone", ["efficientnet-lite0", "densenet121"])
+def test_forward_backward_and_loss_decreases(bins, backbone):
+    torch.manual_seed(0)
+    model = CalibrationNet(backbone, pretrained=False, dropout=0.0)
+    x = torch.randn(4, 3, 64, 64)
+    targets = _targets(bins, 4)
+    logits = model(x)
+    assert all(logits[k].shape == (4, 256) for k in HEADS)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(8):
+        loss, parts = kl_loss(model(x), targets)
+        assert torch.isfinite(loss) and set(parts) == set(HEADS)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.7 * losses[0]
+
+
+def test_kl_is_zero_for_a_perfect_prediction(bins):
+    t = _targets(bins, 3)
+    logits = {k: torch.log(v.clamp_min(1e-12)) for k, v in t.items()}
+    loss, _ = kl_loss(logits, t)
+    assert float(loss) == pytest.approx(0.0, abs=1e-4)
+
+
+def test_checkpoint_round_trip(bins, tmp_path):
+    model = CalibrationNet("efficientnet-lite0", pretrained=False).eval()
+    pre = Preprocess(input_size=64, effective_height=40)
+    save_checkpoint(tmp_path / "m.safetensors", model, bins, pre, info={"note": "test"})
+    loaded, lbins, lpre, info = load_checkpoint(tmp_path / "m.safetensors")
+    assert lpre == pre and info == {"note": "test"}
+    assert all(np.array_equal(lbins[k].edges, bins[k].edges) for k in bins)
+    x = torch.randn(2, 3, 64, 64)
+    with torch.no_grad():
+        a, b = model(x), loaded(x)
+    for k in HEADS:  # half-precision weights: close, not equal
+        assert torch.allclose(torch.softmax(a[k], -1), torch.softmax(b[k], -1), atol=2e-3)
+    assert (tmp_path / "m.safetensors").stat().st_size < 10_000_000  # half precision
+
+
+def test_bad_checkpoints(tmp_path):
+    with pytest.raises(ValueError, match="no such checkpoint"):
+        load_checkpoint(tmp_path / "missing.safetensors")
+    (tmp_path / "junk.safetensors").write_bytes(b"junk" * 10)
+    with pytest.raises(ValueError, match="not a photocal checkpoint"):
+        load_checkpoint(tmp_path / "junk.safetensors")
+    with pytest.raises(ValueError, match="unknown backbone"):
+        CalibrationNet("resnet9000")

@@ -1,0 +1,49 @@
+import json
+
+import pytest
+
+from photocal.data.build import BuildConfig, build_dataset
+from photocal.train import resolve_config, train
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(pano_folder, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds")
+    cfg = BuildConfig(seed=1, crops_per_panorama={"train": 6, "val": 4, "test": 2},
+                      val_scenes=1, test_scenes=1, shard_size=10)
+    build_dataset(pano_folder, out, cfg, progress=False)
+    return out
+
+
+def test_train_writes_a_run_and_resumes(tiny_dataset, tmp_path):
+    run = tmp_path / "run"
+    overrides = ["pretrained=false", "input_size=64", "batch_size=4", "val_every=3",
+                 "checkpoint_every=2", "workers=0"]
+    cfg = resolve_config(overrides + ["epochs=1"], data=str(tiny_dataset), out=str(run))
+    best = train(cfg, progress=False)
+    assert {"roll_median_deg", "pitch_median_deg", "vfov_median_deg"} <= set(best)
+    for name in ("config.json", "last.pt", "best.safetensors", "metrics.jsonl"):
+        assert (run / name).exists(), name
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [m["step"] for m in lines] == [3, 6]  # 24 crops / 4 = 6 steps, validated every 3
+    assert json.loads((run / "config.json").read_text())["batch_size"] == 4
+
+    # Resume for a second epoch: the step count goes on from where it stopped.
+    cfg2 = resolve_config(overrides + ["epochs=2"], data=str(tiny_dataset), out=str(run))
+    train(cfg2, progress=False)
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [m["step"] for m in lines] == [3, 6, 9, 12]
+
+    from photocal.calibrator import Calibrator
+
+    calib = Calibrator.load(run / "best.safetensors")
+    assert calib.preprocess.input_size == 64
+
+
+def test_config_errors(tmp_path):
+    with pytest.raises(ValueError, match="unknown config key"):
+        resolve_config(["nonsense=1"])
+    with pytest.raises(ValueError, match="key=value"):
+        resolve_config(["batch_size"])
+    with pytest.raises(ValueError, match="not a photocal dataset"):
+        train(resolve_config([], data=str(tmp_path), out=str(tmp_path / "r")), progress=False)
