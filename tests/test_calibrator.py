@@ -1,0 +1,130 @@
+"""The shipped model on crops, with known cameras, of a scene held out from its training.
+
+``tests/fixtures/courtyard.exr`` is Blender's CC0 'courtyard' world (Poly Haven): one of the
+shipped model's test scenes, never seen in training or early stopping.
+"""
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from photocal import Calibrator
+from photocal.bins import default_bins
+from photocal.camera import Camera, pitch_to_rho
+from photocal.data.augment import tonemap
+from photocal.panorama import crop_from_panorama, load_panorama
+from photocal.sampling import sample_cameras
+
+FIXTURE = Path(__file__).parent / "fixtures" / "courtyard.exr"
+
+
+@pytest.fixture(scope="module")
+def calib():
+    return Calibrator.load()
+
+
+@pytest.fixture(scope="module")
+def crops():
+    """48 crops of 320 px on the long side with Table 1 cameras the source resolves."""
+    pano = load_panorama(FIXTURE)
+    rng = np.random.default_rng(2024)
+    draws = sample_cameras(400, rng)
+    keep = ((draws["vfov"] > math.radians(25)) & (draws["vfov"] < math.radians(85))
+            & (np.abs(draws["roll"]) < math.radians(30)) & (np.abs(draws["rho"]) < 1.5))
+    out = []
+    for i in np.flatnonzero(keep)[:48]:
+        a = draws["aspect"][i]
+        w, h = (320, round(320 / a)) if a >= 1 else (round(320 * a), 320)
+        cam = Camera.from_vfov(w, h, draws["vfov"][i], draws["pitch"][i], draws["roll"][i])
+        img = tonemap(crop_from_panorama(pano, cam, rng.uniform(-math.pi, math.pi)), rng)
+        out.append((img, cam))
+    return out
+
+
+def _errors(ests, cams):
+    return {
+        "roll": np.array([abs(e.roll_deg - math.degrees(c.roll)) for e, c in zip(ests, cams)]),
+        "pitch": np.array([abs(e.pitch_deg - math.degrees(c.pitch)) for e, c in zip(ests, cams)]),
+        "vfov": np.array([abs(e.vfov_deg - math.degrees(c.vfov)) for e, c in zip(ests, cams)]),
+    }
+
+
+def test_shipped_model_on_a_held_out_scene(calib, crops):
+    ests = calib.calibrate_batch([img for img, _ in crops])
+    cams = [c for _, c in crops]
+    err = _errors(ests, cams)
+    med = {k: float(np.median(v)) for k, v in err.items()}
+    # The constant prior (training median vFoV, zero roll, mean pitch) on the same crops.
+    const = {
+        "roll": np.median([abs(math.degrees(c.roll)) for c in cams]),
+        "pitch": np.median([abs(math.degrees(c.pitch) + 2.0) for c in cams]),
+        "vfov": np.median([abs(math.degrees(c.vfov) - 48.7) for c in cams]),
+    }
+    assert med["roll"] < 3.0 and med["pitch"] < 6.0 and med["vfov"] < 11.0, med
+    assert med["pitch"] < 0.6 * const["pitch"] and med["vfov"] < 0.9 * const["vfov"], (med, const)
+    assert all(e.pitch is not None for e in ests)
+
+
+def test_field_of_view_does_not_follow_sharpness(calib, crops):
+    size = calib.preprocess.input_size
+    sharp, blurred, downup = [], [], []
+    for img, _ in crops:
+        h, w = img.shape[:2]
+        s = size / max(h, w)
+        small = cv2.resize(img, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
+        sharp.append(small)
+        blurred.append(cv2.GaussianBlur(small, (0, 0), 1.5))
+        tiny = cv2.resize(small, (small.shape[1] // 4, small.shape[0] // 4),
+                          interpolation=cv2.INTER_AREA)
+        downup.append(cv2.resize(tiny, (small.shape[1], small.shape[0])))
+    v = {name: np.array([e.vfov_deg for e in calib.calibrate_batch(imgs)])
+         for name, imgs in (("sharp", sharp), ("blur", blurred), ("downup", downup))}
+    assert np.median(np.abs(v["blur"] - v["sharp"])) < 5.0
+    assert np.median(np.abs(v["downup"] - v["sharp"])) < 5.0
+
+
+def test_any_size_maps_back_to_the_original(calib, crops):
+    img, cam = crops[0]
+    big = cv2.resize(img, (img.shape[1] * 3, img.shape[0] * 3), interpolation=cv2.INTER_CUBIC)
+    a, b = calib.calibrate(img), calib.calibrate(big)
+    assert (b.width, b.height) == (big.shape[1], big.shape[0])
+    assert abs(a.vfov_deg - b.vfov_deg) < 1.0 and abs(a.pitch_deg - b.pitch_deg) < 1.0
+    assert b.focal_px == pytest.approx(3 * a.focal_px, rel=0.05)
+    (_, yl), (_, yr) = b.horizon_endpoints()
+    (_, al), (_, ar) = a.horizon_endpoints()
+    assert yl == pytest.approx(3 * al, abs=0.05 * big.shape[0])
+
+
+def test_known_field_of_view_constrains_pitch(calib, crops):
+    img, cam = crops[1]
+    est = calib.calibrate(img, vfov=cam.vfov)
+    assert est.vfov == pytest.approx(cam.vfov, abs=1e-3) and est.vfov_source == "given"
+    assert est.vfov_std == 0.0
+    with pytest.raises(ValueError, match="impossible"):
+        calib.calibrate(img, vfov=4.0)
+
+
+def test_saturated_horizon_is_low_confidence_not_a_wrong_pitch(calib):
+    bins = default_bins()
+    n = bins["rho"].n
+    probs = {"psi": bins["psi"].encode([0.0]), "vfov": bins["vfov"].encode([0.5]),
+             "rho": np.zeros((1, n))}
+    probs["rho"][0, -1] = 1.0  # all mass in the last offset bin: horizon far above the image
+    est = calib._estimate(probs, 400, 300, None, "network", None, [])
+    assert est.pitch is None and est.horizon_offset is None
+    assert any("far down" in w for w in est.warnings)
+    js = est.to_json()
+    assert js["pitch_deg"] is None and js["warning"]
+    assert pitch_to_rho(math.radians(-45), 0.5) > 1.6  # such a camera exists
+
+
+def test_bad_inputs(calib, tmp_path):
+    with pytest.raises(ValueError, match="no such file"):
+        calib.calibrate(tmp_path / "missing.jpg")
+    with pytest.raises(ValueError, match="uint8"):
+        calib.calibrate(np.zeros((10, 10), np.float32))
+    with pytest.raises(ValueError, match="no such checkpoint"):
+        Calibrator.load(tmp_path / "none.safetensors")
