@@ -128,3 +128,14 @@ def test_bad_inputs(calib, tmp_path):
         calib.calibrate(np.zeros((10, 10), np.float32))
     with pytest.raises(ValueError, match="no such checkpoint"):
         Calibrator.load(tmp_path / "none.safetensors")
+
+
+def test_mirror_averaging_makes_a_mirrored_photo_the_mirrored_camera(calib, crops):
+    img, _ = crops[2]
+    a, b = calib.calibrate(img), calib.calibrate(np.ascontiguousarray(img[:, ::-1]))
+    # Equal up to resampling: a mirrored image resizes onto a slightly shifted pixel grid.
+    assert b.roll == pytest.approx(-a.roll, abs=1e-3)
+    assert b.vfov == pytest.approx(a.vfov, abs=1e-3) and b.pitch == pytest.approx(a.pitch, abs=1e-3)
+    plain = Calibrator.load(flip_tta=False)
+    c, d = plain.calibrate(img), plain.calibrate(np.ascontiguousarray(img[:, ::-1]))
+    assert abs(d.roll + c.roll) > 2e-3  # without it the network alone is not symmetric

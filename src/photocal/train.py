@@ -42,6 +42,7 @@ class TrainConfig:
     batch_size: int = 42
     lr: float = 1e-3
     lr_decay: float = 2e-4
+    backbone_lr_scale: float = 1.0  # < 1 fine-tunes the pretrained backbone more gently
     epochs: int = 10
     patience: int = 4  # validations without improvement before stopping
     val_every: int = 0  # steps between validations; 0 = once an epoch
@@ -132,7 +133,10 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     bins = default_bins()
     pre = Preprocess(input_size=cfg.input_size, effective_height=cfg.effective_height)
     model = CalibrationNet(cfg.backbone, pretrained=cfg.pretrained)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    opt = torch.optim.Adam([
+        {"params": model.backbone.parameters(), "lr": cfg.lr * cfg.backbone_lr_scale},
+        {"params": model.heads.parameters(), "lr": cfg.lr},
+    ])
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(cfg.lr_decay))
     state = {"step": 0, "epoch": 0, "seen_in_epoch": 0, "best": math.inf, "best_metrics": None,
              "bad_validations": 0, "seconds": 0.0}
@@ -159,7 +163,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
 
     def validate():
         metrics = evaluate_split(model, val_loader, bins)
-        metrics.update(step=state["step"], epoch=state["epoch"], lr=sched.get_last_lr()[0],
+        metrics.update(step=state["step"], epoch=state["epoch"], lr=sched.get_last_lr()[-1],
                        train_minutes=round(state["seconds"] / 60, 2))
         improved = metrics["score"] < state["best"]
         if improved:
