@@ -159,3 +159,21 @@ def test_heic_input(tmp_path, capsys):
     code, out, _ = _run(["calibrate", str(tmp_path / "photo.heic"), "--json", "-q"], capsys)
     row = json.loads(out)
     assert code == 0 and (row["width"], row["height"]) == (300, 200)
+
+
+def test_batch_output_file_resumes(tmp_path, capsys):
+    (tmp_path / "in").mkdir()
+    for i in range(3):
+        _photo(tmp_path / "in" / f"p{i}.jpg", seed=i)
+    (tmp_path / "in" / "bad.jpg").write_bytes(b"nope")
+    log = tmp_path / "cams.jsonl"
+    code, out, _ = _run(["calibrate", str(tmp_path / "in"), "-o", str(log), "-q"], capsys)
+    assert code == 1 and len(log.read_text().splitlines()) == 4
+    # Rerun: the three done photos are skipped, only the failed one is tried again.
+    code, out, err = _run(["calibrate", str(tmp_path / "in"), "-o", str(log), "-q"], capsys)
+    assert code == 1 and "3 inputs already" in err
+    rows = [json.loads(x) for x in log.read_text().splitlines()]
+    assert len(rows) == 5 and sum("error" in r for r in rows) == 2
+    (tmp_path / "in" / "bad.jpg").unlink()
+    code, _, _ = _run(["calibrate", str(tmp_path / "in"), "-o", str(log), "-q"], capsys)
+    assert code == 0

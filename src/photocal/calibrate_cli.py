@@ -85,8 +85,18 @@ def _cmd_calibrate(args) -> int:
             print(json.dumps({"path": raw, "error": msg}), flush=True)
         else:
             print(f"photocal: error: {msg}", file=sys.stderr)
+    record = None
+    if args.output:
+        done = _finished_paths(Path(args.output))
+        if done:
+            before = len(files)
+            files = [f for f in files if str(f) not in done]
+            print(f"photocal: {before - len(files)} inputs already in {args.output}, skipped",
+                  file=sys.stderr)
+        Path(args.output).parent.mkdir(parents=True, exist_ok=True)
+        record = open(args.output, "a")  # noqa: SIM115 - closed below
     if not files:
-        return 1
+        return 1 if failed or not args.output else 0
     calib = Calibrator.load(args.model)
     vfov = math.radians(args.vfov_deg) if args.vfov_deg else None
     overlay_dir = Path(args.overlay) if args.overlay else None
@@ -107,6 +117,9 @@ def _cmd_calibrate(args) -> int:
     with ThreadPoolExecutor(max_workers=max(1, args.threads or 2)) as pool:
         for path, (result, error) in zip(files, pool.map(run, files)):
             bar.update(1)
+            if record is not None:
+                record.write(json.dumps(result or {"path": str(path), "error": error}) + "\n")
+                record.flush()
             if error:
                 failed += 1
                 if args.json:
@@ -121,7 +134,24 @@ def _cmd_calibrate(args) -> int:
                 for w in result["warnings"]:
                     bar.write(f"photocal: warning: {path}: {w}", file=sys.stderr)
     bar.close()
+    if record is not None:
+        record.close()
     return 1 if failed else 0
+
+
+def _finished_paths(path: Path) -> set[str]:
+    """Inputs with a successful result in an earlier ``--output`` file (failures are retried)."""
+    if not path.exists():
+        return set()
+    done = set()
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:  # a line cut short by an interrupted run
+            continue
+        if isinstance(row, dict) and "error" not in row and "path" in row:
+            done.add(row["path"])
+    return done
 
 
 def add_calibrate_parser(sub) -> None:
@@ -133,6 +163,8 @@ def add_calibrate_parser(sub) -> None:
                    help="also calibrate the bundled example photo")
     c.add_argument("--json", action="store_true", help="JSON Lines on stdout")
     c.add_argument("--overlay", metavar="DIR", help="write each image with its horizon drawn")
+    c.add_argument("-o", "--output", metavar="FILE.jsonl",
+                   help="also append JSON Lines to FILE; a rerun skips inputs already done")
     c.add_argument("--model", help="a .safetensors checkpoint (default: the shipped model)")
     c.add_argument("--use-exif", action="store_true",
                    help="use the EXIF focal length as the field of view when present")
