@@ -47,3 +47,17 @@ def test_config_errors(tmp_path):
         resolve_config(["batch_size"])
     with pytest.raises(ValueError, match="not a photocal dataset"):
         train(resolve_config([], data=str(tmp_path), out=str(tmp_path / "r")), progress=False)
+
+
+def test_train_with_weight_averaging_and_gentler_backbone(tiny_dataset, tmp_path):
+    cfg = resolve_config(["pretrained=false", "input_size=64", "batch_size=4", "workers=0",
+                          "epochs=1", "ema_decay=0.9", "backbone_lr_scale=0.1"],
+                         data=str(tiny_dataset), out=str(tmp_path / "run"))
+    best = train(cfg, progress=False)
+    assert best["step"] == 6
+    import torch
+
+    ck = torch.load(tmp_path / "run" / "last.pt", weights_only=False)
+    assert "ema" in ck and len(ck["optimizer"]["param_groups"]) == 2
+    lrs = [g["lr"] for g in ck["optimizer"]["param_groups"]]
+    assert lrs[0] == pytest.approx(0.1 * lrs[1])

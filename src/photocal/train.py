@@ -43,6 +43,7 @@ class TrainConfig:
     lr: float = 1e-3
     lr_decay: float = 2e-4
     backbone_lr_scale: float = 1.0  # < 1 fine-tunes the pretrained backbone more gently
+    ema_decay: float = 0.0  # > 0: validate and keep an exponential moving average of weights
     epochs: int = 10
     patience: int = 4  # validations without improvement before stopping
     val_every: int = 0  # steps between validations; 0 = once an epoch
@@ -138,6 +139,12 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         {"params": model.heads.parameters(), "lr": cfg.lr},
     ])
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(cfg.lr_decay))
+    ema = None
+    if cfg.ema_decay > 0:
+        from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+        ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(cfg.ema_decay),
+                            use_buffers=True)
     state = {"step": 0, "epoch": 0, "seen_in_epoch": 0, "best": math.inf, "best_metrics": None,
              "bad_validations": 0, "seconds": 0.0}
     last = out / "last.pt"
@@ -146,6 +153,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])
+        if ema is not None and "ema" in ck:
+            ema.load_state_dict(ck["ema"])
         state = ck["state"]
         print(f"resuming {out} at step {state['step']} (epoch {state['epoch']})", file=sys.stderr)
 
@@ -157,19 +166,21 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     val_every = cfg.val_every or steps_per_epoch
 
     def save_last():
+        extra = {"ema": ema.state_dict()} if ema is not None else {}
         torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(),
-                    "scheduler": sched.state_dict(), "state": state}, out / "last.tmp")
+                    "scheduler": sched.state_dict(), "state": state, **extra}, out / "last.tmp")
         (out / "last.tmp").replace(last)
 
     def validate():
-        metrics = evaluate_split(model, val_loader, bins)
+        judged = ema.module if ema is not None else model  # the weights that get saved
+        metrics = evaluate_split(judged, val_loader, bins)
         metrics.update(step=state["step"], epoch=state["epoch"], lr=sched.get_last_lr()[-1],
                        train_minutes=round(state["seconds"] / 60, 2))
         improved = metrics["score"] < state["best"]
         if improved:
             state["best"], state["best_metrics"], state["bad_validations"] = (
                 metrics["score"], metrics, 0)
-            save_checkpoint(out / "best.safetensors", model, bins, pre,
+            save_checkpoint(out / "best.safetensors", judged, bins, pre,
                             info={"train_config": asdict(cfg), "validation": metrics})
         else:
             state["bad_validations"] += 1
@@ -202,6 +213,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             loss.backward()
             opt.step()
             sched.step()
+            if ema is not None:
+                ema.update_parameters(model)
             state["step"] += 1
             state["seen_in_epoch"] += len(labels)
             state["seconds"] = seconds_at_start + time.perf_counter() - t_start
