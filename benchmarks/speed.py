@@ -13,25 +13,25 @@ import argparse
 import math
 import os
 import platform
-import resource
 import subprocess
 import sys
 import time
+from pathlib import Path
 
-import numpy as np
-import torch
-
-from photocal import Calibrator
-from photocal.calibrator import example_photo_path
+EXAMPLE = Path(__file__).resolve().parents[1] / "src" / "photocal" / "assets" / "example.jpg"
 
 
-def _median_time(fn, repeat: int) -> float:
-    times = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return float(np.median(times))
+def peak_memory_mib() -> tuple[float, float]:
+    """(peak RSS in MiB, seconds) of a fresh process that loads the model, calibrates one photo.
+
+    Run before this script imports torch: Linux carries a parent's peak RSS over into a child.
+    """
+    code = ("import resource, photocal; c = photocal.Calibrator.load(); "
+            f"c.calibrate({str(EXAMPLE)!r}); "
+            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+    t = time.perf_counter()
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return int(out.stdout) / 1024, time.perf_counter() - t
 
 
 def main() -> None:
@@ -39,6 +39,20 @@ def main() -> None:
     ap.add_argument("--model")
     ap.add_argument("--panorama", default="tests/fixtures/courtyard.exr")
     args = ap.parse_args()
+    peak, cold = peak_memory_mib()
+
+    import numpy as np
+    import torch
+
+    from photocal import Calibrator
+
+    def _median_time(fn, repeat: int) -> float:
+        times = []
+        for _ in range(repeat):
+            t = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t)
+        return float(np.median(times))
 
     t = time.perf_counter()
     calib = Calibrator.load(args.model)
@@ -51,7 +65,12 @@ def main() -> None:
     torch.set_num_threads(1)
     calib.calibrate(photo)
     lat = _median_time(lambda: calib.calibrate(photo), 50)
-    rows.append(("latency, batch 1, 1 thread", f"{lat * 1000:.1f} ms / image"))
+    rows.append(("latency, batch 1, 1 thread (with mirror averaging)",
+                 f"{lat * 1000:.1f} ms / image"))
+    plain = Calibrator(calib.model, calib.bins, calib.preprocess, flip_tta=False)
+    lat1 = _median_time(lambda: plain.calibrate(photo), 50)
+    rows.append(("latency, batch 1, 1 thread, network alone (no mirror)",
+                 f"{lat1 * 1000:.1f} ms / image"))
     batch = [photo] * 32
     for threads in (1, 2):
         torch.set_num_threads(threads)
@@ -61,13 +80,7 @@ def main() -> None:
                      f"{32 / dt:.0f} images/s"))
     rows.append(("model load (Calibrator.load)", f"{load_s * 1000:.0f} ms"))
 
-    code = ("import resource, photocal; c = photocal.Calibrator.load(); "
-            f"c.calibrate({str(example_photo_path())!r}); "
-            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
-    t = time.perf_counter()
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    cold = time.perf_counter() - t
-    rows.append(("peak memory, load + one photo (RSS)", f"{int(out.stdout) / 1024:.0f} MiB"))
+    rows.append(("peak memory, load + one photo (RSS)", f"{peak:.0f} MiB"))
     rows.append(("cold start: python, import, load, one photo", f"{cold:.2f} s"))
 
     from photocal.camera import Camera
@@ -83,9 +96,7 @@ def main() -> None:
                      f"{1 / dt:.0f} crops/s"))
 
     print(f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, "
-          f"Python {platform.python_version()}, torch {torch.__version__}; "
-          f"peak RSS of this script {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024}"
-          " MiB\n")
+          f"Python {platform.python_version()}, torch {torch.__version__}\n")
     print("| measure | value |\n|---|---|")
     for k, v in rows:
         print(f"| {k} | {v} |")
