@@ -18,7 +18,7 @@ __all__ = ["decode_distributions"]
 def decode_distributions(probs: dict[str, np.ndarray], bins: dict[str, Bins],
                          samples: int = 256, seed: int = 0) -> dict[str, np.ndarray]:
     """``probs[head]`` ``(B, n)`` -> arrays ``(B,)``: ``roll``, ``pitch``, ``vfov``, ``rho``,
-    their ``*_std``, and ``rho_saturated`` (mass piled in the rho head's outer bins)."""
+    their ``*_std``, and ``rho_saturated`` (most mass in an outermost rho bin)."""
     psi, rho, vfov = (np.asarray(probs[k], dtype=np.float64) for k in ("psi", "rho", "vfov"))
     out = {
         "roll": bins["psi"].expectation(psi), "roll_std": bins["psi"].std(psi),
@@ -37,6 +37,7 @@ def decode_distributions(probs: dict[str, np.ndarray], bins: dict[str, Bins],
     idx_v = np.stack([np.searchsorted(row, u_v) for row in c_v]).clip(0, vfov.shape[1] - 1)
     pitches = rho_to_pitch(bins["rho"].centers[idx_r], bins["vfov"].centers[idx_v])
     out["pitch_std"] = pitches.std(-1)
-    edge_mass = rho[:, :2].sum(-1) + rho[:, -2:].sum(-1)
-    out["rho_saturated"] = edge_mass > 0.25
+    # Training labels beyond +-1.6 half-heights are clipped into the outermost bins: a
+    # prediction that puts most of its mass there says "beyond the range", not a value.
+    out["rho_saturated"] = np.maximum(rho[:, 0], rho[:, -1]) > 0.5
     return out
