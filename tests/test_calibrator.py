@@ -57,11 +57,11 @@ def test_shipped_model_on_a_held_out_scene(calib, crops):
     cams = [c for _, c in crops]
     err = _errors(ests, cams)
     med = {k: float(np.median(v)) for k, v in err.items()}
-    # The constant prior (training median vFoV, zero roll, mean pitch) on the same crops.
+    # The constant prior (training median vFoV 48.6, mean pitch -1.1, zero roll) on the crops.
     const = {
         "roll": np.median([abs(math.degrees(c.roll)) for c in cams]),
-        "pitch": np.median([abs(math.degrees(c.pitch) + 2.0) for c in cams]),
-        "vfov": np.median([abs(math.degrees(c.vfov) - 48.7) for c in cams]),
+        "pitch": np.median([abs(math.degrees(c.pitch) + 1.1) for c in cams]),
+        "vfov": np.median([abs(math.degrees(c.vfov) - 48.6) for c in cams]),
     }
     assert med["roll"] < 3.0 and med["pitch"] < 6.0 and med["vfov"] < 11.0, med
     assert med["pitch"] < 0.6 * const["pitch"] and med["vfov"] < 0.9 * const["vfov"], (med, const)
