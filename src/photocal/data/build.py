@@ -283,8 +283,9 @@ def _departure(labels: list[dict], cfg: BuildConfig) -> dict:
                              "dataset": np.round(np.quantile(got, qs), 2).tolist(),
                              "table1": np.round(np.quantile(want, qs), 2).tolist()}
     asp = np.array([x["aspect"] for x in labels])
-    out["portrait_share"] = {"dataset": round(float(np.mean(asp < 1)), 3),
-                             "table1": cfg.sampler.portrait_prob}
+    square = sum(p for a, p in zip(cfg.sampler.aspects, cfg.sampler.aspect_probs) if a == 1.0)
+    out["portrait_share"] = {"dataset": round(float(np.mean(asp < 1)), 3),  # 1:1 not counted
+                             "table1": round(cfg.sampler.portrait_prob * (1 - square), 3)}
     out["rho_saturated_share"] = round(float(np.mean([x["rho_saturated"] for x in labels])), 4)
     return out
 
