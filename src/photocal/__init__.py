@@ -1,8 +1,21 @@
-"""photocal: single-image camera calibration (field of view, pitch, roll, horizon)."""
+"""photocal: single-image camera calibration (field of view, pitch, roll, horizon).
 
-from .calibrator import Calibrator, CameraEstimate
+>>> from photocal import Calibrator                     # doctest: +SKIP
+>>> est = Calibrator.load().calibrate("photo.jpg")       # doctest: +SKIP
+
+``Calibrator`` (and torch with it) is imported on first use, so the geometry helpers stay light.
+"""
+
 from .camera import Camera, focal_to_vfov, vfov_to_focal
 
 __all__ = ["Calibrator", "CameraEstimate", "Camera", "focal_to_vfov", "vfov_to_focal",
            "__version__"]
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    if name in ("Calibrator", "CameraEstimate"):
+        from . import calibrator
+
+        return getattr(calibrator, name)
+    raise AttributeError(f"module 'photocal' has no attribute {name!r}")
