@@ -20,10 +20,12 @@ def _targets(bins, n, seed=0):
             for k, v in values.items()}
 
 
-@pytest.mark.parametrize("backbone", ["efficientnet-lite0", "densenet121"])
-def test_forward_backward_and_loss_decreases(bins, backbone):
+@pytest.mark.parametrize("backbone, head", [("efficientnet-lite0", "pool"),
+                                            ("efficientnet-lite0", "spatial"),
+                                            ("densenet121", "pool")])
+def test_forward_backward_and_loss_decreases(bins, backbone, head):
     torch.manual_seed(0)
-    model = CalibrationNet(backbone, pretrained=False, dropout=0.0)
+    model = CalibrationNet(backbone, pretrained=False, dropout=0.0, head=head)
     x = torch.randn(4, 3, 64, 64)
     targets = _targets(bins, 4)
     logits = model(x)
@@ -47,8 +49,9 @@ def test_kl_is_zero_for_a_perfect_prediction(bins):
     assert float(loss) == pytest.approx(0.0, abs=1e-4)
 
 
-def test_checkpoint_round_trip(bins, tmp_path):
-    model = CalibrationNet("efficientnet-lite0", pretrained=False).eval()
+@pytest.mark.parametrize("head", ["pool", "spatial"])
+def test_checkpoint_round_trip(bins, tmp_path, head):
+    model = CalibrationNet("efficientnet-lite0", pretrained=False, head=head).eval()
     pre = Preprocess(input_size=64, effective_height=40)
     save_checkpoint(tmp_path / "m.safetensors", model, bins, pre, info={"note": "test"})
     loaded, lbins, lpre, info = load_checkpoint(tmp_path / "m.safetensors")
@@ -70,3 +73,5 @@ def test_bad_checkpoints(tmp_path):
         load_checkpoint(tmp_path / "junk.safetensors")
     with pytest.raises(ValueError, match="unknown backbone"):
         CalibrationNet("resnet9000")
+    with pytest.raises(ValueError, match="unknown head"):
+        CalibrationNet(head="attention")

@@ -92,16 +92,31 @@ BACKBONES: dict[str, Callable[[bool], tuple[nn.Module, int]]] = {
 }
 
 
+HEAD_TYPES = ("pool", "spatial")
+
+
 class CalibrationNet(nn.Module):
-    """Backbone -> global pooling -> dropout -> three linear heads of ``num_bins`` logits."""
+    """Backbone -> pooling -> dropout -> three linear heads of ``num_bins`` logits.
+
+    ``head="pool"`` is the paper's: global average pooling, which keeps *what* the features
+    are but little of *where* they are. ``head="spatial"`` reduces the features to 64 channels
+    (1x1 convolution) and pools them to a 3x3 grid that the heads read whole, so the horizon's
+    position in the image stays visible to the offset head.
+    """
 
     def __init__(self, backbone: str = "efficientnet-lite0", pretrained: bool = False,
-                 num_bins: int = 256, dropout: float = 0.2):
+                 num_bins: int = 256, dropout: float = 0.2, head: str = "pool"):
         super().__init__()
         if backbone not in BACKBONES:
             raise ValueError(f"unknown backbone '{backbone}' (choose from {', '.join(BACKBONES)})")
-        self.backbone_name = backbone
+        if head not in HEAD_TYPES:
+            raise ValueError(f"unknown head '{head}' (choose from {', '.join(HEAD_TYPES)})")
+        self.backbone_name, self.head_type = backbone, head
         self.backbone, dim = BACKBONES[backbone](pretrained)
+        if head == "spatial":
+            self.reduce = nn.Sequential(nn.Conv2d(dim, 64, 1, bias=False), nn.BatchNorm2d(64),
+                                        nn.ReLU(inplace=True))
+            dim = 64 * 9
         self.dropout = nn.Dropout(dropout)
         self.heads = nn.ModuleDict({k: nn.Linear(dim, num_bins) for k in HEADS})
 
@@ -109,7 +124,11 @@ class CalibrationNet(nn.Module):
         """``(B, 3, S, S)`` normalised images -> logits ``{head: (B, num_bins)}``."""
         if x.ndim != 4 or x.shape[1] != 3:
             raise ValueError(f"expected a (B, 3, H, W) batch, got {tuple(x.shape)}")
-        f = F.adaptive_avg_pool2d(self.backbone(x), 1).flatten(1)
+        f = self.backbone(x)
+        if self.head_type == "spatial":
+            f = F.adaptive_avg_pool2d(self.reduce(f), 3).flatten(1)
+        else:
+            f = F.adaptive_avg_pool2d(f, 1).flatten(1)
         f = self.dropout(f)
         return {k: head(f) for k, head in self.heads.items()}
 
@@ -131,8 +150,8 @@ def save_checkpoint(path: str | Path, model: CalibrationNet, bins: dict[str, Bin
                for k, v in model.state_dict().items()}
     for name, b in bins.items():
         tensors[f"bins.{name}"] = torch.from_numpy(np.asarray(b.edges, dtype=np.float64))
-    meta = {"backbone": model.backbone_name, "num_bins": str(len(next(iter(bins.values())).edges)
-                                                             - 1),
+    num_bins = len(next(iter(bins.values())).edges) - 1
+    meta = {"backbone": model.backbone_name, "head": model.head_type, "num_bins": str(num_bins),
             "preprocess": json.dumps(preprocess.as_dict()), "info": json.dumps(info or {})}
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     save_file(tensors, str(path), metadata=meta)
@@ -153,7 +172,8 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu"):
         raise ValueError(f"{path}: not a photocal checkpoint ({exc})") from None
     if "backbone" not in meta:
         raise ValueError(f"{path}: not a photocal checkpoint (no backbone in its metadata)")
-    model = CalibrationNet(meta["backbone"], pretrained=False, num_bins=int(meta["num_bins"]))
+    model = CalibrationNet(meta["backbone"], pretrained=False, num_bins=int(meta["num_bins"]),
+                           head=meta.get("head", "pool"))
     # Checkpoints from before the ImageNet classifier was dropped still carry it: skip it.
     state = {k[6:]: v.float() if v.is_floating_point() else v
              for k, v in tensors.items()

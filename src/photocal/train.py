@@ -36,6 +36,7 @@ class TrainConfig:
     data: str = ""
     out: str = ""
     backbone: str = "efficientnet-lite0"
+    head: str = "pool"  # "pool" (the paper's global pooling) or "spatial" (see model.py)
     pretrained: bool = True
     input_size: int = 96
     effective_height: int = 48  # inference preprocessing (training crops carry their own)
@@ -122,7 +123,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     cfg_path = out / "config.json"
     if cfg_path.exists():
         saved = json.loads(cfg_path.read_text())
-        changed = {k for k in ("backbone", "input_size", "data") if saved.get(k) != getattr(cfg, k)}
+        changed = {k for k in ("backbone", "head", "input_size", "data")
+                   if saved.get(k) != getattr(cfg, k)}
         if changed:
             raise ValueError(f"{out}: holds a run with other {', '.join(sorted(changed))}; "
                              "choose a new --out folder")
@@ -133,10 +135,11 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
 
     bins = default_bins()
     pre = Preprocess(input_size=cfg.input_size, effective_height=cfg.effective_height)
-    model = CalibrationNet(cfg.backbone, pretrained=cfg.pretrained)
+    model = CalibrationNet(cfg.backbone, pretrained=cfg.pretrained, head=cfg.head)
     opt = torch.optim.Adam([
         {"params": model.backbone.parameters(), "lr": cfg.lr * cfg.backbone_lr_scale},
-        {"params": model.heads.parameters(), "lr": cfg.lr},
+        {"params": [p for n, p in model.named_parameters() if not n.startswith("backbone.")],
+         "lr": cfg.lr},
     ])
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(cfg.lr_decay))
     ema = None
