@@ -1,5 +1,4 @@
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -16,10 +15,6 @@ def two_colour_pano():
     img = np.zeros((512, 1024, 3), np.float32)
     img[:256] = 1.0
     return Panorama(img, hdr=False, name="two-colour")
-
-
-def deg(x):
-    return math.radians(x)
 
 
 def _pano(seed: int, w: int = 512) -> np.ndarray:

@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageOps
 
-__all__ = ["read_rgb", "open_photo", "write_image", "MAX_PIXELS", "IMAGE_SUFFIXES"]
+__all__ = ["read_rgb", "open_photo", "write_image", "check_image_file", "MAX_PIXELS",
+           "IMAGE_SUFFIXES"]
 
 MAX_PIXELS = 400_000_000
 IMAGE_SUFFIXES = {
@@ -30,6 +31,16 @@ def _register_heif() -> None:
         _heif_registered = True
 
 
+def check_image_file(path: Path) -> None:
+    """Raise a one-line ``ValueError`` when ``path`` is missing, a folder or empty."""
+    if not path.exists():
+        raise ValueError(f"{path}: no such file")
+    if path.is_dir():
+        raise ValueError(f"{path}: is a folder, not an image")
+    if path.stat().st_size == 0:
+        raise ValueError(f"{path}: empty file")
+
+
 def open_photo(path: str | Path, draft_height: int | None = None, with_exif: bool = False):
     """Open a photo with PIL, upright (EXIF orientation applied), fully decoded, in RGB.
 
@@ -41,12 +52,7 @@ def open_photo(path: str | Path, draft_height: int | None = None, with_exif: boo
     Raises ``ValueError`` with a one-line message naming the problem.
     """
     path = Path(path)
-    if not path.exists():
-        raise ValueError(f"{path}: no such file")
-    if path.is_dir():
-        raise ValueError(f"{path}: is a folder, not an image")
-    if path.stat().st_size == 0:
-        raise ValueError(f"{path}: empty file")
+    check_image_file(path)
     _register_heif()
     Image.MAX_IMAGE_PIXELS = MAX_PIXELS
     try:

@@ -118,11 +118,10 @@ def read_image_file(path: str | Path) -> tuple[np.ndarray, bool]:
 
     Raises ``ValueError`` with a one-line message for missing, unreadable or huge files.
     """
+    from .imageio import check_image_file, read_rgb
+
     path = Path(path)
-    if not path.exists():
-        raise ValueError(f"{path}: no such file")
-    if path.is_dir():
-        raise ValueError(f"{path}: is a folder, not an image")
+    check_image_file(path)
     if path.suffix.lower() == ".exr":
         try:
             return _read_exr(path), True
@@ -133,8 +132,6 @@ def read_image_file(path: str | Path) -> tuple[np.ndarray, bool]:
         if img is None or img.ndim != 3:
             raise ValueError(f"{path}: cannot read Radiance HDR file")
         return np.ascontiguousarray(img[..., ::-1], dtype=np.float32), True
-    from .imageio import read_rgb
-
     img = read_rgb(path)
     return img.astype(np.float32) / 255.0, False
 

@@ -15,8 +15,7 @@ source cannot resolve and reports how far its accepted distribution departs from
 
 from __future__ import annotations
 
-import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -62,9 +61,6 @@ class CameraSample:
     focal_mm: float
     rho: float  # drawn horizon offset, half-heights
 
-    def as_dict(self) -> dict:
-        return asdict(self)
-
 
 def sample_cameras(n: int, rng: np.random.Generator, config: SamplerConfig | None = None):
     """Draw ``n`` cameras; returns a dict of arrays (``vfov``, ``pitch``, ``roll``, ``aspect``,
@@ -105,18 +101,3 @@ def iter_cameras(rng: np.random.Generator, config: SamplerConfig | None = None, 
                 focal_mm=float(draws["focal_mm"][i]),
                 rho=float(draws["rho"][i]),
             )
-
-
-def table1_summary() -> dict:
-    """Table 1 as data (for reports)."""
-    c = SamplerConfig()
-    return {
-        "focal_mm": {"dist": "lognormal", "s": c.focal_s, "loc": c.focal_loc_mm,
-                     "scale": c.focal_scale_mm},
-        "horizon_half_heights": {"dist": "normal", "mu": c.horizon_mu, "sigma": c.horizon_sigma},
-        "roll_rad": {"dist": "cauchy mixture", "gammas": list(c.roll_gammas),
-                     "probs": list(c.roll_probs)},
-        "aspect": {"values": list(c.aspects), "probs": list(c.aspect_probs),
-                   "portrait_prob": c.portrait_prob},
-        "vfov_median_deg": math.degrees(float(focal_mm_to_vfov(c.focal_loc_mm + c.focal_scale_mm))),
-    }

@@ -16,7 +16,6 @@ import base64
 import hashlib
 import json
 import math
-import shutil
 import subprocess
 import sys
 import tarfile
@@ -255,10 +254,3 @@ def fetch_panoramas(folder: str | Path, sources=tuple(SOURCES), cache: str | Pat
     bar.close()
     manifest_path.write_text(json.dumps({"panoramas": records}, indent=1) + "\n")
     return records
-
-
-def clear_cache(folder: str | Path) -> None:
-    shutil.rmtree(Path(folder) / ".downloads", ignore_errors=True)
-
-
-
