@@ -40,7 +40,7 @@ from .augment import tonemap
 from .sources import read_manifest
 
 __all__ = ["BuildConfig", "build_dataset", "assign_splits", "export_labelled_folder",
-           "iter_shard", "list_shards"]
+           "iter_shard", "decode_png", "list_shards"]
 
 SPLITS = ("train", "val", "test")
 
@@ -238,8 +238,17 @@ def list_shards(folder: str | Path, split: str) -> list[Path]:
     return sorted(Path(folder).glob(f"{split}-*.tar"))
 
 
-def iter_shard(path: str | Path):
-    """Yield ``(image uint8 RGB, label dict)`` from one shard, in order."""
+def decode_png(data: bytes) -> np.ndarray:
+    """PNG bytes of a shard -> uint8 RGB image."""
+    return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)[..., ::-1].copy()
+
+
+def iter_shard(path: str | Path, decode: bool = True):
+    """Yield ``(image uint8 RGB, label dict)`` from one shard, in order.
+
+    With ``decode=False`` the image stays PNG bytes (for :func:`decode_png`), so samples that
+    are skipped or wait in a shuffle buffer cost no decoding and little memory.
+    """
     with tarfile.open(path) as tar:
         pending = {}
         for member in tar:
@@ -248,8 +257,8 @@ def iter_shard(path: str | Path):
             pending.setdefault(key, {})[ext] = data
             if len(pending[key]) == 2:
                 item = pending.pop(key)
-                img = cv2.imdecode(np.frombuffer(item["png"], np.uint8), cv2.IMREAD_COLOR)
-                yield img[..., ::-1].copy(), json.loads(item["json"])
+                image = decode_png(item["png"]) if decode else item["png"]
+                yield image, json.loads(item["json"])
 
 
 def _shard_labels(path: Path) -> list[dict]:

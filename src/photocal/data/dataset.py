@@ -13,7 +13,7 @@ from torch.utils.data import IterableDataset, get_worker_info
 from ..bins import Bins
 from ..preprocess import Preprocess, letterbox, to_tensor_layout
 from .augment import colour_jitter, degrade
-from .build import iter_shard, list_shards
+from .build import decode_png, iter_shard, list_shards
 
 __all__ = ["ShardStream", "encode_targets"]
 
@@ -45,7 +45,8 @@ class ShardStream(IterableDataset):
         self.pre, self.augment, self.shuffle = preprocess, augment, shuffle
         self.seed, self.buffer, self.epoch, self.skip = seed, buffer, 0, 0
 
-    def _prepare(self, image: np.ndarray, label: dict, rng: np.random.Generator):
+    def _prepare(self, png: bytes, label: dict, rng: np.random.Generator):
+        image = decode_png(png)
         label = dict(label)
         if self.augment:
             image = colour_jitter(image, rng)
@@ -69,17 +70,17 @@ class ShardStream(IterableDataset):
 
         def raw():
             for shard in mine:
-                yield from iter_shard(shard)
+                yield from iter_shard(shard, decode=False)
 
         buf = []
-        for image, label in raw():
+        for png, label in raw():
             if skip > 0:
                 skip -= 1
                 continue
             if not self.shuffle:
-                yield self._prepare(image, label, rng)
+                yield self._prepare(png, label, rng)
                 continue
-            buf.append((image, label))
+            buf.append((png, label))
             if len(buf) >= self.buffer:
                 j = int(rng.integers(len(buf)))
                 buf[j], buf[-1] = buf[-1], buf[j]
