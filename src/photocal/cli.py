@@ -113,6 +113,43 @@ def _cmd_train(args) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------- evaluation
+def _triple(text: str) -> tuple[float, float, float]:
+    try:
+        parts = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        parts = ()
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(f"expected VFOV,PITCH,ROLL in degrees, got {text!r}")
+    return parts
+
+
+def _cmd_evaluate(args) -> int:
+    from .eval.evaluate import PARAMS, evaluate
+    from .eval.methods import make_method
+
+    names = [m.strip() for m in args.methods.split(",") if m.strip()]
+    if not names:
+        raise UsageError("--methods names no method")
+    from .eval.labels import load_labels
+
+    load_labels(args.folder, ignore=args.out)  # a bad folder fails before any model loads
+    methods = [make_method(n, model=args.model, constant=args.constant) for n in names]
+    summary = evaluate(args.folder, methods, args.out, plots=not args.no_plots,
+                       progress=not args.quiet)
+    print(f"{'method':<12} {'n':>5} {'fail':>5} " + " ".join(
+        f"{k + ' med':>10} {'AUC@5':>6}" for k in PARAMS) + f" {'horizon AUC':>12}")
+    for name, s in summary["methods"].items():
+        cells = " ".join(
+            f"{(s[k]['median'] if s[k]['median'] is not None else float('nan')):>10.2f} "
+            f"{s[k]['auc'][1]:>6.1f}" for k in PARAMS)
+        print(f"{name:<12} {s['n']:>5} {s['failures']:>5} {cells} {s['horizon']['auc'][0]:>12.1f}")
+    for bad in summary["skipped"]:
+        print(f"photocal: error: {bad['error']} (skipped)", file=sys.stderr)
+    print(f"report: {Path(args.out) / 'report.md'}", file=sys.stderr)
+    return 1 if summary["skipped"] else 0
+
+
 # --------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="photocal", description="Single-image camera calibration.")
@@ -170,6 +207,19 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--long-side", type=int, default=640)
     e.add_argument("-q", "--quiet", action="store_true")
     e.set_defaults(func=_cmd_data_export)
+
+    ev = sub.add_parser("evaluate", help="score calibration methods on a labelled folder")
+    ev.add_argument("folder", help="images plus labels.json (DESIGN.md)")
+    ev.add_argument("--methods", default="photocal,constant,vp",
+                    help="comma-separated methods (photocal,constant,vp)")
+    ev.add_argument("--out", required=True, help="report folder (predictions are cached there)")
+    ev.add_argument("--model", help="checkpoint for the photocal and constant methods")
+    ev.add_argument("--constant", type=_triple, metavar="VFOV,PITCH,ROLL",
+                    help="the constant method's camera in degrees (default: the model's "
+                         "training-set mean)")
+    ev.add_argument("--no-plots", action="store_true")
+    ev.add_argument("-q", "--quiet", action="store_true")
+    ev.set_defaults(func=_cmd_evaluate)
 
     t = sub.add_parser("train", help="train the calibration network")
     t.add_argument("--data", help="dataset folder (data build)")

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageOps
 
-__all__ = ["read_rgb", "open_photo", "write_image", "check_image_file", "MAX_PIXELS",
+__all__ = ["read_rgb", "open_photo", "write_image", "check_image_file", "image_size", "MAX_PIXELS",
            "IMAGE_SUFFIXES"]
 
 MAX_PIXELS = 400_000_000
@@ -93,6 +93,20 @@ def open_photo(path: str | Path, draft_height: int | None = None, with_exif: boo
     if orientation in (5, 6, 7, 8):
         size = (size[1], size[0])
     return img, size, exif
+
+
+def image_size(path: str | Path) -> tuple[int, int]:
+    """Upright ``(width, height)`` of an image file from its header (EXIF orientation applied)."""
+    path = Path(path)
+    check_image_file(path)
+    _register_heif()
+    try:
+        with Image.open(path) as img:
+            w, h = img.size
+            orientation = img.getexif().get(0x0112, 1)
+    except Exception as exc:
+        raise ValueError(f"{path}: not a readable image ({type(exc).__name__}: {exc})") from None
+    return (h, w) if orientation in (5, 6, 7, 8) else (w, h)
 
 
 def read_rgb(path: str | Path) -> np.ndarray:

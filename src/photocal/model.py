@@ -22,7 +22,8 @@ from torch.nn import functional as F
 from .bins import Bins
 from .preprocess import Preprocess
 
-__all__ = ["CalibrationNet", "BACKBONES", "kl_loss", "save_checkpoint", "load_checkpoint", "HEADS"]
+__all__ = ["CalibrationNet", "BACKBONES", "kl_loss", "save_checkpoint", "load_checkpoint",
+           "read_checkpoint_info", "HEADS"]
 
 HEADS = ("psi", "rho", "vfov")
 
@@ -155,6 +156,17 @@ def save_checkpoint(path: str | Path, model: CalibrationNet, bins: dict[str, Bin
             "preprocess": json.dumps(preprocess.as_dict()), "info": json.dumps(info or {})}
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     save_file(tensors, str(path), metadata=meta)
+
+
+def read_checkpoint_info(path: str | Path) -> dict:
+    """A checkpoint's ``info`` metadata (training config, validation metrics, ...), no weights."""
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), framework="pt", device="cpu") as f:
+            return json.loads((f.metadata() or {}).get("info", "{}"))
+    except Exception as exc:
+        raise ValueError(f"{path}: not a photocal checkpoint ({exc})") from None
 
 
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu"):

@@ -164,7 +164,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     train_ds = ShardStream(data, "train", pre, augment=True, shuffle=True, seed=cfg.seed)
     val_ds = ShardStream(data, "val", pre, augment=False, shuffle=False)
     val_loader = DataLoader(val_ds, batch_size=64, collate_fn=collate, num_workers=0)
-    n_train = json.loads((data / "summary.json").read_text())["splits"]["train"]["crops"]
+    summary = json.loads((data / "summary.json").read_text())
+    n_train = summary["splits"]["train"]["crops"]
     steps_per_epoch = math.ceil(n_train / cfg.batch_size)
     val_every = cfg.val_every or steps_per_epoch
 
@@ -184,7 +185,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             state["best"], state["best_metrics"], state["bad_validations"] = (
                 metrics["score"], metrics, 0)
             save_checkpoint(out / "best.safetensors", judged, bins, pre,
-                            info={"train_config": asdict(cfg), "validation": metrics})
+                            info={"train_config": asdict(cfg), "validation": metrics,
+                                  "train_mean_camera": summary.get("train_mean_camera")})
         else:
             state["bad_validations"] += 1
         with open(out / "metrics.jsonl", "a") as f:

@@ -275,9 +275,17 @@ def _summarise(out: Path, plan, split_of, cfg: BuildConfig) -> dict:
                        "shards": len(list_shards(out, s))} for s in SPLITS},
         "size_bytes": sum(p.stat().st_size for p in out.glob("*.tar")),
     }
+    if labels["train"]:
+        summary["train_mean_camera"] = mean_camera(labels["train"])
     if all_labels:
         summary["distribution_vs_table1"] = _departure(all_labels, cfg)
     return summary
+
+
+def mean_camera(labels: list[dict]) -> dict:
+    """The mean camera of crop labels, in degrees: the constant-prior baseline."""
+    return {f"{k}_deg": round(math.degrees(float(np.mean([x[k] for x in labels]))), 4)
+            for k in ("vfov", "pitch", "roll")}
 
 
 def _departure(labels: list[dict], cfg: BuildConfig) -> dict:

@@ -1,0 +1,1 @@
+"""Evaluation: labelled folders, methods side by side, scores, reports and plots."""
