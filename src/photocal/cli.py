@@ -150,6 +150,19 @@ def _cmd_evaluate(args) -> int:
     return 1 if summary["skipped"] else 0
 
 
+def _cmd_perceptual(args) -> int:
+    import json
+
+    from .perceptual import default_measure, perceptual_sensitivity
+
+    s = perceptual_sensitivity(args.truth, args.estimate)
+    print(json.dumps({"sensitivity": round(s, 2),
+                      "truth": dict(zip(("vfov_deg", "pitch_deg", "roll_deg"), args.truth)),
+                      "estimate": dict(zip(("vfov_deg", "pitch_deg", "roll_deg"), args.estimate)),
+                      "measure": default_measure().source}))
+    return 0
+
+
 # --------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="photocal", description="Single-image camera calibration.")
@@ -159,6 +172,14 @@ def build_parser() -> argparse.ArgumentParser:
     from .calibrate_cli import add_calibrate_parser
 
     add_calibrate_parser(sub)
+
+    from .apps.cli import add_app_parsers
+
+    add_app_parsers(sub, _Parser)
+
+    from .study.cli import add_study_parser
+
+    add_study_parser(sub, _Parser, _size)
 
     data = sub.add_parser("data", help="panoramas, crops and datasets")
     dsub = data.add_subparsers(dest="data_command", parser_class=_Parser, required=True)
@@ -220,6 +241,13 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--no-plots", action="store_true")
     ev.add_argument("-q", "--quiet", action="store_true")
     ev.set_defaults(func=_cmd_evaluate)
+
+    pc = sub.add_parser("perceptual", help="how noticeable a calibration error is (percent)")
+    pc.add_argument("--truth", type=_triple, required=True, metavar="VFOV,PITCH,ROLL",
+                    help="the true camera, degrees")
+    pc.add_argument("--estimate", type=_triple, required=True, metavar="VFOV,PITCH,ROLL",
+                    help="the estimated camera, degrees")
+    pc.set_defaults(func=_cmd_perceptual)
 
     t = sub.add_parser("train", help="train the calibration network")
     t.add_argument("--data", help="dataset folder (data build)")

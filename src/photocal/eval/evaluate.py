@@ -156,6 +156,16 @@ def report_markdown(summary: dict, folder: str) -> str:
         h = s["horizon"]
         lines.append(f"| {m} | {_f(h['mean'], 3)} | {_f(h['median'], 3)} | {_f(h['auc'][0], 1)}"
                      f" | {h['failures']} | {_f(s['seconds_per_image'], 3)} |")
+    if all("perceptual" in s for s in summary["methods"].values()):
+        lines += ["", "Perceptual sensitivity (percent of people who would notice the error in an "
+                  f"object insertion; measure: {summary.get('perceptual_measure')}; a failure "
+                  "counts as 100):", "",
+                  "| method | median | mean | 3rd quartile | share above 50 % |",
+                  "|---|---:|---:|---:|---:|"]
+        for m, s in summary["methods"].items():
+            p = s["perceptual"]
+            lines.append(f"| {m} | {_f(p['median'], 1)} | {_f(p['mean'], 1)} | "
+                         f"{_f(p['q75'], 1)} | {_f(p['share_above_50'], 1)} |")
     if summary.get("scenes"):
         methods = list(summary["methods"])
         lines += ["", "## Per scene (median error, degrees: roll / pitch / vFoV)", "",
@@ -192,11 +202,14 @@ def evaluate(folder: str | Path, methods: list[Method], out: str | Path, plots: 
                    for m in methods}
     summary = score(records, predictions, sizes)
     summary["skipped"] = skipped
+    from ..perceptual import add_perceptual
+
+    add_perceptual(summary, records, predictions)
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     (out / "report.md").write_text(report_markdown(summary, str(folder)))
     if plots:
         from .plots import write_plots
 
-        write_plots(records, predictions, out / "plots")
+        write_plots(records, predictions, out / "plots", summary)
     return summary

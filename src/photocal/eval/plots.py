@@ -9,7 +9,7 @@ import numpy as np
 
 from ..metrics import angle_errors
 
-__all__ = ["write_plots", "box_percentile"]
+__all__ = ["write_plots", "box_percentile", "save_figure"]
 
 PARAMS = {"pitch": "pitch", "roll": "roll", "vfov": "vertical field of view"}
 N_BINS = 6
@@ -32,12 +32,24 @@ def box_percentile(ax, values: np.ndarray, x: float, width: float, color) -> Non
         ax.plot([x - hw, x + hw], [y, y], color=color, linewidth=lw)
 
 
+def save_figure(fig, out: Path, name: str, dpi: int = 120) -> list[Path]:
+    """Save as PNG and SVG, close; returns the paths."""
+    import matplotlib.pyplot as plt
+
+    paths = [out / f"{name}.{ext}" for ext in ("png", "svg")]
+    for path in paths:
+        fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return paths
+
+
 def _bin_edges(truth: np.ndarray) -> np.ndarray:
     edges = np.unique(np.quantile(truth, np.linspace(0, 1, N_BINS + 1)))
     return edges if len(edges) > 1 else np.array([truth.min(), truth.max() + 1e-9])
 
 
-def write_plots(records: list[dict], predictions: dict[str, list[dict]], out: Path) -> list[Path]:
+def write_plots(records: list[dict], predictions: dict[str, list[dict]], out: Path,
+                summary: dict | None = None) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -74,10 +86,7 @@ def write_plots(records: list[dict], predictions: dict[str, list[dict]], out: Pa
         ax.legend(loc="upper left", fontsize=8)
         ax.set_title(f"{title}: error by true value")
         fig.tight_layout()
-        for ext in ("png", "svg"):
-            fig.savefig(out / f"{key}_error_by_value.{ext}", dpi=120)
-            written.append(out / f"{key}_error_by_value.{ext}")
-        plt.close(fig)
+        written += save_figure(fig, out, f"{key}_error_by_value")
 
     fig, ax = plt.subplots(figsize=(6, 4.2))
     truth = np.array([r["vfov_deg"] for r in records])
@@ -95,8 +104,19 @@ def write_plots(records: list[dict], predictions: dict[str, list[dict]], out: Pa
     ax.legend(loc="lower right", fontsize=8)
     ax.set_title("cumulative distribution of the vFoV error")
     fig.tight_layout()
-    for ext in ("png", "svg"):
-        fig.savefig(out / f"vfov_error_cdf.{ext}", dpi=120)
-        written.append(out / f"vfov_error_cdf.{ext}")
-    plt.close(fig)
+    written += save_figure(fig, out, "vfov_error_cdf")
+
+    if summary and all("perceptual" in s for s in summary["methods"].values()):
+        fig, ax = plt.subplots(figsize=(6, 4.2))
+        for m_i, m in enumerate(methods):
+            box_percentile(ax, np.array(summary["methods"][m]["perceptual"]["values"]), m_i, 0.7,
+                           colors[m_i % len(colors)])
+        ax.set_xticks(range(len(methods)))
+        ax.set_xticklabels(methods)
+        ax.set_ylim(0, 100)
+        ax.set_ylabel("perceptual sensitivity (%)")
+        ax.grid(axis="y", alpha=0.3)
+        ax.set_title("how many people would notice the error")
+        fig.tight_layout()
+        written += save_figure(fig, out, "perceptual_sensitivity")
     return written

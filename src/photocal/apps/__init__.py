@@ -1,0 +1,1 @@
+"""Applications of a calibrated camera: virtual object insertion, ..."""

@@ -1,0 +1,246 @@
+"""Virtual 3D object insertion, physically based, with Mitsuba 3 (CPU ``scalar_rgb`` variant).
+
+A mesh stands upright on the ground plane at a chosen image point, seen by the photo's camera
+(vfov, pitch, roll) at a given height above the ground, lit by an environment map (the panorama
+the photo was cut from, or a default sky with a sun). Mitsuba has no shadow catcher, so the object
+is composited by differential rendering: the plane with the object and the plane alone are path
+traced with the same random numbers, the object as a black occluder; on the photo, each pixel is
+multiplied by their ratio (the object's shadow; 1 wherever the object takes no light away) and the
+object itself, rendered with its material, is pasted where it covers (an antialiased coverage
+mask), its exposure matched to the photo's ground.
+
+World frame (DESIGN.md): y up, the camera at ``(0, h, 0)`` with ``R = Rz(roll) Rx(pitch)``
+mapping world to camera coordinates, looking along its +z.
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..camera import Camera
+from ..data.augment import display_encode
+
+__all__ = ["insert_object", "object_mask", "InsertResult", "ground_point", "default_sky",
+           "to_mitsuba_envmap"]
+
+MAX_DISTANCE = 500.0  # metres: a point further away is too close to the horizon to place
+
+
+def _mitsuba():
+    try:
+        import mitsuba as mi
+    except ImportError:
+        raise RuntimeError("object insertion renders with Mitsuba 3: pip install "
+                           "'photocal[render]'") from None
+    if mi.variant() is None:
+        mi.set_variant("scalar_rgb")
+        mi.set_log_level(mi.LogLevel.Error)
+    return mi
+
+
+def srgb_to_linear(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, np.float32)
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+
+
+def ground_point(camera: Camera, x: float, y: float, camera_height: float) -> np.ndarray:
+    """The world point on the ground (y = 0) seen at pixel ``(x, y)``; ``ValueError`` above the
+    horizon."""
+    if not (0 <= x <= camera.width and 0 <= y <= camera.height):
+        raise ValueError(f"point ({x:g}, {y:g}) lies outside the {camera.width}x{camera.height} "
+                         "image")
+    if not camera_height > 0:
+        raise ValueError(f"camera height must be positive, got {camera_height}")
+    ray = camera.pixels_to_world(np.array([[x, y]], float))[0]
+    if ray[1] >= 0:
+        raise ValueError(f"point ({x:g}, {y:g}) lies at or above the horizon: there is no ground "
+                         "there to stand an object on")
+    t = camera_height / -ray[1]
+    if t > MAX_DISTANCE:
+        raise ValueError(f"point ({x:g}, {y:g}) lies too close to the horizon (the ground there "
+                         f"is {t:.0f} m away)")
+    return np.array([0.0, camera_height, 0.0]) + t * ray
+
+
+def to_mitsuba_envmap(pano: np.ndarray, yaw: float = 0.0) -> np.ndarray:
+    """Resample a panorama in photocal's convention (DESIGN.md; ``yaw`` = the longitude the
+    camera faces) into Mitsuba's envmap parameterisation for the camera's world frame."""
+    h, w = pano.shape[:2]
+    u, v = np.meshgrid((np.arange(w) + 0.5) / w, (np.arange(h) + 0.5) / h)
+    phi, theta = 2 * np.pi * u, np.pi * v  # Mitsuba: u = atan2(x, -z) / 2pi, v = acos(y) / pi
+    d = np.stack([np.sin(theta) * np.sin(phi), np.cos(theta), -np.sin(theta) * np.cos(phi)], -1)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    d = d @ np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]]).T
+    lon, lat = np.arctan2(d[..., 0], d[..., 2]), np.arcsin(np.clip(d[..., 1], -1, 1))
+    col = ((lon + np.pi) / (2 * np.pi) * w - 0.5).astype(np.float32)
+    row = ((np.pi / 2 - lat) / np.pi * h - 0.5).astype(np.float32)
+    img = np.clip(np.ascontiguousarray(pano[..., :3], dtype=np.float32), 0.0, None)
+    wrapped = np.concatenate([img[:, -1:], img, img[:, :1]], 1)  # the seam wraps
+    return cv2.remap(wrapped, col + 1, row, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def default_sky(width: int = 1024, sun_elevation_deg: float = 40.0,
+                sun_azimuth_deg: float = 135.0) -> np.ndarray:
+    """A clear-sky environment in photocal's panorama convention: a blue gradient, a sun (its
+    azimuth measured like yaw, 135 = behind the camera on the right, so shadows fall towards the
+    viewer and to the left), a grey ground below the horizon."""
+    h = width // 2
+    lat = (0.5 - (np.arange(h) + 0.5) / h) * np.pi
+    lon = ((np.arange(width) + 0.5) / width - 0.5) * 2 * np.pi
+    lon, lat = np.meshgrid(lon, lat)
+    up = np.clip(np.sin(lat), 0, 1)[..., None]
+    zenith, horizon = np.array([0.25, 0.45, 0.95]), np.array([0.85, 0.9, 1.0])
+    sky = horizon + (zenith - horizon) * up ** 0.5
+    img = np.where(lat[..., None] > 0, sky, np.array([0.18, 0.17, 0.16])).astype(np.float32)
+    e, a = math.radians(sun_elevation_deg), math.radians(sun_azimuth_deg)
+    sun = np.array([math.cos(e) * math.sin(a), math.sin(e), math.cos(e) * math.cos(a)])
+    d = np.stack([np.cos(lat) * np.sin(lon), np.sin(lat), np.cos(lat) * np.cos(lon)], -1)
+    disc = d @ sun > math.cos(math.radians(2.0))
+    img[disc] = 2000.0 * np.array([1.0, 0.95, 0.85])  # ~6x the sky's light on the ground
+    return img
+
+
+@dataclass
+class InsertResult:
+    image: np.ndarray  # uint8 RGB, the input's size
+    mask: np.ndarray  # float32 object coverage in [0, 1]
+    base_px: tuple[float, float]  # where the object's base point projects
+    ground_point: np.ndarray  # world position of the base, metres
+    seconds: float
+
+
+def _sensor(mi, camera: Camera, camera_height: float, spp: int, box: bool = True) -> dict:
+    t = mi.ScalarTransform4f
+    c = np.array([0.0, camera_height, 0.0])
+    fwd = camera.R.T @ np.array([0.0, 0.0, 1.0])
+    up = camera.R.T @ np.array([0.0, 1.0, 0.0])
+    return {"type": "perspective", "fov_axis": "y", "fov": math.degrees(camera.vfov),
+            "to_world": t().look_at(origin=c.tolist(), target=(c + fwd).tolist(),
+                                    up=up.tolist()),
+            "film": {"type": "hdrfilm", "width": camera.width, "height": camera.height,
+                     "rfilter": {"type": "box" if box else "gaussian"}, "pixel_format": "rgb"},
+            "sampler": {"type": "independent", "sample_count": spp}}
+
+
+def _render(mi, scene: dict, seed: int) -> np.ndarray:
+    img = np.array(mi.render(mi.load_dict(scene), seed=seed), dtype=np.float32)
+    # Mitsuba's look_at camera has its x axis to the image's left: mirror into photocal's frame.
+    return img[:, ::-1, :3] if img.shape[2] >= 3 else img[:, ::-1]
+
+
+def _object_dict(mi, mesh, ply: Path, p: np.ndarray, yaw_deg: float, albedo, roughness) -> dict:
+    tr = mi.ScalarTransform4f
+    mesh.export(ply)
+    return {"type": "ply", "filename": str(ply),
+            "to_world": tr().translate(p.tolist()) @ tr().rotate([0, 1, 0], yaw_deg),
+            "bsdf": {"type": "principled", "base_color": {"type": "rgb", "value": albedo},
+                     "roughness": roughness}}
+
+
+def _mask(mi, obj: dict, camera: Camera, camera_height: float, spp: int, seed: int):
+    scene = {"type": "scene", "integrator": {"type": "path", "max_depth": 1},
+             "sensor": _sensor(mi, camera, camera_height, spp),
+             "object": {**obj, "emitter": {"type": "area",
+                                           "radiance": {"type": "rgb", "value": [1, 1, 1]}}}}
+    return np.clip(_render(mi, scene, seed)[..., 0], 0.0, 1.0)
+
+
+def object_mask(camera: Camera, at: tuple[float, float], mesh, camera_height: float = 1.6,
+                yaw_deg: float = 0.0, spp: int = 16, seed: int = 0) -> np.ndarray:
+    """The antialiased image coverage ``(H, W)`` of ``mesh`` standing at pixel ``at``."""
+    mi = _mitsuba()
+    p = ground_point(camera, float(at[0]), float(at[1]), camera_height)
+    with tempfile.TemporaryDirectory() as tmp:
+        obj = _object_dict(mi, mesh, Path(tmp) / "object.ply", p, yaw_deg, (1, 1, 1), 0.5)
+        return _mask(mi, obj, camera, camera_height, spp, seed)
+
+
+def insert_object(image: np.ndarray, camera: Camera, at: tuple[float, float], mesh,
+                  camera_height: float = 1.6, yaw_deg: float = 0.0,
+                  envmap: np.ndarray | None = None, envmap_yaw: float = 0.0, spp: int = 64,
+                  albedo: tuple[float, float, float] = (0.75, 0.75, 0.75),
+                  roughness: float = 0.35, seed: int = 0) -> InsertResult:
+    """Render ``mesh`` (a ``trimesh.Trimesh`` standing on y = 0, see ``load_mesh``) into
+    ``image`` (uint8 RGB) at pixel ``at``; ``envmap`` is an equirectangular float image in
+    photocal's convention (linear light), ``envmap_yaw`` the longitude the photo faces."""
+    t0 = time.perf_counter()
+    mi = _mitsuba()
+    h, w = image.shape[:2]
+    if (camera.width, camera.height) != (w, h):
+        camera = camera.scaled(w, h)
+    p = ground_point(camera, float(at[0]), float(at[1]), camera_height)
+    env = to_mitsuba_envmap(default_sky() if envmap is None else envmap, envmap_yaw)
+
+    photo = srgb_to_linear(image.astype(np.float32) / 255.0)
+    size = float(np.max(mesh.extents))
+    # Ground colour for the light the plane bounces onto the object: the photo around the point.
+    r = max(2, int(0.02 * h))
+    xi, yi = int(np.clip(at[0], 0, w - 1)), int(np.clip(at[1], 0, h - 1))
+    patch = photo[max(0, yi - r):yi + r + 1, max(0, xi - r):xi + r + 1].reshape(-1, 3)
+    ground_rgb = np.clip(patch.mean(0) * 1.0, 0.03, 0.9)
+
+    tr = mi.ScalarTransform4f
+    with tempfile.TemporaryDirectory() as tmp:
+        obj = _object_dict(mi, mesh, Path(tmp) / "object.ply", p, yaw_deg, albedo, roughness)
+        plane = {"type": "rectangle",
+                 "to_world": tr().translate(p.tolist()) @ tr().rotate([1, 0, 0], -90)
+                 @ tr().scale(max(60.0 * size, 2.0 * float(np.hypot(p[0], p[2])))),
+                 "bsdf": {"type": "diffuse",
+                          "reflectance": {"type": "rgb", "value": ground_rgb.tolist()}}}
+        emitter = {"type": "envmap", "bitmap": mi.Bitmap(env)}
+        base = {"type": "scene", "integrator": {"type": "path", "max_depth": 6},
+                "sensor": _sensor(mi, camera, camera_height, spp), "env": emitter,
+                "ground": plane}
+        mask = _mask(mi, obj, camera, camera_height, max(16, spp // 2), seed)
+        if not (mask > 0).any():
+            raise ValueError(f"the object at ({at[0]:g}, {at[1]:g}) is not visible in the image")
+        # The shadow: the plane with the object as a black occluder against the plane alone,
+        # same random numbers. A black occluder only takes light away, so the light the object
+        # would reflect onto the ground (faint, and the source of fireflies at low sample
+        # counts) is left out.
+        black = {**obj, "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb",
+                                                                    "value": [0, 0, 0]}}}
+        shadowed = _render(mi, {**base, "object": black}, seed)
+        plane_only = _render(mi, base, seed)
+        # The object itself, rendered only inside its bounding box.
+        rows, cols = np.flatnonzero(mask.max(1) > 0), np.flatnonzero(mask.max(0) > 0)
+        x0, x1 = int(cols[0]), int(cols[-1]) + 1
+        y0, y1 = int(rows[0]), int(rows[-1]) + 1
+        crop_sensor = _sensor(mi, camera, camera_height, spp)
+        # Mitsuba's film is mirrored in x relative to photocal's image (see _render).
+        crop_sensor["film"].update(crop_offset_x=w - x1, crop_offset_y=y0, crop_width=x1 - x0,
+                                   crop_height=y1 - y0)
+        appearance = _render(mi, {**base, "sensor": crop_sensor, "object": obj}, seed)
+
+    lum = np.array([0.2126, 0.7152, 0.0722], np.float32)
+    smooth = [cv2.GaussianBlur(x, (0, 0), 1.0) for x in (shadowed, plane_only)]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(smooth[1] > 1e-8, smooth[0] / smooth[1], 1.0)
+    ratio = np.clip(ratio, 0.0, 1.0)
+    ratio[ratio > 0.985] = 1.0  # below about one grey level: the photo stays as it is
+    # Exposure: the photo's ground around the base against the rendered plane there.
+    ys, xs = np.mgrid[0:h, 0:w]
+    near = ((xs - at[0]) ** 2 + (ys - at[1]) ** 2 < (0.25 * h) ** 2) & (mask == 0)
+    steady = near & np.all(ratio == 1.0, axis=-1) & (plane_only @ lum > 1e-6)
+    if steady.sum() < 10:
+        steady = near | (mask == 0)
+    k = float(np.median(photo[steady] @ lum) / max(np.median(plane_only[steady] @ lum), 1e-8))
+
+    obj_lin = np.zeros_like(photo)
+    obj_lin[y0:y1, x0:x1] = appearance
+    m = mask[..., None]
+    out_lin = m * (k * obj_lin) + (1 - m) * photo * ratio
+    out = np.round(display_encode(out_lin) * 255.0).astype(np.uint8)
+    untouched = (mask == 0) & np.all(ratio == 1.0, axis=-1)
+    out[untouched] = image[untouched]  # bit-exact where nothing changed
+
+    base_px = camera.world_to_pixels((p - np.array([0.0, camera_height, 0.0]))[None])[0]
+    return InsertResult(out, mask, (float(base_px[0]), float(base_px[1])), p,
+                        time.perf_counter() - t0)
