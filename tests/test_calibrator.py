@@ -89,9 +89,13 @@ def test_field_of_view_does_not_follow_sharpness(calib, crops):
 def test_any_size_maps_back_to_the_original(calib, crops):
     img, cam = crops[0]
     big = cv2.resize(img, (img.shape[1] * 3, img.shape[0] * 3), interpolation=cv2.INTER_CUBIC)
-    a, b = calib.calibrate(img), calib.calibrate(big)
+    a, b = calib.calibrate(img, refine=False), calib.calibrate(big, refine=False)
     assert (b.width, b.height) == (big.shape[1], big.shape[0])
     assert abs(a.vfov_deg - b.vfov_deg) < 1.0 and abs(a.pitch_deg - b.pitch_deg) < 1.0
+    # The line refinement sees more detail in the larger file, but works at one resolution:
+    # the answers stay close (measured: 3.0 deg vFoV, 0.8 deg pitch apart on this crop).
+    ra, rb = calib.calibrate(img), calib.calibrate(big)
+    assert abs(ra.vfov_deg - rb.vfov_deg) < 4.0 and abs(ra.pitch_deg - rb.pitch_deg) < 1.0
     assert b.focal_px == pytest.approx(3 * a.focal_px, rel=0.05)
     (_, yl), (_, yr) = b.horizon_endpoints()
     (_, al), (_, ar) = a.horizon_endpoints()
@@ -132,10 +136,11 @@ def test_bad_inputs(calib, tmp_path):
 
 def test_mirror_averaging_makes_a_mirrored_photo_the_mirrored_camera(calib, crops):
     img, _ = crops[2]
-    a, b = calib.calibrate(img), calib.calibrate(np.ascontiguousarray(img[:, ::-1]))
+    mirrored = np.ascontiguousarray(img[:, ::-1])
+    a, b = calib.calibrate(img, refine=False), calib.calibrate(mirrored, refine=False)
     # Equal up to resampling: a mirrored image resizes onto a slightly shifted pixel grid.
     assert b.roll == pytest.approx(-a.roll, abs=1e-3)
     assert b.vfov == pytest.approx(a.vfov, abs=1e-3) and b.pitch == pytest.approx(a.pitch, abs=1e-3)
-    plain = Calibrator.load(flip_tta=False)
-    c, d = plain.calibrate(img), plain.calibrate(np.ascontiguousarray(img[:, ::-1]))
+    plain = Calibrator.load(flip_tta=False, refine=False)
+    c, d = plain.calibrate(img), plain.calibrate(mirrored)
     assert abs(d.roll + c.roll) > 2e-3  # without it the network alone is not symmetric

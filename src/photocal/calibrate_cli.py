@@ -68,6 +68,12 @@ def _cmd_calibrate(args) -> int:
                 name == "vfov_deg" and v is not None and v >= 180):
             print(f"photocal: error: --{name.replace('_', '-')} {v} is impossible", file=sys.stderr)
             return 2
+    for name in ("roll_deg", "pitch_deg"):
+        v = getattr(args, name)
+        if v is not None and not (math.isfinite(v) and abs(v) < 90):
+            print(f"photocal: error: --{name.replace('_', '-')} {v} is impossible (it must lie "
+                  "strictly between -90 and 90)", file=sys.stderr)
+            return 2
     paths = list(args.paths)
     if args.example:
         from .calibrator import example_photo_path
@@ -97,14 +103,16 @@ def _cmd_calibrate(args) -> int:
         record = open(args.output, "a")  # noqa: SIM115 - closed below
     if not files:
         return 1 if failed or not args.output else 0
-    calib = Calibrator.load(args.model)
+    calib = Calibrator.load(args.model, refine=not args.no_refine)
     vfov = math.radians(args.vfov_deg) if args.vfov_deg else None
+    roll = math.radians(args.roll_deg) if args.roll_deg is not None else None
+    pitch = math.radians(args.pitch_deg) if args.pitch_deg is not None else None
     overlay_dir = Path(args.overlay) if args.overlay else None
 
     def run(path: Path):
         try:
             est = calib.calibrate(path, use_exif=args.use_exif, vfov=vfov,
-                                  focal_px=args.focal_px)
+                                  focal_px=args.focal_px, roll=roll, pitch=pitch)
             if overlay_dir is not None:
                 write_overlay(path, est, overlay_dir / (path.stem + ".jpg"))
             return est.to_json(), None
@@ -170,6 +178,10 @@ def add_calibrate_parser(sub) -> None:
                    help="use the EXIF focal length as the field of view when present")
     c.add_argument("--vfov-deg", type=float, help="known vertical field of view (degrees)")
     c.add_argument("--focal-px", type=float, help="known focal length in pixels")
+    c.add_argument("--roll-deg", type=float, help="known roll (e.g. from the phone's gravity)")
+    c.add_argument("--pitch-deg", type=float, help="known pitch (e.g. from the phone's gravity)")
+    c.add_argument("--no-refine", action="store_true",
+                   help="the network alone (no fitting to the image's lines)")
     c.add_argument("--threads", type=int, default=0, help="CPU threads (default: all)")
     c.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=_cmd_calibrate)

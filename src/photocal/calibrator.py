@@ -25,6 +25,7 @@ from .model import HEADS, load_checkpoint
 
 __all__ = ["Calibrator", "CameraEstimate", "default_model_path", "example_photo_path"]
 
+REFINE_HEIGHT = 480  # pixels of height the line refinement decodes (JPEG draft)
 WIDE_VFOV = math.radians(95.0)
 
 
@@ -59,6 +60,7 @@ class CameraEstimate:
     distributions: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
     path: str | None = None
     vfov_source: str = "network"
+    refined: bool = False  # the lines refined the network's answer (photocal.refine)
 
     @property
     def focal_px(self) -> float:
@@ -119,6 +121,7 @@ class CameraEstimate:
             else round(math.degrees(self.pitch_std), 4),
             "roll_std_deg": round(math.degrees(self.roll_std), 4),
             "vfov_source": self.vfov_source,
+            "refined": self.refined,
             "warnings": list(self.warnings),
         }
         if self.warnings:
@@ -135,20 +138,28 @@ class Calibrator:
     """Loads a checkpoint and estimates cameras from images."""
 
     def __init__(self, model, bins: dict[str, Bins], preprocess, info: dict | None = None,
-                 device: str | torch.device = "cpu", flip_tta: bool = True):
+                 device: str | torch.device = "cpu", flip_tta: bool = True, refine: bool = True):
         self.model, self.bins, self.preprocess = model, bins, preprocess
         self.info, self.device, self.flip_tta = info or {}, torch.device(device), flip_tta
+        self.refine = refine
+        # Per-source, per-parameter factors making +-1 sigma hold the truth 68 % of the time
+        # (fitted on validation scenes by benchmarks/uncertainty.py, stored in the checkpoint).
+        self.std_scale = (info or {}).get("uncertainty_scale", {})
         psi = bins["psi"].edges
         if flip_tta and not np.allclose(psi, -psi[::-1]):
             raise ValueError("mirror averaging needs slope bins symmetric about zero")
 
     @classmethod
     def load(cls, path: str | Path | None = None, device: str = "cpu",
-             flip_tta: bool = True) -> Calibrator:
-        """The shipped default model, or a ``.safetensors`` checkpoint from ``photocal train``."""
+             flip_tta: bool = True, refine: bool = True) -> Calibrator:
+        """The shipped default model, or a ``.safetensors`` checkpoint from ``photocal train``.
+
+        ``refine`` (default) fits the estimate to the image's lines where it has enough of them
+        (``photocal.refine``); ``False`` gives the network alone.
+        """
         path = Path(path) if path else default_model_path()
         model, bins, pre, info = load_checkpoint(path, device)
-        return cls(model, bins, pre, info, device, flip_tta)
+        return cls(model, bins, pre, info, device, flip_tta, refine)
 
     # ------------------------------------------------------------------ inputs
     def _load(self, image):
@@ -162,7 +173,8 @@ class Calibrator:
             arr = np.asarray(image.convert("RGB"))
             return arr, arr.shape[1], arr.shape[0], None, None, []
         path = Path(image)
-        target = 4 * self.preprocess.effective_height
+        # The network needs little resolution; line refinement wants a few hundred pixels.
+        target = REFINE_HEIGHT if self.refine else 4 * self.preprocess.effective_height
         pil, (w, h), exif = open_photo(path, draft_height=target, with_exif=True)
         notes = [m for m in [exif_crop_warning(exif, w, h)] if m]
         return np.asarray(pil), w, h, exif_vfov(exif, w, h), str(path), notes
@@ -190,23 +202,32 @@ class Calibrator:
         return probs
 
     def calibrate(self, image, use_exif: bool = False, vfov: float | None = None,
-                  focal_px: float | None = None) -> CameraEstimate:
+                  focal_px: float | None = None, roll: float | None = None,
+                  pitch: float | None = None, refine: bool | None = None) -> CameraEstimate:
         """One image (path, PIL image or uint8 RGB array) -> :class:`CameraEstimate`.
 
         ``use_exif`` takes the focal length from the photo's EXIF as a prior when it has one;
-        ``vfov`` (radians) or ``focal_px`` fix the field of view.
+        ``vfov`` (radians) or ``focal_px`` fix the field of view; ``roll`` / ``pitch`` (radians,
+        e.g. gravity from a phone's IMU) fix those. What is fixed constrains the rest through
+        the line refinement. ``refine`` overrides the calibrator's setting for this call.
         """
-        return self.calibrate_batch([image], use_exif=use_exif, vfov=vfov, focal_px=focal_px)[0]
+        return self.calibrate_batch([image], use_exif=use_exif, vfov=vfov, focal_px=focal_px,
+                                    roll=roll, pitch=pitch, refine=refine)[0]
 
     def calibrate_batch(self, images: Iterable, use_exif: bool = False,
-                        vfov: float | None = None,
-                        focal_px: float | None = None) -> list[CameraEstimate]:
+                        vfov: float | None = None, focal_px: float | None = None,
+                        roll: float | None = None, pitch: float | None = None,
+                        refine: bool | None = None) -> list[CameraEstimate]:
+        refine = self.refine if refine is None else refine
+        for name, value in (("roll", roll), ("pitch", pitch)):
+            if value is not None and not (math.isfinite(value) and abs(value) < math.pi / 2):
+                raise ValueError(f"given {name} {math.degrees(value):g} deg is impossible")
         loaded = [self._load(im) for im in images]
         if not loaded:
             return []
         probs = self.predict_distributions([x[0] for x in loaded])
         out = []
-        for i, (_, w, h, exif_v, path, notes) in enumerate(loaded):
+        for i, (arr, w, h, exif_v, path, notes) in enumerate(loaded):
             p = {k: v[i:i + 1] for k, v in probs.items()}
             prior, source = None, "network"
             if focal_px is not None:
@@ -215,8 +236,39 @@ class Calibrator:
                 prior, source = vfov, "given"
             elif use_exif and exif_v is not None:
                 prior, source = exif_v, "exif"
-            out.append(self._estimate(p, w, h, prior, source, path, notes))
+            est = self._estimate(p, w, h, prior, source, path, notes)
+            self._scale_std(est, "network")
+            if roll is not None:
+                est.roll, est.roll_std = float(roll), 0.0
+            if pitch is not None:
+                est.pitch, est.pitch_std = float(pitch), 0.0
+            if refine and est.pitch is not None:
+                self._refine(est, arr, fixed_vfov=prior is not None,
+                             fixed_roll=roll is not None, fixed_pitch=pitch is not None)
+            out.append(est)
         return out
+
+    def _scale_std(self, est: CameraEstimate, source: str) -> None:
+        scale = self.std_scale.get(source, {})
+        for k in ("roll", "pitch", "vfov"):
+            sd = getattr(est, f"{k}_std")
+            if sd is not None:
+                setattr(est, f"{k}_std", sd * scale.get(k, 1.0))
+
+    def _refine(self, est: CameraEstimate, image: np.ndarray, fixed_vfov: bool,
+                fixed_roll: bool, fixed_pitch: bool) -> None:
+        from .refine import refine_camera
+
+        r = refine_camera(image, est.roll, est.pitch, est.vfov, est.roll_std, est.pitch_std,
+                          est.vfov_std, fix_vfov=fixed_vfov, fix_roll=fixed_roll,
+                          fix_pitch=fixed_pitch)
+        if r.refined:
+            est.roll, est.pitch, est.vfov = r.roll, r.pitch, r.vfov
+            est.roll_std, est.pitch_std, est.vfov_std = r.roll_std, r.pitch_std, r.vfov_std
+            est.refined = True
+            self._scale_std(est, "refined")
+            if r.n_horizontal and not fixed_vfov and est.vfov_source == "network":
+                est.vfov_source = "lines"
 
     def _estimate(self, probs, w, h, prior, source, path, notes) -> CameraEstimate:
         warnings = list(notes)

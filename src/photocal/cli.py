@@ -231,8 +231,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser("evaluate", help="score calibration methods on a labelled folder")
     ev.add_argument("folder", help="images plus labels.json (DESIGN.md)")
-    ev.add_argument("--methods", default="photocal,constant,vp",
-                    help="comma-separated methods (photocal,constant,vp)")
+    ev.add_argument("--methods", default="photocal,photocal-raw,constant,vp",
+                    help="comma-separated methods (photocal,photocal-raw,constant,vp)")
     ev.add_argument("--out", required=True, help="report folder (predictions are cached there)")
     ev.add_argument("--model", help="checkpoint for the photocal and constant methods")
     ev.add_argument("--constant", type=_triple, metavar="VFOV,PITCH,ROLL",

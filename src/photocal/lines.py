@@ -26,16 +26,16 @@ __all__ = ["detect_segments", "LineCalibration", "calibrate_from_lines", "fit_va
 MAX_SIDE = 1024  # LSD runs on at most this long side; angles do not change with the scale
 
 
-def detect_segments(image: np.ndarray, min_length: float = 0.03,
-                    max_segments: int = 500) -> tuple[np.ndarray, float]:
+def detect_segments(image: np.ndarray, min_length: float = 0.03, max_segments: int = 500,
+                    max_side: int = MAX_SIDE) -> tuple[np.ndarray, float]:
     """LSD segments ``(N, 4)`` as ``x1, y1, x2, y2`` in pixels of ``image``, longest first.
 
     Keeps segments at least ``min_length`` of the image diagonal long. Returns the segments and
-    the scale at which they were detected (1 unless the image was larger than ``MAX_SIDE``).
+    the scale at which they were detected (1 unless the image's long side exceeds ``max_side``).
     """
     gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
     h, w = gray.shape
-    scale = min(1.0, MAX_SIDE / max(h, w))
+    scale = min(1.0, max_side / max(h, w))
     if scale < 1.0:
         gray = cv2.resize(gray, (round(w * scale), round(h * scale)),
                           interpolation=cv2.INTER_AREA)

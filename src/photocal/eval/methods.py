@@ -2,8 +2,9 @@
 
 A method turns image paths into predictions ``{"vfov_deg", "pitch_deg", "roll_deg"}`` (``None``
 for a parameter it could not estimate: a failure, scored as an infinite error) plus an optional
-``"error"`` text. Built in: ``photocal`` (the default pipeline), ``constant`` (the training set's
-mean camera) and ``vp`` (line segments and vanishing points). Users add theirs with an entry point
+``"error"`` text. Built in: ``photocal`` (the default pipeline, line refinement included),
+``photocal-raw`` (the network alone), ``constant`` (the training set's mean camera) and ``vp``
+(line segments and vanishing points). Users add theirs with an entry point
 in the ``photocal.methods`` group naming a :class:`Method` subclass (or a factory taking the same
 keyword arguments)::
 
@@ -59,15 +60,20 @@ class PhotocalMethod(Method):
 
     name = "photocal"
     batch_size = 16
+    refine = True
 
     def __init__(self, model: str | None = None, **_):
         from ..calibrator import Calibrator, default_model_path
 
         self.model_path = Path(model) if model else default_model_path()
-        self.calib = Calibrator.load(self.model_path)
+        self.calib = Calibrator.load(self.model_path, refine=self.refine)
 
     def fingerprint(self) -> str:
-        return f"{self.name}:{_file_digest(self.model_path)}:tta={self.calib.flip_tta}"
+        from .. import refine
+
+        code = _file_digest(Path(refine.__file__)) if self.refine else "-"
+        return (f"{self.name}:{_file_digest(self.model_path)}:tta={self.calib.flip_tta}:"
+                f"refine={code}")
 
     def predict(self, paths):
         try:
@@ -81,6 +87,13 @@ class PhotocalMethod(Method):
     def predict_one(self, path):
         e = self.calib.calibrate(path)
         return {"vfov_deg": e.vfov_deg, "pitch_deg": e.pitch_deg, "roll_deg": e.roll_deg}
+
+
+class PhotocalRawMethod(PhotocalMethod):
+    """The network alone (``photocal calibrate --no-refine``)."""
+
+    name = "photocal-raw"
+    refine = False
 
 
 class ConstantMethod(Method):
@@ -140,6 +153,7 @@ class VanishingPointMethod(Method):
 
 BUILTIN: dict[str, Callable[..., Method]] = {
     "photocal": PhotocalMethod,
+    "photocal-raw": PhotocalRawMethod,
     "constant": ConstantMethod,
     "vp": VanishingPointMethod,
 }

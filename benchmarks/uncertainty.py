@@ -1,0 +1,128 @@
+"""Calibrate the reported uncertainties: ±1 sigma should hold the truth for 68 % of images.
+
+    python benchmarks/uncertainty.py --fit valset/ --test testset/ [--write-model M] [--plot P]
+
+Fits one scale per parameter (roll, pitch, vFoV) and per source (the network's distributions,
+the line refinement's posterior) on the validation scenes — the quantile 0.683 of
+|error| / sigma — and reports the coverage of ±1 sigma before and after on the test scenes, which
+neither training nor early stopping saw. ``--write-model`` stores the scales in the checkpoint's
+metadata (the calibrator applies them), ``--plot`` draws the reliability diagram.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from photocal import Calibrator
+from photocal.eval.labels import load_labels
+from photocal.imageio import read_rgb
+
+KEYS = ("roll", "pitch", "vfov")
+MIN_FIT = 200
+
+
+def collect(calib: Calibrator, folder: Path) -> dict:
+    """z = error / sigma per source and parameter (without any scale applied)."""
+    out = {s: {k: [] for k in KEYS} for s in ("network", "refined")}
+    for lab in tqdm(load_labels(folder), desc=folder.name, unit="img"):
+        est = calib.calibrate(read_rgb(folder / lab["file"]))
+        if est.pitch is None:
+            continue
+        src = "refined" if est.refined else "network"
+        for k in KEYS:
+            sd = getattr(est, f"{k}_std")
+            err = math.degrees(getattr(est, k)) - lab[f"{k}_deg"]
+            if sd and sd > 0:
+                out[src][k].append(err / math.degrees(sd))
+    return out
+
+
+def coverage(z, scale=1.0) -> float:
+    z = np.abs(np.asarray(z)) / scale
+    return float((z <= 1.0).mean() * 100) if len(z) else float("nan")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--fit", required=True, type=Path)
+    ap.add_argument("--test", required=True, type=Path)
+    ap.add_argument("--model")
+    ap.add_argument("--write-model", type=Path)
+    ap.add_argument("--plot", type=Path)
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args()
+    calib = Calibrator.load(args.model)
+
+    def fitted(z):
+        # A scale from fewer than MIN_FIT images would be noise: keep those sigmas as they are.
+        return {k: float(np.quantile(np.abs(z[k]), 0.6827)) if len(z[k]) >= MIN_FIT else 1.0
+                for k in KEYS}
+
+    # The network's sigmas first; the refinement's prior is the scaled network, so its own
+    # posterior sigmas are fitted in a second pass with the network's scales applied.
+    calib.std_scale = {}
+    network = fitted(collect(calib, args.fit)["network"])
+    calib.std_scale = {"network": network}
+    second = collect(calib, args.fit)["refined"]
+    refined = fitted(second)
+    print(f"fitted on {args.fit}: {len(second['roll'])} refined images")
+    scales = {"network": network, "refined": refined}
+    calib.std_scale = {"network": network}  # test coverage before (refined unscaled) ...
+    test = collect(calib, args.test)
+    result = {"scales": scales, "test": {}}
+    print("| source | parameter | n (test) | ±1σ coverage before | after |")
+    print("|---|---|---|---|---|")
+    for s in scales:
+        for k in KEYS:
+            # The network's sigmas were reported already scaled, the refinement's not yet.
+            z = np.asarray(test[s][k]) * (scales[s][k] if s == "network" else 1.0)
+            before, after = coverage(z), coverage(z, scales[s][k])
+            test[s][k] = z / scales[s][k]  # for the plot: after scaling
+            result["test"][f"{s}_{k}"] = {"n": len(test[s][k]), "before": before,
+                                          "after": after}
+            print(f"| {s} | {k} | {len(test[s][k])} | {before:.1f} % | {after:.1f} % |")
+    if args.plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        from scipy.stats import norm
+
+        zs = np.linspace(0.1, 3, 30)
+        fig, ax = plt.subplots(figsize=(5, 5))
+        ax.plot(2 * norm.cdf(zs) - 1, 2 * norm.cdf(zs) - 1, "k--", lw=0.8, label="ideal")
+        for s in scales:
+            for k in KEYS:
+                z = np.abs(test[s][k])
+                if len(z):
+                    ax.plot(2 * norm.cdf(zs) - 1, [(z <= q).mean() for q in zs],
+                            label=f"{s} {k} (n={len(z)})")
+        ax.set_xlabel("expected share within ±z sigma (Gaussian)")
+        ax.set_ylabel("observed share on the test scenes")
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(args.plot, dpi=110)
+    if args.write_model:
+        from safetensors import safe_open
+        from safetensors.torch import save_file
+
+        with safe_open(str(args.write_model), framework="pt") as f:
+            meta, tensors = f.metadata(), {k: f.get_tensor(k) for k in f.keys()}
+        info = json.loads(meta["info"])
+        info["uncertainty_scale"] = scales
+        meta["info"] = json.dumps(info)
+        save_file(tensors, str(args.write_model), metadata=meta)
+        print(f"scales written into {args.write_model}")
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
