@@ -71,8 +71,10 @@ def _cmd_data_build(args) -> int:
                       crops_per_panorama={"train": args.crops_per_panorama,
                                           "val": args.eval_crops_per_panorama,
                                           "test": args.eval_crops_per_panorama},
-                      effective_heights=tuple(args.effective_heights))
-    summary = build_dataset(args.panoramas, args.out, cfg, progress=not args.quiet)
+                      effective_heights=tuple(args.effective_heights),
+                      extra_crops_per_panorama=args.extra_crops_per_panorama)
+    summary = build_dataset(args.panoramas, args.out, cfg, progress=not args.quiet,
+                            extra=args.extra or [])
     s = summary["splits"]
     run = summary.get("last_run") or {}
     print(f"train {s['train']['crops']} crops / {len(s['train']['scenes'])} scenes, val "
@@ -85,6 +87,16 @@ def _cmd_data_build(args) -> int:
         n = export_labelled_folder(args.panoramas, args.out, args.export_test,
                                    progress=not args.quiet)
         print(f"exported {n} test crops with labels.json to {args.export_test}", file=sys.stderr)
+    return 0
+
+
+def _cmd_data_render(args) -> int:
+    from .data.render import render_scenes
+
+    recs = render_scenes(args.out, args.panoramas, args.n, args.width, args.spp, args.seed,
+                         progress=not args.quiet, val_scenes=args.val_scenes,
+                         test_scenes=args.test_scenes)
+    print(f"{len(recs)} rendered panoramas in {args.out}", file=sys.stderr)
     return 0
 
 
@@ -215,10 +227,27 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--effective-heights", type=int, nargs=2, default=(24, 56),
                    metavar=("MIN", "MAX"), help="effective crop heights in pixels (24 56)")
     b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--extra", action="append", metavar="DIR",
+                   help="more training-only panoramas (e.g. photocal data render); repeatable")
+    b.add_argument("--extra-crops-per-panorama", type=int, default=0,
+                   help="training crops per extra panorama (default: as for real ones)")
     b.add_argument("--export-test", metavar="DIR",
                    help="also export the test split as a labelled folder of unsquashed crops")
     b.add_argument("-q", "--quiet", action="store_true")
     b.set_defaults(func=_cmd_data_build)
+
+    r = dsub.add_parser("render", help="render random scenes as training panoramas (Mitsuba)")
+    r.add_argument("out")
+    r.add_argument("--panoramas", required=True,
+                   help="the real panoramas (their training split lights the scenes)")
+    r.add_argument("--n", type=int, default=200)
+    r.add_argument("--width", type=int, default=768, help="panorama width in pixels (768)")
+    r.add_argument("--spp", type=int, default=8, help="samples per pixel (8)")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--val-scenes", type=int, default=4, help="as given to data build (4)")
+    r.add_argument("--test-scenes", type=int, default=4, help="as given to data build (4)")
+    r.add_argument("-q", "--quiet", action="store_true")
+    r.set_defaults(func=_cmd_data_render)
 
     e = dsub.add_parser("export", help="export a split as a labelled folder (labels.json)")
     e.add_argument("--panoramas", required=True)

@@ -134,10 +134,16 @@ class CalibrationNet(nn.Module):
         return {k: head(f) for k, head in self.heads.items()}
 
 
-def kl_loss(logits: dict[str, torch.Tensor], targets: dict[str, torch.Tensor]):
-    """Sum over the heads of KL(target || softmax(logits)), averaged over the batch."""
-    parts = {k: F.kl_div(F.log_softmax(logits[k], -1), targets[k], reduction="batchmean")
-             for k in HEADS}
+def kl_loss(logits: dict[str, torch.Tensor], targets: dict[str, torch.Tensor],
+            weights: torch.Tensor | None = None):
+    """Sum over the heads of KL(target || softmax(logits)), averaged over the batch (weighted
+    per sample when ``weights`` are given)."""
+    per = {k: F.kl_div(F.log_softmax(logits[k], -1), targets[k], reduction="none").sum(-1)
+           for k in HEADS}
+    if weights is None:
+        parts = {k: v.mean() for k, v in per.items()}
+    else:
+        parts = {k: (v * weights).sum() / weights.sum() for k, v in per.items()}
     return sum(parts.values()), parts
 
 

@@ -25,7 +25,7 @@ import torch
 
 from .bins import default_bins
 from .decode import decode_distributions
-from .model import HEADS, CalibrationNet, kl_loss, save_checkpoint
+from .model import HEADS, CalibrationNet, kl_loss, load_checkpoint, save_checkpoint
 from .preprocess import Preprocess
 
 __all__ = ["TrainConfig", "train", "evaluate_split", "resolve_config"]
@@ -54,6 +54,9 @@ class TrainConfig:
     threads: int = 0  # torch threads; 0 = torch's default
     seed: int = 0
     max_minutes: float = 0.0  # stop (resumably) after this long; 0 = no limit
+    init: str = ""  # start from this checkpoint's weights (fine-tuning)
+    # > 0: weight each sample's loss by 1 + w * (perceptual sensitivity of its current error) / 100
+    perceptual_weight: float = 0.0
 
 
 def resolve_config(overrides: list[str], config_file: str | None = None, **given) -> TrainConfig:
@@ -74,6 +77,22 @@ def resolve_config(overrides: list[str], config_file: str | None = None, **given
     if unknown:
         raise ValueError(f"unknown config keys: {', '.join(sorted(unknown))}")
     return TrainConfig(**values)
+
+
+@torch.no_grad()
+def perceptual_weights(logits, labels, bins, strength: float) -> torch.Tensor:
+    """``1 + strength * s / 100`` per sample, ``s`` the perceptual sensitivity (percent) of the
+    error the network currently makes on it: noticeable errors weigh more."""
+    from .camera import rho_to_pitch
+    from .perceptual import perceptual_sensitivity
+
+    probs = {k: torch.softmax(logits[k].float(), -1).numpy() for k in HEADS}
+    est = decode_distributions(probs, bins)
+    est_pitch = rho_to_pitch(est["rho"], est["vfov"])
+    truth = np.degrees([[x[k] for x in labels] for k in ("vfov", "pitch", "roll")])
+    guess = np.degrees([est["vfov"], est_pitch, est["roll"]])
+    s = perceptual_sensitivity(truth, np.clip(guess, [[1], [-89], [-180]], [[179], [89], [180]]))
+    return torch.as_tensor(1.0 + strength * np.atleast_1d(s) / 100.0, dtype=torch.float32)
 
 
 def _lr_lambda(decay: float):
@@ -135,7 +154,14 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
 
     bins = default_bins()
     pre = Preprocess(input_size=cfg.input_size, effective_height=cfg.effective_height)
-    model = CalibrationNet(cfg.backbone, pretrained=cfg.pretrained, head=cfg.head)
+    model = CalibrationNet(cfg.backbone, pretrained=cfg.pretrained and not cfg.init,
+                           head=cfg.head)
+    if cfg.init:
+        start, start_bins, _, _ = load_checkpoint(cfg.init)
+        if start.head_type != cfg.head or start.backbone_name != cfg.backbone:
+            raise ValueError(f"{cfg.init}: a {start.backbone_name}/{start.head_type} checkpoint "
+                             f"cannot start a {cfg.backbone}/{cfg.head} run")
+        model.load_state_dict(start.state_dict())
     opt = torch.optim.Adam([
         {"params": model.backbone.parameters(), "lr": cfg.lr * cfg.backbone_lr_scale},
         {"params": [p for n, p in model.named_parameters() if not n.startswith("backbone.")],
@@ -213,7 +239,10 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
                    disable=not progress, file=sys.stderr)
         for images, labels in loader:
             logits = model(images)
-            loss, parts = kl_loss(logits, encode_targets(labels, bins, cfg.label_smoothing))
+            weights = (perceptual_weights(logits, labels, bins, cfg.perceptual_weight)
+                       if cfg.perceptual_weight > 0 else None)
+            loss, parts = kl_loss(logits, encode_targets(labels, bins, cfg.label_smoothing),
+                                  weights)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

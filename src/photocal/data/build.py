@@ -57,6 +57,8 @@ class BuildConfig:
     vfov_range: tuple[float, float] = (0.2, 1.8)  # radians, the vFoV bins' range
     max_abs_roll: float = math.pi / 2
     rho_limit: float = 1.6  # labels beyond are clipped and marked saturated
+    # Training crops per panorama of the extra (e.g. rendered) folders; 0 = as for real ones.
+    extra_crops_per_panorama: int = 0
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
 
     def to_json(self) -> dict:
@@ -156,8 +158,13 @@ def _shard_plan(records, split_of, cfg: BuildConfig) -> dict[str, list[list[tupl
     """split -> list of shards, each a list of (record index, crop index)."""
     plan = {}
     for split in SPLITS:
+        def count(r, split=split):
+            if r.get("extra") and cfg.extra_crops_per_panorama:
+                return cfg.extra_crops_per_panorama
+            return int(cfg.crops_per_panorama[split])
+
         items = [(i, k) for i, r in enumerate(records) if split_of[r["scene"]] == split
-                 for k in range(int(cfg.crops_per_panorama[split]))]
+                 for k in range(count(r))]
         rng = np.random.default_rng([cfg.seed, SPLITS.index(split), 999])
         order = rng.permutation(len(items))  # shards mix panoramas for streaming shuffles
         items = [items[j] for j in order]
@@ -183,8 +190,12 @@ def _write_shard(path: Path, items, records, panos: _PanoramaCache, cfg: BuildCo
 
 
 def build_dataset(panoramas: str | Path, out: str | Path, cfg: BuildConfig | None = None,
-                  progress: bool = True) -> dict:
-    """Build (or finish building) a dataset; returns the summary."""
+                  progress: bool = True, extra: list[str | Path] = ()) -> dict:
+    """Build (or finish building) a dataset; returns the summary.
+
+    ``extra`` folders (with a manifest, e.g. from ``photocal data render``) add training-only
+    panoramas: validation and test stay real scenes, split exactly as without them.
+    """
     from tqdm import tqdm
 
     cfg = cfg or BuildConfig()
@@ -196,6 +207,16 @@ def build_dataset(panoramas: str | Path, out: str | Path, cfg: BuildConfig | Non
         if not (panoramas / r["file"]).exists():
             raise ValueError(f"{panoramas / r['file']}: listed in the manifest but missing")
     split_of = assign_splits(records, cfg.val_scenes, cfg.test_scenes, cfg.seed)
+    for folder in map(Path, extra):
+        more = read_manifest(folder)
+        for r in more:
+            path = (folder / r["file"]).resolve()
+            if not path.exists():
+                raise ValueError(f"{path}: listed in the manifest but missing")
+            if r["scene"] in split_of:
+                raise ValueError(f"{folder}: scene {r['scene']} is already in the dataset")
+            records.append({**r, "file": str(path), "extra": True})
+            split_of[r["scene"]] = "train"
     out.mkdir(parents=True, exist_ok=True)
     config = {"build": cfg.to_json(), "panoramas": records}
     cfg_path = out / "config.json"

@@ -1,0 +1,327 @@
+"""Rendered training panoramas: random streets, rooms, corridors, halls and fields, path traced.
+
+33 real scenes are too few (the data issue); geometry — vanishing lines, horizons, ground planes —
+is what the network must learn, and a renderer can vary it without end. Each scene is drawn from
+its own seed: a kind, a layout of boxes, cylinders and planes with procedural textures (facades
+with window grids, tiles, asphalt, grass), and, outdoors, one of the real HDR panoramas of the
+*training* split as sky and light (never a validation or test scene); indoors, ceiling lights.
+The panorama is rendered as six 90° cube faces from an eye height of 1.4-1.8 m with Mitsuba 3
+(``scalar_rgb``) and resampled to an equirectangular image in photocal's convention.
+
+    photocal data render OUT --panoramas PANOS --n 300 [--width 1024 --spp 16 --seed 0]
+
+OUT/manifest.json lists the panoramas like ``photocal data fetch`` does (scene ``render-NNNNN``,
+source ``render``, the seed and kind, licence CC0-1.0) so ``photocal data build --extra OUT``
+can mix them in; a rerun renders only what is missing.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+__all__ = ["render_panorama", "random_scene", "render_scenes", "KINDS", "FACES"]
+
+KINDS = ("street", "room", "corridor", "hall", "field")
+# Cube faces as (forward, up) in world coordinates (x right, y up, z forward).
+FACES = (((0, 0, 1), (0, 1, 0)), ((1, 0, 0), (0, 1, 0)), ((0, 0, -1), (0, 1, 0)),
+         ((-1, 0, 0), (0, 1, 0)), ((0, 1, 0), (0, 0, -1)), ((0, -1, 0), (0, 0, 1)))
+
+
+def _basis(forward, up) -> np.ndarray:
+    """Camera-to-world matrix with columns right, up, forward (right = up x forward)."""
+    f, u = np.asarray(forward, float), np.asarray(up, float)
+    return np.stack([np.cross(u, f), u, f], 1)
+
+
+def faces_to_equirect(faces: list[np.ndarray], width: int) -> np.ndarray:
+    """Six square faces rendered with ``FACES`` (90° field of view) -> equirectangular image."""
+    h = width // 2
+    size = faces[0].shape[0]
+    lon = (np.arange(width) + 0.5) / width * 2 * math.pi - math.pi
+    lat = math.pi / 2 - (np.arange(h) + 0.5) / h * math.pi
+    lon, lat = np.meshgrid(lon, lat)
+    d = np.stack([np.cos(lat) * np.sin(lon), np.sin(lat), np.cos(lat) * np.cos(lon)], -1)
+    best = np.argmax(np.stack([d @ _basis(*f)[:, 2] for f in FACES]), 0)
+    out = np.zeros((h, width, 3), np.float32)
+    for i, face in enumerate(FACES):
+        sel = best == i
+        c = d[sel] @ _basis(*face)  # camera coordinates
+        focal = size / 2
+        u = size / 2 + focal * c[:, 0] / c[:, 2] - 0.5
+        v = size / 2 - focal * c[:, 1] / c[:, 2] - 0.5
+        out[sel] = _sample(faces[i], u, v)
+    return out
+
+
+def _sample(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Bilinear lookups at ``(u, v)`` (1-D), in rows short enough for OpenCV's remap."""
+    n, cols = len(u), 1024
+    rows = -(-n // cols)
+    pad = rows * cols - n
+    maps = [np.pad(a.astype(np.float32), (0, pad)).reshape(rows, cols) for a in (u, v)]
+    got = cv2.remap(img, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return got.reshape(rows * cols, -1)[:n]
+
+
+def render_panorama(scene: dict, eye: tuple[float, float, float], width: int = 1024,
+                    spp: int = 16, seed: int = 0) -> np.ndarray:
+    """Path trace ``scene`` (a Mitsuba scene dict without a sensor) as an equirectangular
+    float32 panorama seen from ``eye``."""
+    from ..apps.insert import _mitsuba, _render
+
+    mi = _mitsuba()
+    tr = mi.ScalarTransform4f
+    size = max(8, width // 4)
+    faces = []
+    for forward, up in FACES:
+        target = (np.asarray(eye) + np.asarray(forward)).tolist()
+        sensor = {"type": "perspective", "fov_axis": "x", "fov": 90.0,
+                  "to_world": tr().look_at(origin=list(eye), target=target, up=list(up)),
+                  "film": {"type": "hdrfilm", "width": size, "height": size,
+                           "rfilter": {"type": "box"}, "pixel_format": "rgb"},
+                  "sampler": {"type": "independent", "sample_count": spp}}
+        faces.append(_render(mi, {**scene, "sensor": sensor}, seed))
+    return faces_to_equirect(faces, width)
+
+
+# --------------------------------------------------------------------------- textures
+def _texture(mi, image: np.ndarray, repeat: tuple[float, float] = (1.0, 1.0)) -> dict:
+    tr = mi.ScalarTransform4f
+    return {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(image, np.float32)),
+            "to_uv": tr().scale([repeat[0], repeat[1], 1.0]), "raw": True}
+
+
+def _facade(rng, floors: int, bays: int) -> np.ndarray:
+    wall = rng.uniform(0.15, 0.75, 3) * rng.uniform(0.6, 1.0)
+    glass = rng.uniform(0.02, 0.25, 3)
+    px = 16
+    img = np.empty((floors * px, bays * px, 3), np.float32)
+    img[:] = wall
+    ww, wh = rng.uniform(0.35, 0.8), rng.uniform(0.35, 0.7)
+    x0, x1 = int(px * (1 - ww) / 2), int(px * (1 + ww) / 2)
+    y0, y1 = int(px * (1 - wh) / 2), int(px * (1 + wh) / 2)
+    for f in range(floors):
+        for b in range(bays):
+            lit = rng.random() < 0.15
+            img[f * px + y0:f * px + y1, b * px + x0:b * px + x1] = \
+                glass * (4 if lit else 1)
+    return img
+
+
+def _noise(rng, base, amount=0.15, size=64) -> np.ndarray:
+    n = rng.normal(0, amount, (size, size, 1)).astype(np.float32)
+    n = cv2.GaussianBlur(n, (0, 0), 1.0)[..., None]
+    return np.clip(np.asarray(base, np.float32) * (1 + n), 0.01, 0.95)
+
+
+def _tiles(rng, n=8) -> np.ndarray:
+    a, b = rng.uniform(0.1, 0.8, 3), rng.uniform(0.1, 0.8, 3)
+    chk = (np.add.outer(np.arange(n * 8) // 8, np.arange(n * 8) // 8) % 2)[..., None]
+    img = np.where(chk, a, b).astype(np.float32)
+    img[::8] *= 0.5  # grout lines: strong straight edges
+    img[:, ::8] *= 0.5
+    return img
+
+
+# --------------------------------------------------------------------------- scenes
+def _box(mi, centre, size, bsdf, yaw=0.0) -> dict:
+    tr = mi.ScalarTransform4f
+    return {"type": "cube", "bsdf": bsdf,
+            "to_world": tr().rotate([0, 1, 0], math.degrees(yaw)) @ tr().translate(list(centre))
+            @ tr().scale([s / 2 for s in size])}
+
+
+def _diffuse(value) -> dict:
+    if isinstance(value, dict):
+        return {"type": "diffuse", "reflectance": value}
+    return {"type": "diffuse", "reflectance": {"type": "rgb", "value": list(map(float, value))}}
+
+
+def _plane(mi, y, size, bsdf, normal_up=True, centre=(0.0, 0.0)) -> dict:
+    tr = mi.ScalarTransform4f
+    rot = -90 if normal_up else 90
+    return {"type": "rectangle", "bsdf": bsdf,
+            "to_world": tr().translate([centre[0], y, centre[1]]) @ tr().rotate([1, 0, 0], rot)
+            @ tr().scale([size / 2, size / 2, 1])}
+
+
+def random_scene(seed: int, skies: list[Path]) -> tuple[dict, tuple[float, float, float], str]:
+    """-> (Mitsuba scene dict without sensor, eye position, kind)."""
+    from ..apps.insert import _mitsuba, to_mitsuba_envmap
+    from ..panorama import read_image_file
+
+    mi = _mitsuba()
+    rng = np.random.default_rng([seed, 7])
+    kind = KINDS[int(rng.integers(len(KINDS)))]
+    yaw = rng.uniform(0, 2 * math.pi)  # the layout's orientation
+    eye_h = float(rng.uniform(1.4, 1.8))
+    shapes: dict[str, dict] = {}
+    sky, _ = read_image_file(skies[int(rng.integers(len(skies)))])
+    sky = sky[..., :3] / max(float(np.median(sky)), 1e-4) * 0.5
+    env = {"type": "envmap", "bitmap": mi.Bitmap(to_mitsuba_envmap(
+        sky, float(rng.uniform(0, 2 * math.pi)))), "scale": float(rng.uniform(0.5, 2.0))}
+    c, s = math.cos(yaw), math.sin(yaw)
+
+    def rot(x, z):  # layout coordinates -> world
+        return (c * x + s * z, -s * x + c * z)
+
+    if kind in ("street", "field"):
+        ground = (_tiles(rng, 16) if rng.random() < 0.3 and kind == "street"
+                  else _noise(rng, rng.uniform(0.08, 0.35, 3) * ([1, 1.1, 0.7] if kind == "field"
+                                                               else [1, 1, 1]), 0.3))
+        shapes["ground"] = _plane(mi, 0.0, 600.0, _diffuse(_texture(mi, ground, (150, 150))))
+        shapes["env"] = env
+    if kind == "street":
+        width = rng.uniform(8, 30)
+        for side in (-1, 1):
+            z = -rng.uniform(0, 40)
+            while z < 160:
+                bw, depth, height = rng.uniform(6, 25), rng.uniform(8, 16), rng.uniform(5, 45)
+                x = side * (width / 2 + rng.uniform(0, 3) + depth / 2)
+                fx, fz = rot(x, z + bw / 2)
+                tex = _facade(rng, max(1, int(height / 3.3)), max(1, int(bw / 3)))
+                shapes[f"b{side}_{len(shapes)}"] = _box(
+                    mi, (fx, height / 2, fz), (depth, height, bw),
+                    _diffuse(_texture(mi, tex)), -yaw)
+                z += bw + rng.uniform(0, 4)
+        for k in range(int(rng.integers(0, 14))):  # poles, kiosks, cars
+            x = rng.uniform(-width / 2, width / 2)
+            fx, fz = rot(x, rng.uniform(-20, 80))
+            if abs(fx) < 1.5 and abs(fz) < 1.5:
+                continue
+            if rng.random() < 0.5:
+                shapes[f"pole{k}"] = _box(mi, (fx, 2.5, fz), (0.15, 5.0, 0.15),
+                                          _diffuse(rng.uniform(0.1, 0.5, 3)), -yaw)
+            else:
+                shapes[f"car{k}"] = _box(mi, (fx, 0.75, fz), (1.8, 1.5, 4.2),
+                                         _diffuse(rng.uniform(0.05, 0.8, 3)), -yaw)
+    elif kind == "field":
+        for k in range(int(rng.integers(5, 40))):
+            r, a = rng.uniform(4, 120), rng.uniform(0, 2 * math.pi)
+            x, z = r * math.cos(a), r * math.sin(a)
+            if rng.random() < 0.6:  # a tree: trunk and crown
+                hgt = rng.uniform(3, 14)
+                shapes[f"trunk{k}"] = {"type": "cylinder", "radius": 0.2 + hgt * 0.02,
+                                       "p0": [x, 0, z], "p1": [x, hgt * 0.6, z],
+                                       "bsdf": _diffuse([0.12, 0.08, 0.05])}
+                shapes[f"crown{k}"] = {"type": "sphere", "radius": hgt * 0.3,
+                                       "center": [x, hgt * 0.75, z],
+                                       "bsdf": _diffuse(rng.uniform([0.03, 0.08, 0.02],
+                                                                    [0.12, 0.3, 0.08]))}
+            else:  # a barn or a wall
+                size = (rng.uniform(3, 20), rng.uniform(2.5, 9), rng.uniform(3, 15))
+                tex = _facade(rng, max(1, int(size[1] / 3)), max(1, int(size[2] / 4)))
+                shapes[f"house{k}"] = _box(mi, (x, size[1] / 2, z), size,
+                                           _diffuse(_texture(mi, tex)), rng.uniform(0, 6.3))
+    else:  # interiors
+        if kind == "room":
+            dims = (rng.uniform(3, 12), rng.uniform(2.4, 4.0), rng.uniform(3, 12))
+        elif kind == "corridor":
+            dims = (rng.uniform(1.8, 3.5), rng.uniform(2.4, 3.5), rng.uniform(15, 60))
+        else:
+            dims = (rng.uniform(15, 40), rng.uniform(5, 14), rng.uniform(15, 50))
+        w, h, d = dims
+        eye_h = min(eye_h, h - 0.3)
+        off = (rng.uniform(-0.3, 0.3) * w, rng.uniform(-0.3, 0.3) * d)
+        wall_tex = _tiles(rng, 12) if rng.random() < 0.3 else _noise(
+            rng, rng.uniform(0.3, 0.9, 3), 0.1)
+        walls = _diffuse(_texture(mi, wall_tex, (max(1, w / 2), max(1, h / 2))))
+        tr = mi.ScalarTransform4f
+        # An inside-out box: six rectangles facing in.
+        for name, t in (("floor", tr().translate([0, 0, 0]) @ tr().rotate([1, 0, 0], -90)
+                         @ tr().scale([w / 2, d / 2, 1])),
+                        ("ceil", tr().translate([0, h, 0]) @ tr().rotate([1, 0, 0], 90)
+                         @ tr().scale([w / 2, d / 2, 1])),
+                        ("n", tr().translate([0, h / 2, d / 2]) @ tr().rotate([0, 1, 0], 180)
+                         @ tr().scale([w / 2, h / 2, 1])),
+                        ("s", tr().translate([0, h / 2, -d / 2]) @ tr().scale([w / 2, h / 2, 1])),
+                        ("e", tr().translate([w / 2, h / 2, 0]) @ tr().rotate([0, 1, 0], -90)
+                         @ tr().scale([d / 2, h / 2, 1])),
+                        ("w", tr().translate([-w / 2, h / 2, 0]) @ tr().rotate([0, 1, 0], 90)
+                         @ tr().scale([d / 2, h / 2, 1]))):
+            bsdf = (_diffuse(_texture(mi, _tiles(rng, 10), (w / 1.5, d / 1.5)))
+                    if name == "floor" else walls)
+            shapes[f"wall_{name}"] = {"type": "rectangle", "to_world":
+                                      tr().rotate([0, 1, 0], math.degrees(yaw))
+                                      @ tr().translate([-off[0], 0, -off[1]]) @ t, "bsdf": bsdf}
+        n_lights = max(1, int(w * d / 30))
+        for k in range(min(n_lights, 12)):
+            lx, lz = rng.uniform(-w / 2 + 0.5, w / 2 - 0.5), rng.uniform(-d / 2 + 0.5, d / 2 - 0.5)
+            shapes[f"light{k}"] = {
+                "type": "rectangle", "to_world": tr().rotate([0, 1, 0], math.degrees(yaw))
+                @ tr().translate([lx - off[0], h - 0.01, lz - off[1]])
+                @ tr().rotate([1, 0, 0], 90) @ tr().scale([1.0, 1.0, 1]),
+                "emitter": {"type": "area", "radiance": {"type": "rgb", "value":
+                                                         (rng.uniform(2, 6) *
+                                                          np.array([1, 0.95, 0.85])).tolist()}}}
+        for k in range(int(rng.integers(0, 10 if kind != "corridor" else 3))):  # furniture
+            size = (rng.uniform(0.4, 2.5), rng.uniform(0.4, 2.0), rng.uniform(0.4, 2.5))
+            px, pz = rng.uniform(-w / 2, w / 2) * 0.8, rng.uniform(-d / 2, d / 2) * 0.8
+            if abs(px - off[0]) < size[0] / 2 + 0.5 and abs(pz - off[1]) < size[2] / 2 + 0.5:
+                continue  # not around the camera
+            fx, fz = rot(px - off[0], pz - off[1])
+            shapes[f"box{k}"] = _box(mi, (fx, size[1] / 2, fz), size,
+                                     _diffuse(rng.uniform(0.05, 0.8, 3)), -yaw)
+        if kind == "hall":
+            step = rng.uniform(4, 8)
+            for i, x in enumerate(np.arange(-w / 2 + step / 2, w / 2, step)):
+                for j, z in enumerate(np.arange(-d / 2 + step / 2, d / 2, step)):
+                    if abs(x - off[0]) < 1 and abs(z - off[1]) < 1:
+                        continue
+                    fx, fz = rot(x - off[0], z - off[1])
+                    shapes[f"col{i}_{j}"] = _box(mi, (fx, h / 2, fz), (0.6, h, 0.6),
+                                                 _diffuse([0.6, 0.58, 0.55]), -yaw)
+        shapes["env"] = {**env, "scale": 0.05}  # a little light through the walls' seams
+    scene = {"type": "scene", "integrator": {"type": "path", "max_depth": 4}, **shapes}
+    return scene, (0.0, eye_h, 0.0), kind
+
+
+def render_scenes(out: str | Path, panoramas: str | Path, n: int, width: int = 1024,
+                  spp: int = 16, seed: int = 0, progress: bool = True, val_scenes: int = 4,
+                  test_scenes: int = 4, split_seed: int = 0) -> list[dict]:
+    """Render (or finish rendering) ``n`` panoramas; returns the manifest records.
+
+    The skies come from the training split of ``panoramas`` as ``photocal data build`` with the
+    same ``val_scenes``, ``test_scenes`` and seed (``split_seed``) assigns it.
+    """
+    from tqdm import tqdm
+
+    from .build import assign_splits
+    from .sources import _write_exr, read_manifest
+
+    out, panoramas = Path(out), Path(panoramas)
+    real = read_manifest(panoramas)
+    split = assign_splits(real, val_scenes, test_scenes, split_seed)
+    skies = sorted({panoramas / r["file"] for r in real if split[r["scene"]] == "train"})
+    if not skies:
+        raise ValueError(f"{panoramas}: no training panoramas to light the scenes with")
+    out.mkdir(parents=True, exist_ok=True)
+    manifest = out / "manifest.json"
+    records = json.loads(manifest.read_text())["panoramas"] if manifest.exists() else []
+    done = {r["scene"] for r in records if (out / r["file"]).exists()}
+    records = [r for r in records if r["scene"] in done]
+    todo = [i for i in range(n) if f"render-{seed:03d}-{i:05d}" not in done]
+    t0 = time.perf_counter()
+    for i in tqdm(todo, desc="rendering", unit="pano", disable=not progress, file=sys.stderr):
+        name = f"render-{seed:03d}-{i:05d}"
+        scene, eye, kind = random_scene(seed * 100000 + i, skies)
+        pano = render_panorama(scene, eye, width, spp, seed=i)
+        _write_exr(out / f"{name}.exr", pano)
+        records.append({"file": f"{name}.exr", "scene": name, "source": "render",
+                        "version": "photocal-render-1", "licence": "CC0-1.0", "width": width,
+                        "height": width // 2, "kind": kind, "seed": seed * 100000 + i,
+                        "spp": spp, "sha256": "", "original": f"photocal data render --seed "
+                        f"{seed} (panorama {i})"})
+        manifest.write_text(json.dumps({"panoramas": records}, indent=1) + "\n")
+    if todo and progress:
+        dt = time.perf_counter() - t0
+        print(f"rendered {len(todo)} panoramas in {dt / 60:.1f} min "
+              f"({len(todo) / (dt / 60):.1f} per minute)", file=sys.stderr)
+    return records

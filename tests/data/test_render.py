@@ -1,0 +1,56 @@
+import json
+import math
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mitsuba")
+
+from photocal.data.render import KINDS, render_panorama, render_scenes  # noqa: E402
+
+SPLIT = {"val_scenes": 1, "test_scenes": 1}
+
+
+def test_cube_faces_stitch_back_into_the_environment():
+    """An empty scene lit by a panorama renders as that panorama (orientation, no mirror)."""
+    import cv2
+
+    from photocal.apps.insert import _mitsuba, to_mitsuba_envmap
+
+    mi = _mitsuba()
+    rng = np.random.default_rng(0)
+    pano = cv2.GaussianBlur(rng.uniform(0.1, 1.0, (64, 128, 3)).astype(np.float32), (0, 0), 2)
+    pano[:32, 96:] += 2.0  # a bright patch in the upper right: breaks every symmetry
+    scene = {"type": "scene", "integrator": {"type": "path"},
+             "env": {"type": "envmap", "bitmap": mi.Bitmap(to_mitsuba_envmap(pano))}}
+    out = render_panorama(scene, (0.0, 1.6, 0.0), width=128, spp=4)
+
+    def err(a):
+        return float(np.median(np.abs(a - pano) / (pano + 0.05)))
+
+    assert err(out) < 0.06
+    assert err(out[:, ::-1]) > 3 * err(out) and err(out[::-1]) > 3 * err(out)
+
+
+def test_render_scenes_is_resumable_and_train_only(pano_folder, tmp_path):
+    from photocal.data.build import BuildConfig, build_dataset
+
+    out = tmp_path / "rendered"
+    recs = render_scenes(out, pano_folder, n=3, width=64, spp=2, progress=False, **SPLIT)
+    assert len(recs) == 3 and all(r["source"] == "render" and r["kind"] in KINDS for r in recs)
+    stamps = {p.name: p.stat().st_mtime_ns for p in out.glob("*.exr")}
+    recs = render_scenes(out, pano_folder, n=4, width=64, spp=2, progress=False, **SPLIT)
+    assert len(recs) == 4  # one more; the first three untouched
+    assert all(stamps[n] == (out / n).stat().st_mtime_ns for n in stamps)
+    # Lit only by training-split skies: the manifest's split of the real scenes is respected.
+    cfg = BuildConfig(val_scenes=1, test_scenes=1, crops_per_panorama={"train": 2, "val": 2,
+                                                                       "test": 2},
+                      extra_crops_per_panorama=3, effective_heights=(8, 12))
+    ds = tmp_path / "ds"
+    build_dataset(pano_folder, ds, cfg, progress=False, extra=[out])
+    splits = json.loads((ds / "splits.json").read_text())
+    assert {splits[r["scene"]] for r in recs} == {"train"}
+    summary = json.loads((ds / "summary.json").read_text())
+    assert all(not s.startswith("render") for s in summary["splits"]["test"]["scenes"])
+    assert summary["splits"]["train"]["crops"] == 4 * 2 + 4 * 3
+    assert math.isfinite(summary["train_mean_camera"]["vfov_deg"])
