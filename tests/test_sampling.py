@@ -65,3 +65,13 @@ def test_reproducible_from_seed():
     a = sample_cameras(10, np.random.default_rng(5))
     b = sample_cameras(10, np.random.default_rng(5))
     assert all(np.array_equal(a[k], b[k]) for k in a)
+
+
+def test_extreme_pitch_share_puts_horizons_outside():
+    from photocal.sampling import SamplerConfig
+
+    d = sample_cameras(20000, np.random.default_rng(3), SamplerConfig(extreme_pitch_prob=0.1))
+    steep = np.abs(np.degrees(d["pitch"])) > 35
+    assert 0.08 < steep.mean() < 0.13
+    assert np.all(np.abs(d["rho"][steep]) > 0.3)
+    np.testing.assert_allclose(d["rho"], pitch_to_rho(d["pitch"], d["vfov"]), atol=1e-9)

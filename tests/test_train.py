@@ -61,3 +61,36 @@ def test_train_with_weight_averaging_and_gentler_backbone(tiny_dataset, tmp_path
     assert "ema" in ck and len(ck["optimizer"]["param_groups"]) == 2
     lrs = [g["lr"] for g in ck["optimizer"]["param_groups"]]
     assert lrs[0] == pytest.approx(0.1 * lrs[1])
+
+
+def test_perceptual_weights_favour_noticeable_errors():
+    import math
+
+    import numpy as np
+    import torch
+
+    from photocal.bins import default_bins
+    from photocal.train import perceptual_weights
+
+    bins = default_bins()
+    truth = {"vfov": math.radians(60), "pitch": 0.0, "roll": 0.0}
+    # Two samples: the network is right about the first and 15 deg off in roll on the second.
+    logits = {}
+    for head, values in (("psi", [0.0, math.radians(15)]), ("rho", [0.0, 0.0]),
+                         ("vfov", [math.radians(60)] * 2)):
+        logits[head] = torch.log(torch.as_tensor(bins[head].encode(np.array(values))) + 1e-9)
+    w = perceptual_weights(logits, [truth, truth], bins, strength=3.0)
+    assert w[0] < 1.2 and w[1] > 3.0
+
+
+def test_fine_tune_from_a_checkpoint_with_perceptual_weights(tiny_dataset, tmp_path):
+    first = tmp_path / "a"
+    base = ["pretrained=false", "input_size=64", "batch_size=4", "workers=0", "epochs=1"]
+    train(resolve_config(base, data=str(tiny_dataset), out=str(first)), progress=False)
+    cfg = resolve_config(base + [f"init={first / 'best.safetensors'}", "perceptual_weight=2"],
+                         data=str(tiny_dataset), out=str(tmp_path / "b"))
+    best = train(cfg, progress=False)
+    assert best["step"] == 6
+    with pytest.raises(ValueError, match="cannot start"):
+        train(resolve_config(base + [f"init={first / 'best.safetensors'}", "head=spatial"],
+                             data=str(tiny_dataset), out=str(tmp_path / "c")), progress=False)

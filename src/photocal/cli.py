@@ -65,6 +65,7 @@ def _cmd_data_crop(args) -> int:
 
 def _cmd_data_build(args) -> int:
     from .data.build import BuildConfig, build_dataset
+    from .sampling import SamplerConfig
 
     cfg = BuildConfig(seed=args.seed, val_scenes=args.val_scenes, test_scenes=args.test_scenes,
                       shard_size=args.shard_size,
@@ -72,7 +73,8 @@ def _cmd_data_build(args) -> int:
                                           "val": args.eval_crops_per_panorama,
                                           "test": args.eval_crops_per_panorama},
                       effective_heights=tuple(args.effective_heights),
-                      extra_crops_per_panorama=args.extra_crops_per_panorama)
+                      extra_crops_per_panorama=args.extra_crops_per_panorama,
+                      sampler=SamplerConfig(extreme_pitch_prob=args.extreme_pitch_share))
     summary = build_dataset(args.panoramas, args.out, cfg, progress=not args.quiet,
                             extra=args.extra or [])
     s = summary["splits"]
@@ -231,6 +233,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="more training-only panoramas (e.g. photocal data render); repeatable")
     b.add_argument("--extra-crops-per-panorama", type=int, default=0,
                    help="training crops per extra panorama (default: as for real ones)")
+    b.add_argument("--extreme-pitch-share", type=float, default=0.0,
+                   help="share of cameras pitched 35-85 deg up or down, beyond Table 1 (0)")
     b.add_argument("--export-test", metavar="DIR",
                    help="also export the test split as a labelled folder of unsquashed crops")
     b.add_argument("-q", "--quiet", action="store_true")

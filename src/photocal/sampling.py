@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .camera import rho_to_pitch
+from .camera import pitch_to_rho, rho_to_pitch
 
 __all__ = ["CameraSample", "SamplerConfig", "sample_cameras", "iter_cameras", "focal_mm_to_vfov",
            "vfov_to_focal_mm"]
@@ -48,6 +48,10 @@ class SamplerConfig:
     aspects: tuple[float, ...] = (1.0, 5 / 4, 4 / 3, 3 / 2, 16 / 9)
     aspect_probs: tuple[float, ...] = (0.1, 0.1, 0.6, 0.1, 0.1)
     portrait_prob: float = 0.2
+    # Beyond Table 1: a share of cameras pitched far up or down (|pitch| uniform in the range,
+    # radians), whose horizon lies outside the image, so the network learns to say so.
+    extreme_pitch_prob: float = 0.0
+    extreme_pitch_range: tuple[float, float] = (0.61, 1.48)  # 35 to 85 degrees
 
 
 @dataclass(frozen=True)
@@ -77,6 +81,12 @@ def sample_cameras(n: int, rng: np.random.Generator, config: SamplerConfig | Non
     portrait = rng.random(n) < c.portrait_prob
     aspect = np.where(portrait, 1.0 / aspect, aspect)
     pitch = rho_to_pitch(rho, vfov)
+    if c.extreme_pitch_prob > 0:
+        extreme = rng.random(n) < c.extreme_pitch_prob
+        lo, hi = c.extreme_pitch_range
+        steep = rng.uniform(lo, hi, n) * rng.choice((-1.0, 1.0), n)
+        pitch = np.where(extreme, steep, pitch)
+        rho = np.where(extreme, pitch_to_rho(pitch, vfov), rho)
     return {
         "vfov": vfov,
         "pitch": pitch,
