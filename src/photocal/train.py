@@ -86,11 +86,14 @@ def perceptual_weights(logits, labels, bins, strength: float) -> torch.Tensor:
     from .camera import rho_to_pitch
     from .perceptual import perceptual_sensitivity
 
-    probs = {k: torch.softmax(logits[k].float(), -1).numpy() for k in HEADS}
-    est = decode_distributions(probs, bins)
+    # Expectations only, in torch: the full decoding's Monte Carlo spread is too slow per step,
+    # and numpy's BLAS threads would spin against torch's (measured: 1.5 -> 7 s a step).
+    est = {k: (torch.softmax(logits[k].float(), -1)
+               * torch.as_tensor(bins[k].centers, dtype=torch.float32)).sum(-1).numpy()
+           .astype(float) for k in HEADS}
     est_pitch = rho_to_pitch(est["rho"], est["vfov"])
     truth = np.degrees([[x[k] for x in labels] for k in ("vfov", "pitch", "roll")])
-    guess = np.degrees([est["vfov"], est_pitch, est["roll"]])
+    guess = np.degrees([est["vfov"], est_pitch, est["psi"]])
     s = perceptual_sensitivity(truth, np.clip(guess, [[1], [-89], [-180]], [[179], [89], [180]]))
     return torch.as_tensor(1.0 + strength * np.atleast_1d(s) / 100.0, dtype=torch.float32)
 

@@ -27,7 +27,7 @@ import os
 import sys
 import tarfile
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -173,9 +173,12 @@ def _shard_plan(records, split_of, cfg: BuildConfig) -> dict[str, list[list[tupl
 
 
 def _write_shard(path: Path, items, records, panos: _PanoramaCache, cfg: BuildConfig, seed_key,
-                 stats) -> int:
+                 stats, train: bool = True) -> int:
     rng = np.random.default_rng(seed_key)
-    cameras = iter_cameras(rng, cfg.sampler)
+    # Steep cameras beyond Table 1 are a training device: validation and test stay Table 1,
+    # comparable across builds.
+    sampler = cfg.sampler if train else replace(cfg.sampler, extreme_pitch_prob=0.0)
+    cameras = iter_cameras(rng, sampler)
     tmp = path.with_suffix(".tmp")
     with tarfile.open(tmp, "w") as tar:
         for n, (ri, k) in enumerate(items):
@@ -240,7 +243,8 @@ def build_dataset(panoramas: str | Path, out: str | Path, cfg: BuildConfig | Non
                 bar.update(len(items))
                 continue
             made += _write_shard(path, items, records, panos, cfg,
-                                 [cfg.seed, SPLITS.index(split), k], stats)
+                                 [cfg.seed, SPLITS.index(split), k], stats,
+                                 train=split == "train")
             bar.update(len(items))
     bar.close()
     elapsed = time.perf_counter() - t0
