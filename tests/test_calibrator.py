@@ -144,3 +144,19 @@ def test_mirror_averaging_makes_a_mirrored_photo_the_mirrored_camera(calib, crop
     plain = Calibrator.load(flip_tta=False, refine=False)
     c, d = plain.calibrate(img), plain.calibrate(mirrored)
     assert abs(d.roll + c.roll) > 2e-3  # without it the network alone is not symmetric
+
+
+def test_steep_cameras_get_a_low_confidence_warning(calib):
+    """The network never saw cameras pitched far down: it must not answer silently."""
+    from photocal.data.augment import display_encode
+    from photocal.panorama import crop_from_panorama, load_panorama
+
+    pano = load_panorama(FIXTURE)
+    flagged = 0
+    for yaw in range(0, 360, 60):
+        cam = Camera.from_vfov(320, 240, math.radians(40), math.radians(-70), 0.0)
+        img = (np.clip(display_encode(crop_from_panorama(pano, cam, math.radians(yaw)) * 0.6),
+                       0, 1) * 255).astype(np.uint8)
+        est = calib.calibrate(img, refine=False)
+        flagged += est.pitch is None or any("low confidence" in w for w in est.warnings)
+    assert flagged >= 4  # measured: 5 of 6

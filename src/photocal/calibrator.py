@@ -25,6 +25,9 @@ from .model import HEADS, load_checkpoint
 
 __all__ = ["Calibrator", "CameraEstimate", "default_model_path", "example_photo_path"]
 
+# The network's (calibrated) pitch sigma above which the pitch is flagged: crops pitched 45-75 deg
+# up or down give 10-14 deg, held-out Table 1 crops a median of 6.8 deg (90th percentile 11).
+LOW_CONFIDENCE_PITCH_STD = math.radians(11.5)
 REFINE_HEIGHT = 480  # pixels of height the line refinement decodes (JPEG draft)
 WIDE_VFOV = math.radians(95.0)
 
@@ -238,6 +241,10 @@ class Calibrator:
                 prior, source = exif_v, "exif"
             est = self._estimate(p, w, h, prior, source, path, notes)
             self._scale_std(est, "network")
+            if est.pitch_std is not None and est.pitch_std > LOW_CONFIDENCE_PITCH_STD:
+                est.warnings.append(
+                    f"low confidence in pitch (±{math.degrees(est.pitch_std):.0f}°): the camera "
+                    "may point far up or down, beyond what the horizon model can express")
             if roll is not None:
                 est.roll, est.roll_std = float(roll), 0.0
             if pitch is not None:

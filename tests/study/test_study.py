@@ -174,6 +174,8 @@ def test_end_to_end_in_headless_chromium(pairs_dir, tmp_path):
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
     from selenium.webdriver.common.by import By
+    from selenium.webdriver.support import expected_conditions as ec
+    from selenium.webdriver.support.ui import WebDriverWait
 
     from photocal.study.app import create_app
 
@@ -195,7 +197,8 @@ def test_end_to_end_in_headless_chromium(pairs_dir, tmp_path):
         browser.get(f"http://127.0.0.1:{port}/")
         browser.find_element(By.ID, "participant").send_keys("browser-1")
         browser.find_element(By.ID, "start").click()
-        assert "/batch/" in browser.current_url
+        wait = WebDriverWait(browser, 20)
+        wait.until(ec.url_contains("/batch/"))
         imgs = browser.find_elements(By.TAG_NAME, "img")
         assert len(imgs) == 40
         assert all(browser.execute_script("return arguments[0].naturalWidth", i) == W
@@ -205,11 +208,12 @@ def test_end_to_end_in_headless_chromium(pairs_dir, tmp_path):
         for k, choice in _answers(store, batch).items():  # an attentive participant
             browser.find_element(By.ID, f"{k}{choice}").click()
         browser.find_element(By.ID, "submit").click()
-        assert browser.find_element(By.ID, "done").is_displayed()
+        assert wait.until(ec.visibility_of_element_located((By.ID, "done")))
         s = store.stats()
         assert s["votes"] == 20 and s["accepted_votes"] == 20 and s["blocked"] == 0
         browser.find_element(By.ID, "next").click()  # the next batch comes up
-        assert "/batch/" in browser.current_url and browser.current_url.rsplit("/", 1)[1] != batch
+        wait.until(lambda b: "/batch/" in b.current_url and b.current_url.rsplit("/", 1)[1]
+                   != batch)
     finally:
         browser.quit()
         server.should_exit = True
