@@ -55,7 +55,7 @@ def main() -> None:
         return float(np.median(times))
 
     t = time.perf_counter()
-    calib = Calibrator.load(args.model)
+    calib = Calibrator.load(args.model, refine=False)
     load_s = time.perf_counter() - t
     load_s = min(load_s, _median_time(lambda: Calibrator.load(args.model), 5))
     rng = np.random.default_rng(0)
@@ -67,10 +67,23 @@ def main() -> None:
     lat = _median_time(lambda: calib.calibrate(photo), 50)
     rows.append(("latency, batch 1, 1 thread (with mirror averaging)",
                  f"{lat * 1000:.1f} ms / image"))
-    plain = Calibrator(calib.model, calib.bins, calib.preprocess, flip_tta=False)
+    plain = Calibrator(calib.model, calib.bins, calib.preprocess, flip_tta=False, refine=False)
     lat1 = _median_time(lambda: plain.calibrate(photo), 50)
     rows.append(("latency, batch 1, 1 thread, network alone (no mirror)",
                  f"{lat1 * 1000:.1f} ms / image"))
+    # The default pipeline on a photo with lines (the bundled example, 640x480): the network
+    # with mirror averaging, then the line refinement.
+    import cv2
+
+    from photocal.calibrator import example_photo_path
+    from photocal.imageio import read_rgb
+
+    lines = cv2.resize(read_rgb(example_photo_path()), (640, 480), interpolation=cv2.INTER_AREA)
+    full = Calibrator.load(args.model)
+    full.calibrate(lines)
+    lat2 = _median_time(lambda: full.calibrate(lines), 30)
+    rows.append(("latency, batch 1, 1 thread, default pipeline with line refinement "
+                 "(640x480 photo with lines)", f"{lat2 * 1000:.1f} ms / image"))
     batch = [photo] * 32
     for threads in (1, 2):
         torch.set_num_threads(threads)

@@ -25,6 +25,7 @@ from photocal.imageio import read_rgb
 
 KEYS = ("roll", "pitch", "vfov")
 MIN_FIT = 200
+MIN_FIT_FLOOR = 50  # one additive floor is steadier than a scale on few images
 
 
 def collect(calib: Calibrator, folder: Path) -> dict:
@@ -39,8 +40,25 @@ def collect(calib: Calibrator, folder: Path) -> dict:
             sd = getattr(est, f"{k}_std")
             err = math.degrees(getattr(est, k)) - lab[f"{k}_deg"]
             if sd and sd > 0:
-                out[src][k].append(err / math.degrees(sd))
+                out[src][k].append((err, math.degrees(sd)))
     return out
+
+
+def zs(pairs, floor: float = 0.0) -> np.ndarray:
+    """|error| / sigma, the sigma widened by a floor (degrees) in quadrature."""
+    a = np.asarray(pairs, float).reshape(-1, 2)
+    return np.abs(a[:, 0]) / np.hypot(a[:, 1], floor)
+
+
+def fit_floor(pairs) -> float:
+    """The floor (degrees) that makes +-1 sigma cover 68.3 % of ``pairs`` (0 if already)."""
+    if len(pairs) < MIN_FIT_FLOOR or (zs(pairs) <= 1).mean() >= 0.6827:
+        return 0.0
+    lo, hi = 0.0, 30.0
+    for _ in range(40):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if (zs(pairs, mid) <= 1).mean() < 0.6827 else (lo, mid)
+    return hi
 
 
 def coverage(z, scale=1.0) -> float:
@@ -61,29 +79,38 @@ def main() -> None:
 
     def fitted(z):
         # A scale from fewer than MIN_FIT images would be noise: keep those sigmas as they are.
-        return {k: float(np.quantile(np.abs(z[k]), 0.6827)) if len(z[k]) >= MIN_FIT else 1.0
+        return {k: float(np.quantile(zs(z[k]), 0.6827)) if len(z[k]) >= MIN_FIT else 1.0
                 for k in KEYS}
 
     # The network's sigmas first; the refinement's prior is the scaled network, so its own
     # posterior sigmas are fitted in a second pass with the network's scales applied.
-    calib.std_scale = {}
+    calib.std_scale, calib.std_floor = {}, {}
     network = fitted(collect(calib, args.fit)["network"])
     calib.std_scale = {"network": network}
     second = collect(calib, args.fit)["refined"]
     refined = fitted(second)
-    print(f"fitted on {args.fit}: {len(second['roll'])} refined images")
+    # The lines' posterior sigma misses systematic errors (lens, imperfect lines): a floor
+    # added in quadrature, fitted on the validation images the refinement changed.
+    floors = {k: fit_floor(second[k]) for k in KEYS}
+    print(f"fitted on {args.fit}: {len(second['roll'])} refined images; floors (deg) {floors}")
     scales = {"network": network, "refined": refined}
     calib.std_scale = {"network": network}  # test coverage before (refined unscaled) ...
+    calib.std_floor = {}
     test = collect(calib, args.test)
-    result = {"scales": scales, "test": {}}
+    result = {"scales": scales, "refined_floor_deg": floors, "test": {}}
     print("| source | parameter | n (test) | ±1σ coverage before | after |")
     print("|---|---|---|---|---|")
     for s in scales:
         for k in KEYS:
             # The network's sigmas were reported already scaled, the refinement's not yet.
-            z = np.asarray(test[s][k]) * (scales[s][k] if s == "network" else 1.0)
-            before, after = coverage(z), coverage(z, scales[s][k])
-            test[s][k] = z / scales[s][k]  # for the plot: after scaling
+            z = zs(test[s][k]) * (scales[s][k] if s == "network" else 1.0)
+            before = coverage(z)
+            if s == "refined":
+                after_z = zs(test[s][k], floors[k]) / scales[s][k]
+            else:
+                after_z = z / scales[s][k]
+            after = coverage(after_z)
+            test[s][k] = after_z  # for the plot: after calibration
             result["test"][f"{s}_{k}"] = {"n": len(test[s][k]), "before": before,
                                           "after": after}
             print(f"| {s} | {k} | {len(test[s][k])} | {before:.1f} % | {after:.1f} % |")
@@ -94,14 +121,14 @@ def main() -> None:
         import matplotlib.pyplot as plt
         from scipy.stats import norm
 
-        zs = np.linspace(0.1, 3, 30)
+        grid = np.linspace(0.1, 3, 30)
         fig, ax = plt.subplots(figsize=(5, 5))
-        ax.plot(2 * norm.cdf(zs) - 1, 2 * norm.cdf(zs) - 1, "k--", lw=0.8, label="ideal")
+        ax.plot(2 * norm.cdf(grid) - 1, 2 * norm.cdf(grid) - 1, "k--", lw=0.8, label="ideal")
         for s in scales:
             for k in KEYS:
                 z = np.abs(test[s][k])
                 if len(z):
-                    ax.plot(2 * norm.cdf(zs) - 1, [(z <= q).mean() for q in zs],
+                    ax.plot(2 * norm.cdf(grid) - 1, [(z <= q).mean() for q in grid],
                             label=f"{s} {k} (n={len(z)})")
         ax.set_xlabel("expected share within ±z sigma (Gaussian)")
         ax.set_ylabel("observed share on the test scenes")
@@ -117,6 +144,7 @@ def main() -> None:
             meta, tensors = f.metadata(), {k: f.get_tensor(k) for k in f.keys()}
         info = json.loads(meta["info"])
         info["uncertainty_scale"] = scales
+        info["uncertainty_floor_deg"] = {"refined": floors}
         meta["info"] = json.dumps(info)
         save_file(tensors, str(args.write_model), metadata=meta)
         print(f"scales written into {args.write_model}")

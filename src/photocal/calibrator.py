@@ -148,6 +148,8 @@ class Calibrator:
         # Per-source, per-parameter factors making +-1 sigma hold the truth 68 % of the time
         # (fitted on validation scenes by benchmarks/uncertainty.py, stored in the checkpoint).
         self.std_scale = (info or {}).get("uncertainty_scale", {})
+        # Degrees added in quadrature to the refinement's posterior sigma (same benchmark).
+        self.std_floor = (info or {}).get("uncertainty_floor_deg", {}).get("refined", {})
         psi = bins["psi"].edges
         if flip_tta and not np.allclose(psi, -psi[::-1]):
             raise ValueError("mirror averaging needs slope bins symmetric about zero")
@@ -274,6 +276,10 @@ class Calibrator:
             est.roll_std, est.pitch_std, est.vfov_std = r.roll_std, r.pitch_std, r.vfov_std
             est.refined = True
             self._scale_std(est, "refined")
+            for k, floor in self.std_floor.items():
+                sd = getattr(est, f"{k}_std")
+                if sd:  # a given (fixed) parameter keeps its zero
+                    setattr(est, f"{k}_std", math.hypot(sd, math.radians(floor)))
             if r.n_horizontal and not fixed_vfov and est.vfov_source == "network":
                 est.vfov_source = "lines"
 

@@ -32,7 +32,7 @@ from .lines import _homogeneous_lines, _normalise, _ransac_vp, _residuals, detec
 
 __all__ = ["refine_camera", "Refinement", "MIN_VERTICAL_LENGTH"]
 
-WORK_SIDE = 640  # long side, pixels, at which segments are detected
+WORK_SIDE = 512  # long side, pixels, at which segments are detected
 MIN_VERTICAL_LENGTH = 0.5  # total length of vertical segments, in image diagonals
 LINE_SIGMA = math.sin(math.radians(1.0))  # Cauchy scale of the angular residuals
 ASSIGN_DEG = 4.0  # a segment within this angle of a vanishing point belongs to it
@@ -88,7 +88,7 @@ def _residual_vector(theta, seg_v, seg_h, mu, sigma):
     return lines, prior
 
 
-def _fit(theta, seg_v, w_v, seg_h, w_h, mu, sigma, iters=8):
+def _fit(theta, seg_v, w_v, seg_h, w_h, mu, sigma, iters=6):
     """IRLS Gauss-Newton with a numerical Jacobian; returns (theta, covariance)."""
     theta = np.array(theta, float)
     weights = np.concatenate([w_v, *w_h]) if (len(w_v) or w_h) else np.zeros(0)
