@@ -242,11 +242,6 @@ class Calibrator:
             elif use_exif and exif_v is not None:
                 prior, source = exif_v, "exif"
             est = self._estimate(p, w, h, prior, source, path, notes)
-            self._scale_std(est, "network")
-            if est.pitch_std is not None and est.pitch_std > LOW_CONFIDENCE_PITCH_STD:
-                est.warnings.append(
-                    f"low confidence in pitch (±{math.degrees(est.pitch_std):.0f}°): the camera "
-                    "may point far up or down, beyond what the horizon model can express")
             if roll is not None:
                 est.roll, est.roll_std = float(roll), 0.0
             if pitch is not None:
@@ -306,10 +301,16 @@ class Calibrator:
         if not 1 / 2.4 <= aspect <= 2.4:
             warnings.append(f"unusual aspect ratio {aspect:.2f}: the photo looks cropped or "
                             "stitched, so its principal point may not be at the centre")
-        return CameraEstimate(
+        est = CameraEstimate(
             width=w, height=h, vfov=vfov, pitch=pitch, roll=float(d["roll"][0]),
             vfov_std=0.0 if prior is not None else float(d["vfov_std"][0]),
             pitch_std=pitch_std, roll_std=float(d["roll_std"][0]), rho=float(d["rho"][0]),
             warnings=warnings, distributions={k: v[0] for k, v in probs.items()}, path=path,
             vfov_source=source)
+        self._scale_std(est, "network")
+        if est.pitch_std is not None and est.pitch_std > LOW_CONFIDENCE_PITCH_STD:
+            warnings.append(f"low confidence in pitch (±{math.degrees(est.pitch_std):.0f}°): the "
+                            "camera may point far up or down, beyond what the horizon model can "
+                            "express")
+        return est
 

@@ -48,9 +48,9 @@ def _cmd_insert(args) -> int:
 
         envmap, hdr = read_image_file(args.envmap)
         if not hdr:
-            from .insert import srgb_to_linear
+            from ..data.augment import display_decode
 
-            envmap = srgb_to_linear(envmap)
+            envmap = display_decode(envmap)
     res = insert_object(image, cam, args.at, mesh, camera_height=args.camera_height,
                         yaw_deg=args.yaw_deg, envmap=envmap,
                         envmap_yaw=math.radians(args.envmap_yaw_deg), spp=args.spp)

@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 from ..camera import Camera
-from ..data.augment import display_encode
+from ..data.augment import display_decode, display_encode
 
 __all__ = ["insert_object", "object_mask", "InsertResult", "ground_point", "default_sky",
            "to_mitsuba_envmap"]
@@ -43,11 +43,6 @@ def _mitsuba():
         mi.set_variant("scalar_rgb")
         mi.set_log_level(mi.LogLevel.Error)
     return mi
-
-
-def srgb_to_linear(x: np.ndarray) -> np.ndarray:
-    x = np.asarray(x, np.float32)
-    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
 
 
 def ground_point(camera: Camera, x: float, y: float, camera_height: float) -> np.ndarray:
@@ -178,7 +173,7 @@ def insert_object(image: np.ndarray, camera: Camera, at: tuple[float, float], me
     p = ground_point(camera, float(at[0]), float(at[1]), camera_height)
     env = to_mitsuba_envmap(default_sky() if envmap is None else envmap, envmap_yaw)
 
-    photo = srgb_to_linear(image.astype(np.float32) / 255.0)
+    photo = display_decode(image.astype(np.float32) / 255.0)
     size = float(np.max(mesh.extents))
     # Ground colour for the light the plane bounces onto the object: the photo around the point.
     r = max(2, int(0.02 * h))

@@ -17,6 +17,7 @@ import csv
 import html
 import io
 import json
+import random
 import re
 import secrets
 import sqlite3
@@ -67,7 +68,7 @@ class StudyStore:
             raise ValueError(f"a study needs at least {BATCH_SIZE - SENTINELS_PER_BATCH} pairs "
                              f"and {SENTINELS_PER_BATCH} sentinels, got {len(self.regular)} and "
                              f"{len(self.sentinels)}")
-        self._rng = secrets.SystemRandom() if seed is None else __import__("random").Random(seed)
+        self._rng = secrets.SystemRandom() if seed is None else random.Random(seed)
         with self._connect() as c:
             c.executescript(SCHEMA)
 

@@ -93,9 +93,9 @@ def _bbox(mask: np.ndarray) -> dict:
             "centre_x": float(xs.mean() + 0.5), "height_px": float(ys.max() + 1 - ys.min())}
 
 
-def _make_pair(i: int, record: dict, folder: Path, out: Path, cfg: PairConfig) -> dict:
+def _make_pair(i: int, record: dict, folder: Path, out: Path, cfg: PairConfig,
+               meshes_by_name: dict) -> dict:
     from ..apps.insert import ground_point, insert_object
-    from ..apps.meshes import load_mesh
     from ..imageio import read_rgb, write_image
 
     rng = np.random.default_rng([cfg.seed, i])
@@ -116,7 +116,7 @@ def _make_pair(i: int, record: dict, folder: Path, out: Path, cfg: PairConfig) -
             which.append(next(p for p in params if p not in which))
     cam_t = Camera.from_vfov(w, h, *(math.radians(a) for a in truth))
     names = [str(rng.choice(list(cfg.objects))) for _ in range(cfg.objects_per_image)]
-    meshes = [load_mesh(n) for n in names]
+    meshes = [meshes_by_name[n].copy() for n in names]
     c = np.array([0.0, cfg.camera_height, 0.0])
     best = (None, [])
     for _ in range(50):
@@ -190,8 +190,8 @@ def make_pairs(folder: str | Path, out: str | Path, cfg: PairConfig | None = Non
     records = load_labels(folder, ignore=out)
     from ..apps.meshes import load_mesh
 
-    for name in cfg.objects:  # a mesh that is not at hand fails here, not in pair 37
-        load_mesh(name)
+    # Loaded once (a mesh that is not at hand fails here, not in pair 37).
+    meshes_by_name = {name: load_mesh(name) for name in cfg.objects}
     out.mkdir(parents=True, exist_ok=True)
     cfg_path = out / "config.json"
     if cfg_path.exists() and json.loads(cfg_path.read_text()) != cfg.to_json():
@@ -216,7 +216,7 @@ def make_pairs(folder: str | Path, out: str | Path, cfg: PairConfig | None = Non
             for attempt in range(10):  # a photo without ground in view: draw another photo
                 pick = np.random.default_rng([cfg.seed, i, 1, attempt]).integers(len(records))
                 try:
-                    d = _make_pair(i, records[int(pick)], folder, out, cfg)
+                    d = _make_pair(i, records[int(pick)], folder, out, cfg, meshes_by_name)
                     break
                 except ValueError as exc:
                     errors.append(str(exc))
