@@ -94,3 +94,17 @@ def test_fine_tune_from_a_checkpoint_with_perceptual_weights(tiny_dataset, tmp_p
     with pytest.raises(ValueError, match="cannot start"):
         train(resolve_config(base + [f"init={first / 'best.safetensors'}", "head=spatial"],
                              data=str(tiny_dataset), out=str(tmp_path / "c")), progress=False)
+
+
+def test_max_steps_stops_an_equal_step_comparison(tiny_dataset, tmp_path):
+    base = ["pretrained=false", "input_size=64", "batch_size=4", "workers=0", "epochs=3",
+            "val_every=2"]
+    run = tmp_path / "run"
+    train(resolve_config(base + ["max_steps=4"], data=str(tiny_dataset), out=str(run)),
+          progress=False)
+    steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [2, 4]  # validated at the last step, then stopped mid-epoch
+    # Rerunning with the same limit does nothing more.
+    train(resolve_config(base + ["max_steps=4"], data=str(tiny_dataset), out=str(run)),
+          progress=False)
+    assert len((run / "metrics.jsonl").read_text().splitlines()) == 2

@@ -54,6 +54,7 @@ class TrainConfig:
     threads: int = 0  # torch threads; 0 = torch's default
     seed: int = 0
     max_minutes: float = 0.0  # stop (resumably) after this long; 0 = no limit
+    max_steps: int = 0  # stop after this many steps (equal-step comparisons); 0 = no limit
     init: str = ""  # start from this checkpoint's weights (fine-tuning)
     # > 0: weight each sample's loss by 1 + w * (perceptual sensitivity of its current error) / 100
     perceptual_weight: float = 0.0
@@ -230,6 +231,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     seconds_at_start = state["seconds"]
     stop = False
     while state["epoch"] < cfg.epochs and not stop:
+        if cfg.max_steps and state["step"] >= cfg.max_steps:
+            break
         if state["bad_validations"] >= cfg.patience:
             print(f"early stop: {cfg.patience} validations without improvement", file=sys.stderr)
             break
@@ -261,6 +264,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
                 validate()
                 if state["bad_validations"] >= cfg.patience:
                     stop = True
+            if cfg.max_steps and state["step"] >= cfg.max_steps:
+                stop = True
             if state["step"] % cfg.checkpoint_every == 0 or stop:
                 save_last()
             if cfg.max_minutes and (time.perf_counter() - t_start) / 60 > cfg.max_minutes:

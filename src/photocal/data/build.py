@@ -58,7 +58,8 @@ class BuildConfig:
     max_abs_roll: float = math.pi / 2
     rho_limit: float = 1.6  # labels beyond are clipped and marked saturated
     # Training crops per panorama of the extra (e.g. rendered) folders; 0 = as for real ones.
-    extra_crops_per_panorama: int = 0
+    # A list gives one count per extra folder, in order (the last one for any further folder).
+    extra_crops_per_panorama: int | list[int] = 0
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
 
     def to_json(self) -> dict:
@@ -159,8 +160,11 @@ def _shard_plan(records, split_of, cfg: BuildConfig) -> dict[str, list[list[tupl
     plan = {}
     for split in SPLITS:
         def count(r, split=split):
-            if r.get("extra") and cfg.extra_crops_per_panorama:
-                return cfg.extra_crops_per_panorama
+            n = cfg.extra_crops_per_panorama
+            if r.get("extra") and isinstance(n, list | tuple):
+                n = n[min(r.get("extra_folder", 0), len(n) - 1)]
+            if r.get("extra") and n:
+                return int(n)
             return int(cfg.crops_per_panorama[split])
 
         items = [(i, k) for i, r in enumerate(records) if split_of[r["scene"]] == split
@@ -210,15 +214,17 @@ def build_dataset(panoramas: str | Path, out: str | Path, cfg: BuildConfig | Non
         if not (panoramas / r["file"]).exists():
             raise ValueError(f"{panoramas / r['file']}: listed in the manifest but missing")
     split_of = assign_splits(records, cfg.val_scenes, cfg.test_scenes, cfg.seed)
-    for folder in map(Path, extra):
+    real_scenes = set(split_of)
+    for k, folder in enumerate(map(Path, extra)):
         more = read_manifest(folder)
         for r in more:
             path = (folder / r["file"]).resolve()
             if not path.exists():
                 raise ValueError(f"{path}: listed in the manifest but missing")
-            if r["scene"] in split_of:
+            if r["scene"] in real_scenes:
                 raise ValueError(f"{folder}: scene {r['scene']} is already in the dataset")
-            records.append({**r, "file": str(path), "extra": True})
+            records.append({**r, "file": str(path), "extra": True,
+                            **({"extra_folder": k} if k else {})})
             split_of[r["scene"]] = "train"
     out.mkdir(parents=True, exist_ok=True)
     config = {"build": cfg.to_json(), "panoramas": records}

@@ -6,8 +6,14 @@
 - PyPI ``open3d==0.20.0``: 9 HDR skybox cubemaps (KTX1, R11G11B10F, 256^2 faces; the gradient
   ``default_skybox`` is left out), resampled to 1024x512 equirectangular.
 
-34 files, 33 distinct scenes. ``fetch_panoramas`` is idempotent: files whose checksum matches the
-manifest are not fetched again.
+34 files, 33 distinct scenes: the default sources. One more, asked for by name:
+
+- Debian ``stellarium-data``: 6 real 360-degree ground photographs (Stellarium landscapes,
+  GPL-2.0-or-later) whose transparent skies are filled with real HDR skies of the training split
+  (``data/stellarium.py``); each landscape twice, under two skies, as one scene.
+
+``fetch_panoramas`` is idempotent: files whose checksum matches the manifest are not fetched
+again.
 """
 
 from __future__ import annotations
@@ -38,8 +44,22 @@ PMNDRS_SCENES = ["apartment", "bridge", "city", "dawn", "esplanade", "forest", "
                  "workshop"]
 OPEN3D_SCENES = ["brightday", "crossroads", "hall", "konzerthaus", "nightlights", "park2", "park",
                  "pillars", "streetlamp"]
+# Stellarium landscapes that are photographs of real places with a ground plane ("moon" is
+# left out: its ground has a hole; "trees" is a 512-px fisheye, under 1 px per degree).
+STELLARIUM_SCENES = ["garching", "grossmugl", "guereins", "hurricane", "mars", "ocean"]
+# Real skies for them, all from the training split, two per landscape.
+STELLARIUM_SKIES = ["blender-sunrise", "pmndrs-park", "blender-night", "pmndrs-venice"]
 # Files of one scene published twice; they share the scene id so no split holds both.
 SAME_SCENE = {"pmndrs-sunrise": "blender-sunrise"}
+SAME_SCENE.update({f"stellarium-{n}-{sky}": f"stellarium-{n}" for n in STELLARIUM_SCENES
+                   for sky in STELLARIUM_SKIES})
+
+
+def _stellarium_files() -> list[tuple[str, str]]:
+    """(landscape, sky) of every Stellarium file: each landscape under two different skies."""
+    k = len(STELLARIUM_SKIES)
+    return [(n, STELLARIUM_SKIES[(2 * i + j) % k]) for i, n in enumerate(STELLARIUM_SCENES)
+            for j in range(2)]
 
 
 @dataclass
@@ -204,10 +224,40 @@ def _open3d(cache: Path):
                lambda m=member: decode(m))
 
 
-SOURCES = {"blender": _blender, "pmndrs": _pmndrs, "open3d": _open3d}
+def _stellarium(cache: Path):
+    from .stellarium import composite_sky, landscape_rgba, native_width, read_landscape_ini
+
+    deb = _download(cache, "stellarium-data_*.deb", ["apt-get", "download", "stellarium-data"])
+    version = deb.name.split("_")[1]
+    root = cache / "stellarium-data"
+    landscapes = root / "usr/share/stellarium/landscapes"
+    if not landscapes.exists():
+        _run(["dpkg-deb", "-x", str(deb), str(root)], cache)
+    skies = {fid: load for fid, *_, load in list(_blender(cache)) + list(_pmndrs(cache))}
+
+    def load(name: str, sky: str, yaw: float) -> np.ndarray:
+        folder = landscapes / name
+        return composite_sky(landscape_rgba(folder, native_width(folder)), skies[sky](), yaw)
+
+    for i, (name, sky) in enumerate(_stellarium_files()):
+        author = read_landscape_ini(landscapes / name / "landscape.ini").get("author", "?")
+        yield (f"stellarium-{name}-{sky}", "debian:stellarium-data", version,
+               f"GPL-2.0-or-later (Stellarium landscape by {author}); sky: {sky}, CC0-1.0",
+               str((landscapes / name).relative_to(root)),
+               lambda n=name, s=sky, y=2.0 * math.pi * i / 12: load(n, s, y))
 
 
-def fetch_panoramas(folder: str | Path, sources=tuple(SOURCES), cache: str | Path | None = None,
+SOURCES = {"blender": _blender, "pmndrs": _pmndrs, "open3d": _open3d, "stellarium": _stellarium}
+DEFAULT_SOURCES = ("blender", "pmndrs", "open3d")
+SOURCE_FILES = {
+    "blender": [f"blender-{n}" for n in BLENDER_SCENES],
+    "pmndrs": [f"pmndrs-{n}" for n in PMNDRS_SCENES],
+    "open3d": [f"open3d-{n}" for n in OPEN3D_SCENES],
+    "stellarium": [f"stellarium-{n}-{sky}" for n, sky in _stellarium_files()],
+}
+
+
+def fetch_panoramas(folder: str | Path, sources=DEFAULT_SOURCES, cache: str | Path | None = None,
                     progress: bool = True) -> list[dict]:
     """Fetch and decode the training panoramas into ``folder`` as EXR, with a manifest.
 
@@ -224,14 +274,14 @@ def fetch_panoramas(folder: str | Path, sources=tuple(SOURCES), cache: str | Pat
     old = {}
     if manifest_path.exists():
         old = {r["file"]: r for r in json.loads(manifest_path.read_text())["panoramas"]}
+    unknown = [s for s in sources if s not in SOURCES]
+    if unknown:
+        raise ValueError(f"unknown panorama source {unknown[0]!r} (known: {', '.join(SOURCES)})")
     records = []
-    expected = {"blender": len(BLENDER_SCENES), "pmndrs": len(PMNDRS_SCENES),
-                "open3d": len(OPEN3D_SCENES)}
-    bar = tqdm(total=sum(expected[s] for s in sources), desc="panoramas", unit="pano",
+    bar = tqdm(total=sum(len(SOURCE_FILES[s]) for s in sources), desc="panoramas", unit="pano",
                disable=not progress, file=sys.stderr)
     for source in sources:
-        ids = {"blender": BLENDER_SCENES, "pmndrs": PMNDRS_SCENES, "open3d": OPEN3D_SCENES}[source]
-        done = [f"{source}-{n}.exr" for n in ids]
+        done = [f"{fid}.exr" for fid in SOURCE_FILES[source]]
         if all(f in old and (folder / f).exists() and _sha256(folder / f) == old[f]["sha256"]
                for f in done):
             records += [old[f] for f in done]
@@ -252,5 +302,8 @@ def fetch_panoramas(folder: str | Path, sources=tuple(SOURCES), cache: str | Pat
                 sha256=_sha256(out), original=original)))
             bar.update(1)
     bar.close()
+    # Files of sources not asked for this time stay listed.
+    fetched = {r["file"] for r in records}
+    records += [r for f, r in old.items() if f not in fetched and (folder / f).exists()]
     manifest_path.write_text(json.dumps({"panoramas": records}, indent=1) + "\n")
     return records
