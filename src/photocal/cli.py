@@ -220,7 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--cache", help="folder for the downloaded packages (default DIR/.downloads)")
     f.add_argument("--sources", type=_source_list, default=("blender", "pmndrs", "open3d"),
                    help="comma-separated: blender, pmndrs, open3d (the default, the 33 scenes "
-                        "the shipped model's splits come from) and stellarium (6 more real "
+                        "the shipped model's splits come from) and stellarium (5 more real "
                         "scenes: fetch them into their own folder and add it with "
                         "'data build --extra')")
     f.add_argument("-q", "--quiet", action="store_true")

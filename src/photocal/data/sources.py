@@ -8,7 +8,7 @@
 
 34 files, 33 distinct scenes: the default sources. One more, asked for by name:
 
-- Debian ``stellarium-data``: 6 real 360-degree ground photographs (Stellarium landscapes,
+- Debian ``stellarium-data``: 5 real 360-degree ground photographs (Stellarium landscapes,
   GPL-2.0-or-later) whose transparent skies are filled with real HDR skies of the training split
   (``data/stellarium.py``); each landscape twice, under two skies, as one scene.
 
@@ -45,8 +45,9 @@ PMNDRS_SCENES = ["apartment", "bridge", "city", "dawn", "esplanade", "forest", "
 OPEN3D_SCENES = ["brightday", "crossroads", "hall", "konzerthaus", "nightlights", "park2", "park",
                  "pillars", "streetlamp"]
 # Stellarium landscapes that are photographs of real places with a ground plane ("moon" is
-# left out: its ground has a hole; "trees" is a 512-px fisheye, under 1 px per degree).
-STELLARIUM_SCENES = ["garching", "grossmugl", "guereins", "hurricane", "mars", "ocean"]
+# left out: its ground has a hole; "trees" is a 512-px fisheye, under 1 px per degree; "ocean"
+# is a Terragen rendering, not a photograph).
+STELLARIUM_SCENES = ["garching", "grossmugl", "guereins", "hurricane", "mars"]
 # Real skies for them, all from the training split, two per landscape.
 STELLARIUM_SKIES = ["blender-sunrise", "pmndrs-park", "blender-night", "pmndrs-venice"]
 # Files of one scene published twice; they share the scene id so no split holds both.
@@ -302,8 +303,8 @@ def fetch_panoramas(folder: str | Path, sources=DEFAULT_SOURCES, cache: str | Pa
                 sha256=_sha256(out), original=original)))
             bar.update(1)
     bar.close()
-    # Files of sources not asked for this time stay listed.
-    fetched = {r["file"] for r in records}
-    records += [r for f, r in old.items() if f not in fetched and (folder / f).exists()]
+    # Files of sources not asked for this time stay listed (file names start with the source).
+    records += [r for f, r in old.items()
+                if f.split("-", 1)[0] not in sources and (folder / f).exists()]
     manifest_path.write_text(json.dumps({"panoramas": records}, indent=1) + "\n")
     return records
