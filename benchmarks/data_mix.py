@@ -1,0 +1,117 @@
+"""Training data mixes compared on real scenes: held out, and seen in training (the gap).
+
+For each run (a ``photocal train`` folder, or a checkpoint file) its kept checkpoint is scored,
+network alone on the crops as the training validation sees them, on
+
+- the 4 validation scenes and the 4 test scenes of ``--data`` (byte-identical across the
+  builds compared, since extra folders only add training panoramas): 8 real held-out scenes;
+- crops of the real training scenes (``--train-per-scene`` of each, from the train shards):
+  the gap between these and the held-out errors is what more scenes should close.
+
+Also copied: each run's validation medians at every validation step (equal-step comparison).
+
+    python benchmarks/data_mix.py --data dataset/ --run real=runs/real --run stel=runs/stel \
+        --out docs/eval/data_mix.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from torch.utils.data import DataLoader
+
+from photocal.data.build import iter_shard, list_shards
+from photocal.data.dataset import ShardStream, collate
+from photocal.model import load_checkpoint
+from photocal.train import evaluate_split
+
+
+def _train_scene_batches(data: Path, pre, per_scene: int, batch: int = 64):
+    """Unaugmented training crops, ``per_scene`` of every real training scene."""
+    real = {r["scene"] for r in json.loads((data / "config.json").read_text())["panoramas"]
+            if not r.get("extra")}
+    stream = ShardStream(data, "train", pre, augment=False, shuffle=False)
+    taken: dict[str, int] = {}
+    items = []
+    for shard in stream.shards:
+        for png, label in iter_shard(shard, decode=False):
+            if label["scene"] in real and taken.get(label["scene"], 0) < per_scene:
+                taken[label["scene"]] = taken.get(label["scene"], 0) + 1
+                items.append(stream._prepare(png, label, None))
+                if len(items) == batch:
+                    yield collate(items)
+                    items = []
+    if items:
+        yield collate(items)
+
+
+def _summary(metrics: dict) -> dict:
+    keys = ("n", "roll_median_deg", "pitch_median_deg", "vfov_median_deg", "roll_mean_deg",
+            "pitch_mean_deg", "vfov_mean_deg", "score")
+    return {k: round(metrics[k], 3) if isinstance(metrics[k], float) else metrics[k]
+            for k in keys}
+
+
+def score_run(path: Path, data: Path, per_scene: int) -> dict:
+    ckpt = path / "best.safetensors" if path.is_dir() else path
+    model, bins, pre, info = load_checkpoint(ckpt)
+    out = {"checkpoint": str(ckpt), "step": (info.get("validation") or {}).get("step")}
+    for split in ("val", "test"):
+        loader = DataLoader(ShardStream(data, split, pre, augment=False, shuffle=False),
+                            batch_size=64, collate_fn=collate, num_workers=0)
+        out[split] = _summary(evaluate_split(model, loader, bins))
+    both = DataLoader(_Concat(data, pre), batch_size=64, collate_fn=collate, num_workers=0)
+    out["held_out"] = _summary(evaluate_split(model, both, bins))
+    out["train_scenes"] = _summary(evaluate_split(
+        model, _train_scene_batches(data, pre, per_scene), bins))
+    out["gap"] = {k: round(out["held_out"][k] - out["train_scenes"][k], 3)
+                  for k in ("roll_median_deg", "pitch_median_deg", "vfov_median_deg", "score")}
+    metrics = path / "metrics.jsonl" if path.is_dir() else None
+    if metrics and metrics.exists():
+        out["validations"] = [
+            {k: round(m[k], 3) for k in ("roll_median_deg", "pitch_median_deg",
+                                          "vfov_median_deg", "score")} | {"step": m["step"]}
+            for m in map(json.loads, metrics.read_text().splitlines())]
+    return out
+
+
+class _Concat(ShardStream):
+    """Validation and test scenes together: the 8 real held-out scenes."""
+
+    def __init__(self, data: Path, pre):
+        super().__init__(data, "val", pre, augment=False, shuffle=False)
+        self.shards = list_shards(data, "val") + list_shards(data, "test")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", required=True, type=Path,
+                    help="a dataset whose val/test shards all runs share (the real-only build)")
+    ap.add_argument("--run", action="append", required=True, metavar="NAME=PATH",
+                    help="a run folder (its best.safetensors) or a checkpoint; repeatable")
+    ap.add_argument("--train-per-scene", type=int, default=16)
+    ap.add_argument("--out", type=Path, help="write the figures as JSON here too")
+    args = ap.parse_args(argv)
+    results = {}
+    for item in args.run:
+        name, _, path = item.partition("=")
+        if not path or not Path(path).exists():
+            ap.error(f"--run {item!r}: give NAME=PATH of an existing run folder or checkpoint")
+        results[name] = r = score_run(Path(path), args.data, args.train_per_scene)
+        h, t, g = r["held_out"], r["train_scenes"], r["gap"]
+        print(f"{name:>10} step {r['step']}: held-out (8 scenes, {h['n']} crops) roll "
+              f"{h['roll_median_deg']:.2f} pitch {h['pitch_median_deg']:.2f} vfov "
+              f"{h['vfov_median_deg']:.2f} | training scenes ({t['n']}) "
+              f"{t['roll_median_deg']:.2f} / {t['pitch_median_deg']:.2f} / "
+              f"{t['vfov_median_deg']:.2f} | gap (sum) {g['score']:.2f}", flush=True)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(results, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
