@@ -93,9 +93,18 @@ def test_any_size_maps_back_to_the_original(calib, crops):
     assert (b.width, b.height) == (big.shape[1], big.shape[0])
     assert abs(a.vfov_deg - b.vfov_deg) < 1.0 and abs(a.pitch_deg - b.pitch_deg) < 1.0
     # The line refinement sees more detail in the larger file, but works at one resolution:
-    # the answers stay close (measured: 3.0 deg vFoV, 0.8 deg pitch apart on this crop).
-    ra, rb = calib.calibrate(img), calib.calibrate(big)
-    assert abs(ra.vfov_deg - rb.vfov_deg) < 4.0 and abs(ra.pitch_deg - rb.pitch_deg) < 1.0
+    # over several crops the answers agree within their own stated sigma, and typically to well
+    # under a degree (measured on these 6: median 0.4 deg vFoV and 0.3 deg pitch apart).
+    dv, dp = [], []
+    for small, _ in crops[:6]:
+        large = cv2.resize(small, (small.shape[1] * 3, small.shape[0] * 3),
+                           interpolation=cv2.INTER_CUBIC)
+        ra, rb = calib.calibrate(small), calib.calibrate(large)
+        dv.append(abs(ra.vfov - rb.vfov))
+        dp.append(abs(ra.pitch - rb.pitch))
+        assert dv[-1] < min(ra.vfov_std, rb.vfov_std)
+        assert dp[-1] < min(ra.pitch_std, rb.pitch_std)
+    assert np.degrees(np.median(dv)) < 1.0 and np.degrees(np.median(dp)) < 1.0
     assert b.focal_px == pytest.approx(3 * a.focal_px, rel=0.05)
     (_, yl), (_, yr) = b.horizon_endpoints()
     (_, al), (_, ar) = a.horizon_endpoints()
