@@ -121,3 +121,13 @@ def test_an_extra_scene_may_come_in_several_files(pano_folder, tmp_path):
     summary = build_dataset(pano_folder, tmp_path / "ds", cfg, progress=False, extra=[extra])
     assert "stellarium-test" in summary["splits"]["train"]["scenes"]
     assert summary["splits"]["train"]["crops"] == 4 * 2 + 2 * 5
+
+
+def test_fetching_some_sources_keeps_the_others_listed(tmp_path):
+    from photocal.data.sources import fetch_panoramas
+
+    (tmp_path / "blender-city.exr").write_bytes(b"x")
+    rec = {"file": "blender-city.exr", "scene": "blender-city", "sha256": "0"}
+    gone = {"file": "open3d-park.exr", "scene": "open3d-park", "sha256": "0"}  # file missing
+    (tmp_path / "manifest.json").write_text(json.dumps({"panoramas": [rec, gone]}))
+    assert fetch_panoramas(tmp_path, sources=(), progress=False) == [rec]
