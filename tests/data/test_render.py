@@ -34,6 +34,7 @@ def test_cube_faces_stitch_back_into_the_environment():
 
 def test_render_scenes_is_resumable_and_train_only(pano_folder, tmp_path):
     from photocal.data.build import BuildConfig, build_dataset
+    from photocal.data.sources import read_manifest
 
     out = tmp_path / "rendered"
     recs = render_scenes(out, pano_folder, n=3, width=64, spp=2, progress=False, **SPLIT)
@@ -50,6 +51,9 @@ def test_render_scenes_is_resumable_and_train_only(pano_folder, tmp_path):
     build_dataset(pano_folder, ds, cfg, progress=False, extra=[out])
     splits = json.loads((ds / "splits.json").read_text())
     assert {splits[r["scene"]] for r in recs} == {"train"}
+    # Each panorama names the real sky that lit it, and every one is a training-split scene.
+    scene_of = {r["file"]: r["scene"] for r in read_manifest(pano_folder)}
+    assert {splits[scene_of[r["sky"]]] for r in recs} == {"train"}
     summary = json.loads((ds / "summary.json").read_text())
     assert all(not s.startswith("render") for s in summary["splits"]["test"]["scenes"])
     assert summary["splits"]["train"]["crops"] == 4 * 2 + 4 * 3

@@ -152,8 +152,8 @@ def _plane(mi, y, size, bsdf, normal_up=True, centre=(0.0, 0.0)) -> dict:
             @ tr().scale([size / 2, size / 2, 1])}
 
 
-def random_scene(seed: int, skies: list[Path]) -> tuple[dict, tuple[float, float, float], str]:
-    """-> (Mitsuba scene dict without sensor, eye position, kind)."""
+def random_scene(seed: int, skies: list[Path]) -> tuple[dict, tuple[float, float, float], str, str]:
+    """-> (Mitsuba scene dict without sensor, eye position, kind, the sky panorama's file name)."""
     from ..apps.insert import _mitsuba, to_mitsuba_envmap
     from ..panorama import read_image_file
 
@@ -163,7 +163,8 @@ def random_scene(seed: int, skies: list[Path]) -> tuple[dict, tuple[float, float
     yaw = rng.uniform(0, 2 * math.pi)  # the layout's orientation
     eye_h = float(rng.uniform(1.4, 1.8))
     shapes: dict[str, dict] = {}
-    sky, _ = read_image_file(skies[int(rng.integers(len(skies)))])
+    sky_path = Path(skies[int(rng.integers(len(skies)))])
+    sky, _ = read_image_file(sky_path)
     sky = sky[..., :3] / max(float(np.median(sky)), 1e-4) * 0.5
     env = {"type": "envmap", "bitmap": mi.Bitmap(to_mitsuba_envmap(
         sky, float(rng.uniform(0, 2 * math.pi)))), "scale": float(rng.uniform(0.5, 2.0))}
@@ -280,7 +281,7 @@ def random_scene(seed: int, skies: list[Path]) -> tuple[dict, tuple[float, float
                                                  _diffuse([0.6, 0.58, 0.55]), -yaw)
         shapes["env"] = {**env, "scale": 0.05}  # a little light through the walls' seams
     scene = {"type": "scene", "integrator": {"type": "path", "max_depth": 4}, **shapes}
-    return scene, (0.0, eye_h, 0.0), kind
+    return scene, (0.0, eye_h, 0.0), kind, sky_path.name
 
 
 def render_scenes(out: str | Path, panoramas: str | Path, n: int, width: int = 1024,
@@ -311,12 +312,13 @@ def render_scenes(out: str | Path, panoramas: str | Path, n: int, width: int = 1
     t0 = time.perf_counter()
     for i in tqdm(todo, desc="rendering", unit="pano", disable=not progress, file=sys.stderr):
         name = f"render-{seed:03d}-{i:05d}"
-        scene, eye, kind = random_scene(seed * 100000 + i, skies)
+        scene, eye, kind, sky = random_scene(seed * 100000 + i, skies)
         pano = render_panorama(scene, eye, width, spp, seed=i)
         _write_exr(out / f"{name}.exr", pano)
         records.append({"file": f"{name}.exr", "scene": name, "source": "render",
                         "version": "photocal-render-1", "licence": "CC0-1.0", "width": width,
-                        "height": width // 2, "kind": kind, "seed": seed * 100000 + i,
+                        "height": width // 2, "kind": kind, "sky": sky,
+                        "seed": seed * 100000 + i,
                         "spp": spp, "sha256": "", "original": f"photocal data render --seed "
                         f"{seed} (panorama {i})"})
         manifest.write_text(json.dumps({"panoramas": records}, indent=1) + "\n")
