@@ -177,3 +177,11 @@ def test_batch_output_file_resumes(tmp_path, capsys):
     (tmp_path / "in" / "bad.jpg").unlink()
     code, _, _ = _run(["calibrate", str(tmp_path / "in"), "-o", str(log), "-q"], capsys)
     assert code == 0
+
+
+def test_data_fetch_names_an_unknown_source(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["data", "fetch", str(tmp_path), "--sources", "blender,sun360"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown source 'sun360'" in err[0] and "stellarium" in err[0]
