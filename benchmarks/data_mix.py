@@ -21,12 +21,13 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 from torch.utils.data import DataLoader
 
-from photocal.data.build import iter_shard, list_shards
+from photocal.data.build import iter_shard
 from photocal.data.dataset import ShardStream, collate
 from photocal.model import load_checkpoint
-from photocal.train import evaluate_split
+from photocal.train import split_errors, summarise_errors
 
 
 def _train_scene_batches(data: Path, pre, per_scene: int, batch: int = 64):
@@ -59,14 +60,18 @@ def score_run(path: Path, data: Path, per_scene: int) -> dict:
     ckpt = path / "best.safetensors" if path.is_dir() else path
     model, bins, pre, info = load_checkpoint(ckpt)
     out = {"checkpoint": str(ckpt), "step": (info.get("validation") or {}).get("step")}
+    # One pass over each split; the 8 held-out scenes are the two passes together.
+    passes = {}
     for split in ("val", "test"):
         loader = DataLoader(ShardStream(data, split, pre, augment=False, shuffle=False),
                             batch_size=64, collate_fn=collate, num_workers=0)
-        out[split] = _summary(evaluate_split(model, loader, bins))
-    both = DataLoader(_Concat(data, pre), batch_size=64, collate_fn=collate, num_workers=0)
-    out["held_out"] = _summary(evaluate_split(model, both, bins))
-    out["train_scenes"] = _summary(evaluate_split(
-        model, _train_scene_batches(data, pre, per_scene), bins))
+        passes[split] = split_errors(model, loader, bins)
+        out[split] = _summary(summarise_errors(*passes[split]))
+    (ev, lv), (et, lt) = passes["val"], passes["test"]
+    out["held_out"] = _summary(summarise_errors(
+        {k: np.concatenate([ev[k], et[k]]) for k in ev}, lv + lt))
+    out["train_scenes"] = _summary(summarise_errors(
+        *split_errors(model, _train_scene_batches(data, pre, per_scene), bins)))
     out["gap"] = {k: round(out["held_out"][k] - out["train_scenes"][k], 3)
                   for k in ("roll_median_deg", "pitch_median_deg", "vfov_median_deg", "score")}
     metrics = path / "metrics.jsonl" if path.is_dir() else None
@@ -76,14 +81,6 @@ def score_run(path: Path, data: Path, per_scene: int) -> dict:
                                           "vfov_median_deg", "score")} | {"step": m["step"]}
             for m in map(json.loads, metrics.read_text().splitlines())]
     return out
-
-
-class _Concat(ShardStream):
-    """Validation and test scenes together: the 8 real held-out scenes."""
-
-    def __init__(self, data: Path, pre):
-        super().__init__(data, "val", pre, augment=False, shuffle=False)
-        self.shards = list_shards(data, "val") + list_shards(data, "test")
 
 
 def main(argv=None) -> int:

@@ -104,29 +104,38 @@ def _lr_lambda(decay: float):
 
 
 @torch.no_grad()
-def evaluate_split(model: CalibrationNet, loader, bins) -> dict:
-    """Loss and errors in degrees over a loader of ``(images, labels)``."""
+def split_errors(model: CalibrationNet, loader, bins) -> tuple[dict[str, np.ndarray], float]:
+    """Per-sample absolute errors in degrees (roll, pitch, vfov) and the summed KL loss."""
     from .data.dataset import encode_targets
 
     model.eval()
-    losses, errs = [], {"roll": [], "pitch": [], "vfov": []}
+    loss_sum, errs = 0.0, {"roll": [], "pitch": [], "vfov": []}
     for images, labels in loader:
         logits = model(images)
         loss, _ = kl_loss(logits, encode_targets(labels, bins, 0.0))
-        losses.append(float(loss) * len(labels))
+        loss_sum += float(loss) * len(labels)
         probs = {k: torch.softmax(logits[k], -1).numpy() for k in HEADS}
         est = decode_distributions(probs, bins)
         for key in errs:
             truth = np.array([x[key] for x in labels])
             errs[key].append(np.degrees(np.abs(est[key] - truth)))
-    n = sum(len(e) for e in errs["roll"])
-    out = {"loss": sum(losses) / max(n, 1), "n": n}
-    for key, parts in errs.items():
-        e = np.concatenate(parts)
+    return {k: np.concatenate(v) if v else np.zeros(0) for k, v in errs.items()}, loss_sum
+
+
+def summarise_errors(errs: dict[str, np.ndarray], loss_sum: float) -> dict:
+    """Loss, medians and means in degrees, and the validation score (sum of the medians)."""
+    n = len(errs["roll"])
+    out = {"loss": loss_sum / max(n, 1), "n": n}
+    for key, e in errs.items():
         out[f"{key}_median_deg"] = float(np.median(e))
         out[f"{key}_mean_deg"] = float(np.mean(e))
     out["score"] = out["roll_median_deg"] + out["pitch_median_deg"] + out["vfov_median_deg"]
     return out
+
+
+def evaluate_split(model: CalibrationNet, loader, bins) -> dict:
+    """Loss and errors in degrees over a loader of ``(images, labels)``."""
+    return summarise_errors(*split_errors(model, loader, bins))
 
 
 def train(cfg: TrainConfig, progress: bool = True) -> dict:

@@ -16,11 +16,8 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import subprocess
 import sys
 import tarfile
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -110,29 +107,19 @@ def fetch_meshes(dest: str | Path | None = None, cache: str | Path | None = None
         return dest
     cache = Path(cache) if cache else dest / ".downloads"
     cache.mkdir(parents=True, exist_ok=True)
-    debs = sorted(cache.glob(f"{CGAL_PACKAGE}_*.deb"))
-    if not debs:
-        if shutil.which("apt-get") is None:
-            raise RuntimeError("fetching meshes needs apt-get (Debian's package tool)")
-        if progress:
-            print(f"downloading {CGAL_PACKAGE} (24 MB) ...", file=sys.stderr)
-        r = subprocess.run(["apt-get", "download", CGAL_PACKAGE], cwd=cache,
-                           capture_output=True, text=True)
-        debs = sorted(cache.glob(f"{CGAL_PACKAGE}_*.deb"))
-        if r.returncode or not debs:
-            raise RuntimeError(f"apt-get download {CGAL_PACKAGE} failed: "
-                               f"{(r.stderr or r.stdout).strip().splitlines()[-1:]}")
-    with tempfile.TemporaryDirectory() as tmp:
-        subprocess.run(["dpkg-deb", "-x", str(debs[-1]), tmp], check=True)
-        data = Path(tmp) / "usr/share/doc/libcgal-dev/data.tar.gz"
-        with tarfile.open(data) as tar:
-            members = {Path(m.name).name: m for m in tar.getmembers()
-                       if m.name.startswith("data/meshes/")}
-            for name, fname in wanted.items():
-                src = tar.extractfile(members[fname])
-                (dest / f"{name}.off").write_bytes(src.read())
+    from ..data.sources import debian_package
+
+    if progress and not sorted(cache.glob(f"{CGAL_PACKAGE}_*.deb")):
+        print(f"downloading {CGAL_PACKAGE} (24 MB) ...", file=sys.stderr)
+    root, version = debian_package(cache, CGAL_PACKAGE)
+    with tarfile.open(root / "usr/share/doc/libcgal-dev/data.tar.gz") as tar:
+        members = {Path(m.name).name: m for m in tar.getmembers()
+                   if m.name.startswith("data/meshes/")}
+        for name, fname in wanted.items():
+            src = tar.extractfile(members[fname])
+            (dest / f"{name}.off").write_bytes(src.read())
     manifest.write_text(json.dumps({
-        "source": f"Debian {CGAL_PACKAGE} ({debs[-1].name}), data/meshes/",
+        "source": f"Debian {CGAL_PACKAGE} {version}, data/meshes/",
         "licence": "CGAL data files, distributed with Debian's libcgal-demo (see its copyright "
                    "file); the Stanford bunny: Stanford 3D Scanning Repository",
         "meshes": {n: f for n, f in wanted.items()}}, indent=1) + "\n")

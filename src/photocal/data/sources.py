@@ -19,9 +19,11 @@ again.
 from __future__ import annotations
 
 import base64
+import functools
 import hashlib
 import json
 import math
+import shutil
 import subprocess
 import sys
 import tarfile
@@ -107,6 +109,22 @@ def _download(cache: Path, pattern: str, cmd: list[str]) -> Path:
     return found[-1]
 
 
+def debian_package(cache: str | Path, package: str) -> tuple[Path, str]:
+    """Download Debian's ``package`` into ``cache`` once and unpack it there.
+
+    Returns the unpacked root and the package version; a second call does nothing.
+    """
+    cache = Path(cache)
+    deb = _download(cache, f"{package}_*.deb", ["apt-get", "download", package])
+    root = cache / package
+    if not root.exists():
+        tmp = cache / f"{package}.unpacking"
+        shutil.rmtree(tmp, ignore_errors=True)
+        _run(["dpkg-deb", "-x", str(deb), str(tmp)], cache)
+        tmp.rename(root)
+    return root, deb.name.split("_")[1]
+
+
 def _write_exr(path: Path, image: np.ndarray) -> None:
     from ..imageio import write_image
 
@@ -177,12 +195,8 @@ def cubemap_to_equirect(faces: np.ndarray, width: int = 1024) -> np.ndarray:
 
 # --------------------------------------------------------------------------- the sources
 def _blender(cache: Path) -> Iterator[tuple[str, str, str, str, Callable[[], np.ndarray]]]:
-    deb = _download(cache, "blender-data_*.deb", ["apt-get", "download", "blender-data"])
-    version = deb.name.split("_")[1]
-    root = cache / "blender-data"
+    root, version = debian_package(cache, "blender-data")
     world = root / "usr/share/blender/datafiles/studiolights/world"
-    if not world.exists():
-        _run(["dpkg-deb", "-x", str(deb), str(root)], cache)
     from ..panorama import read_image_file
 
     for name in BLENDER_SCENES:
@@ -228,17 +242,22 @@ def _open3d(cache: Path):
 def _stellarium(cache: Path):
     from .stellarium import composite_sky, landscape_rgba, native_width, read_landscape_ini
 
-    deb = _download(cache, "stellarium-data_*.deb", ["apt-get", "download", "stellarium-data"])
-    version = deb.name.split("_")[1]
-    root = cache / "stellarium-data"
+    root, version = debian_package(cache, "stellarium-data")
     landscapes = root / "usr/share/stellarium/landscapes"
-    if not landscapes.exists():
-        _run(["dpkg-deb", "-x", str(deb), str(root)], cache)
-    skies = {fid: load for fid, *_, load in list(_blender(cache)) + list(_pmndrs(cache))}
+    loaders = {fid: load for fid, *_, load in list(_blender(cache)) + list(_pmndrs(cache))}
+
+    # Each landscape comes twice (consecutive files) and each sky two or three times: decode once.
+    @functools.lru_cache(maxsize=1)
+    def land(name: str) -> np.ndarray:
+        folder = landscapes / name
+        return landscape_rgba(folder, native_width(folder))
+
+    @functools.lru_cache(maxsize=len(STELLARIUM_SKIES))
+    def sky_of(sky: str) -> np.ndarray:
+        return loaders[sky]()
 
     def load(name: str, sky: str, yaw: float) -> np.ndarray:
-        folder = landscapes / name
-        return composite_sky(landscape_rgba(folder, native_width(folder)), skies[sky](), yaw)
+        return composite_sky(land(name), sky_of(sky), yaw)
 
     for i, (name, sky) in enumerate(_stellarium_files()):
         author = read_landscape_ini(landscapes / name / "landscape.ini").get("author", "?")
