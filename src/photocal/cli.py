@@ -102,6 +102,9 @@ def _cmd_data_build(args) -> int:
           f"{s['val']['crops']} / {len(s['val']['scenes'])}, test {s['test']['crops']} / "
           f"{len(s['test']['scenes'])}; {summary['size_bytes'] / 1e6:.1f} MB"
           + (f"; {run['crops_per_second']} crops/s" if run else ""), file=sys.stderr)
+    if summary.get("extra_left_out_held_out_sky"):
+        print(f"left out {len(summary['extra_left_out_held_out_sky'])} extra panoramas that show "
+              "a held-out scene's sky", file=sys.stderr)
     if args.export_test:
         from .data.build import export_labelled_folder
 

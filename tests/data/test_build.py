@@ -13,6 +13,7 @@ from photocal.data.build import (
     iter_shard,
     list_shards,
 )
+from photocal.data.sources import read_manifest
 
 
 def _cfg():
@@ -91,3 +92,32 @@ def test_splits_keep_duplicate_files_of_a_scene_together():
 def test_missing_manifest(tmp_path):
     with pytest.raises(ValueError, match="manifest"):
         build_dataset(tmp_path, tmp_path / "out", _cfg(), progress=False)
+
+
+def test_extras_lit_by_a_held_out_sky_stay_out(pano_folder, tmp_path):
+    """A rendered or composited panorama that shows a validation or test scene's sky would
+    leak that scene into training: each fold's build leaves such extras out."""
+    from photocal.imageio import write_image
+
+    cfg = BuildConfig(val_scenes=1, test_scenes=1, effective_heights=(8, 12),
+                      crops_per_panorama={"train": 2, "val": 2, "test": 2},
+                      extra_crops_per_panorama=3)
+    splits = assign_splits(read_manifest(pano_folder), 1, 1, cfg.seed)
+    held = sorted(s for s, v in splits.items() if v != "train")
+    train = sorted(s for s, v in splits.items() if v == "train")
+    extra = tmp_path / "extra"
+    extra.mkdir()
+    recs = []
+    for k, sky in enumerate([held[0], train[0], held[1], None]):
+        name = f"render-test-{k}.exr"
+        write_image(extra / name, np.full((128, 256, 3), 0.2 + 0.1 * k, np.float32))
+        recs.append({"file": name, "scene": f"render-test-{k}", "source": "test", "version": "0",
+                     "licence": "CC0-1.0", "width": 256, "height": 128, "sha256": "",
+                     "original": name, **({"sky": f"{sky}.exr"} if sky else {})})
+    (extra / "manifest.json").write_text(json.dumps({"panoramas": recs}))
+    summary = build_dataset(pano_folder, tmp_path / "ds", cfg, progress=False, extra=[extra])
+    assert summary["extra_left_out_held_out_sky"] == ["render-test-0.exr", "render-test-2.exr"]
+    got = set(summary["splits"]["train"]["scenes"])
+    assert {"render-test-1", "render-test-3"} <= got and not {"render-test-0",
+                                                              "render-test-2"} & got
+    assert summary["splits"]["train"]["crops"] == 4 * 2 + 2 * 3

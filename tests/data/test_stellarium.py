@@ -131,3 +131,14 @@ def test_fetching_some_sources_keeps_the_others_listed(tmp_path):
     gone = {"file": "open3d-park.exr", "scene": "open3d-park", "sha256": "0"}  # file missing
     (tmp_path / "manifest.json").write_text(json.dumps({"panoramas": [rec, gone]}))
     assert fetch_panoramas(tmp_path, sources=(), progress=False) == [rec]
+
+
+def test_each_stellarium_file_names_its_sky():
+    """The composited sky is recorded per file ('sky', as rendered panoramas do), and it is one
+    of the real panoramas, so a build can tell when it belongs to a held-out scene."""
+    from photocal.data.sources import DEFAULT_SOURCES, LIT_BY, SOURCE_FILES
+
+    real = {f"{f}.exr" for s in DEFAULT_SOURCES for f in SOURCE_FILES[s]}
+    assert set(LIT_BY) == set(SOURCE_FILES["stellarium"])
+    assert set(LIT_BY.values()) <= real
+    assert all(fid.endswith(sky.removesuffix(".exr")) for fid, sky in LIT_BY.items())

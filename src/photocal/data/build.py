@@ -215,6 +215,9 @@ def build_dataset(panoramas: str | Path, out: str | Path, cfg: BuildConfig | Non
             raise ValueError(f"{panoramas / r['file']}: listed in the manifest but missing")
     split_of = assign_splits(records, cfg.val_scenes, cfg.test_scenes, cfg.seed)
     real_scenes = set(split_of)
+    # An extra panorama that shows a held-out scene's sky would leak it into training.
+    held_out_files = {r["file"] for r in records if split_of[r["scene"]] != "train"}
+    left_out = []
     for k, folder in enumerate(map(Path, extra)):
         more = read_manifest(folder)
         for r in more:
@@ -223,6 +226,9 @@ def build_dataset(panoramas: str | Path, out: str | Path, cfg: BuildConfig | Non
                 raise ValueError(f"{path}: listed in the manifest but missing")
             if r["scene"] in real_scenes:
                 raise ValueError(f"{folder}: scene {r['scene']} is already in the dataset")
+            if r.get("sky") in held_out_files:
+                left_out.append(r["file"])
+                continue
             records.append({**r, "file": str(path), "extra": True,
                             **({"extra_folder": k} if k else {})})
             split_of[r["scene"]] = "train"
@@ -255,6 +261,8 @@ def build_dataset(panoramas: str | Path, out: str | Path, cfg: BuildConfig | Non
     bar.close()
     elapsed = time.perf_counter() - t0
     summary = _summarise(out, plan, split_of, cfg)
+    if left_out:
+        summary["extra_left_out_held_out_sky"] = left_out
     if made:
         summary["last_run"] = {"crops_made": made, "seconds": round(elapsed, 1),
                                "crops_per_second": round(made / max(elapsed, 1e-9), 1),
