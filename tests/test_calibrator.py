@@ -93,8 +93,9 @@ def test_any_size_maps_back_to_the_original(calib, crops):
     assert (b.width, b.height) == (big.shape[1], big.shape[0])
     assert abs(a.vfov_deg - b.vfov_deg) < 1.0 and abs(a.pitch_deg - b.pitch_deg) < 1.0
     # The line refinement sees more detail in the larger file, but works at one resolution:
-    # over several crops the answers agree within their own stated sigma, and typically to well
-    # under a degree (measured on these 6: median 0.4 deg vFoV and 0.3 deg pitch apart).
+    # over several crops the answers agree within the stated sigma of their difference, and
+    # typically to well under a degree (measured on these 6: median 0.4 deg vFoV and 0.3 deg
+    # pitch apart; the worst, a weakly constrained line fit, 3.9 deg with sigmas 3.9 and 7.9).
     dv, dp = [], []
     for small, _ in crops[:6]:
         large = cv2.resize(small, (small.shape[1] * 3, small.shape[0] * 3),
@@ -102,8 +103,8 @@ def test_any_size_maps_back_to_the_original(calib, crops):
         ra, rb = calib.calibrate(small), calib.calibrate(large)
         dv.append(abs(ra.vfov - rb.vfov))
         dp.append(abs(ra.pitch - rb.pitch))
-        assert dv[-1] < min(ra.vfov_std, rb.vfov_std)
-        assert dp[-1] < min(ra.pitch_std, rb.pitch_std)
+        assert dv[-1] < math.hypot(ra.vfov_std, rb.vfov_std)
+        assert dp[-1] < math.hypot(ra.pitch_std, rb.pitch_std)
     assert np.degrees(np.median(dv)) < 1.0 and np.degrees(np.median(dp)) < 1.0
     assert b.focal_px == pytest.approx(3 * a.focal_px, rel=0.05)
     (_, yl), (_, yr) = b.horizon_endpoints()
@@ -152,7 +153,9 @@ def test_mirror_averaging_makes_a_mirrored_photo_the_mirrored_camera(calib, crop
     assert b.vfov == pytest.approx(a.vfov, abs=1e-3) and b.pitch == pytest.approx(a.pitch, abs=1e-3)
     plain = Calibrator.load(flip_tta=False, refine=False)
     c, d = plain.calibrate(img), plain.calibrate(mirrored)
-    assert abs(d.roll + c.roll) > 2e-3  # without it the network alone is not symmetric
+    # Without it the network alone is not symmetric (in roll, pitch or vFoV: which one shows it
+    # on a given crop depends on the weights).
+    assert max(abs(d.roll + c.roll), abs(d.pitch - c.pitch), abs(d.vfov - c.vfov)) > 2e-3
 
 
 def test_steep_cameras_get_a_low_confidence_warning(calib):
