@@ -257,7 +257,8 @@ def build_parser() -> argparse.ArgumentParser:
                    metavar=("MIN", "MAX"), help="effective crop heights in pixels (24 56)")
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--extra", action="append", metavar="DIR",
-                   help="more training-only panoramas (e.g. photocal data render); repeatable")
+                   help="more training-only panoramas (e.g. photocal data render); repeatable; "
+                        "those whose manifest 'sky' is a held-out scene are left out")
     b.add_argument("--extra-crops-per-panorama", type=int, action="append", metavar="K",
                    help="training crops per extra panorama (default: as for real ones); "
                         "repeat it to give each --extra folder its own count, in order")
