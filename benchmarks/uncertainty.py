@@ -2,10 +2,13 @@
 
     python benchmarks/uncertainty.py --fit valset/ --test testset/ [--write-model M] [--plot P]
 
-Fits one scale per parameter (roll, pitch, vFoV) and per source (the network's distributions,
-the line refinement's posterior) on the validation scenes — the quantile 0.683 of
-|error| / sigma — and reports the coverage of ±1 sigma before and after on the test scenes, which
-neither training nor early stopping saw. ``--write-model`` stores the scales in the checkpoint's
+Fits one scale per parameter (roll, pitch, vFoV) for the network's distributions on the
+validation scenes — the quantile 0.683 of |error| / sigma over every image, refinement off — and
+one floor per parameter, added in quadrature, for the line refinement's posterior, per kind of
+refinement (with vertical lines; on the horizon line alone), fitted on the validation images
+each kind changes; and reports the coverage of ±1 sigma before and after
+on the test scenes, which neither training nor early stopping saw: per source, and for the
+default pipeline over all images. ``--write-model`` stores the scales in the checkpoint's
 metadata (the calibrator applies them), ``--plot`` draws the reliability diagram.
 """
 
@@ -26,16 +29,18 @@ from photocal.imageio import read_rgb
 KEYS = ("roll", "pitch", "vfov")
 MIN_FIT = 200
 MIN_FIT_FLOOR = 50  # one additive floor is steadier than a scale on few images
+# The refinement's two kinds (calibrator): with enough vertical lines, and on the horizon line.
+REFINED = ("refined", "refined_horizon")
 
 
-def collect(calib: Calibrator, folder: Path) -> dict:
-    """z = error / sigma per source and parameter (without any scale applied)."""
-    out = {s: {k: [] for k in KEYS} for s in ("network", "refined")}
+def collect(calib: Calibrator, folder: Path, refine: bool = True) -> dict:
+    """(error, sigma) pairs in degrees per source and parameter."""
+    out = {s: {k: [] for k in KEYS} for s in ("network", *REFINED)}
     for lab in tqdm(load_labels(folder), desc=folder.name, unit="img"):
-        est = calib.calibrate(read_rgb(folder / lab["file"]))
+        est = calib.calibrate(read_rgb(folder / lab["file"]), refine=refine)
         if est.pitch is None:
             continue
-        src = "refined" if est.refined else "network"
+        src = est.refined_by if est.refined else "network"
         for k in KEYS:
             sd = getattr(est, f"{k}_std")
             err = math.degrees(getattr(est, k)) - lab[f"{k}_deg"]
@@ -82,38 +87,52 @@ def main() -> None:
         return {k: float(np.quantile(zs(z[k]), 0.6827)) if len(z[k]) >= MIN_FIT else 1.0
                 for k in KEYS}
 
-    # The network's sigmas first; the refinement's prior is the scaled network, so its own
-    # posterior sigmas are fitted in a second pass with the network's scales applied.
+    # The network's sigmas first, on every image with the refinement off (what the network
+    # says does not depend on whether lines follow); the refinement's prior is the scaled
+    # network, so its own posterior sigmas are fitted in a second pass with those scales on.
     calib.std_scale, calib.std_floor = {}, {}
-    network = fitted(collect(calib, args.fit)["network"])
+    network = fitted(collect(calib, args.fit, refine=False)["network"])
     calib.std_scale = {"network": network}
-    second = collect(calib, args.fit)["refined"]
-    refined = fitted(second)
-    # The lines' posterior sigma misses systematic errors (lens, imperfect lines): a floor
-    # added in quadrature, fitted on the validation images the refinement changed.
-    floors = {k: fit_floor(second[k]) for k in KEYS}
-    print(f"fitted on {args.fit}: {len(second['roll'])} refined images; floors (deg) {floors}")
-    scales = {"network": network, "refined": refined}
-    calib.std_scale = {"network": network}  # test coverage before (refined unscaled) ...
-    calib.std_floor = {}
-    test = collect(calib, args.test)
-    result = {"scales": scales, "refined_floor_deg": floors, "test": {}}
+    second = collect(calib, args.fit)
+    # The lines' posterior sigma misses systematic errors (lens, imperfect lines, a focal
+    # length only the prior knows): a floor added in quadrature, not a scale, which would blow
+    # up the tiny sigmas of line-rich images; one per kind of refinement, since the horizon
+    # line alone is looser than a vertical vanishing point.
+    floors = {s: {k: fit_floor(second[s][k]) for k in KEYS} for s in REFINED}
+    for s in REFINED:
+        print(f"fitted on {args.fit}: {len(second[s]['roll'])} images {s}; floors (deg) "
+              + ", ".join(f"{k} {v:.2f}" for k, v in floors[s].items()))
+    scales = {"network": network, **{s: {k: 1.0 for k in KEYS} for s in REFINED}}
+    calib.std_floor = {}  # test coverage before (the refinement's raw sigma) and after
+    pipe = collect(calib, args.test)  # the default pipeline: refined where lines allow
+    test = {"network": collect(calib, args.test, refine=False)["network"],
+            **{s: pipe[s] for s in REFINED}}
+    # Over all images as the pipeline reports them: the network's (already scaled) sigma where
+    # it was not refined, the refined sigma with its floor where it was.
+    overall = {k: coverage(np.concatenate([zs(pipe["network"][k])]
+                                          + [zs(pipe[s][k], floors[s][k]) for s in REFINED]))
+               for k in KEYS}
+    result = {"scales": scales, "refined_floor_deg": floors, "test": {},
+              "n_fit": {s: len(second[s]["roll"]) for s in REFINED}}
     print("| source | parameter | n (test) | ±1σ coverage before | after |")
     print("|---|---|---|---|---|")
     for s in scales:
         for k in KEYS:
-            # The network's sigmas were reported already scaled, the refinement's not yet.
-            z = zs(test[s][k]) * (scales[s][k] if s == "network" else 1.0)
-            before = coverage(z)
-            if s == "refined":
-                after_z = zs(test[s][k], floors[k]) / scales[s][k]
-            else:
+            if s == "network":  # reported already scaled: undo it for "before"
+                z = zs(test[s][k]) * scales[s][k]
                 after_z = z / scales[s][k]
-            after = coverage(after_z)
+            else:
+                z = zs(test[s][k])
+                after_z = zs(test[s][k], floors[s][k])
+            before, after = coverage(z), coverage(after_z)
             test[s][k] = after_z  # for the plot: after calibration
             result["test"][f"{s}_{k}"] = {"n": len(test[s][k]), "before": before,
                                           "after": after}
             print(f"| {s} | {k} | {len(test[s][k])} | {before:.1f} % | {after:.1f} % |")
+    n_all = len(pipe["network"]["roll"]) + sum(len(pipe[s]["roll"]) for s in REFINED)
+    print(f"default pipeline, all {n_all} test images: ±1σ holds "
+          + ", ".join(f"{k} {overall[k]:.1f} %" for k in KEYS))
+    result["pipeline"] = {"n": n_all, **{k: overall[k] for k in KEYS}}
     if args.plot:
         import matplotlib
 
@@ -144,7 +163,7 @@ def main() -> None:
             meta, tensors = f.metadata(), {k: f.get_tensor(k) for k in f.keys()}
         info = json.loads(meta["info"])
         info["uncertainty_scale"] = scales
-        info["uncertainty_floor_deg"] = {"refined": floors}
+        info["uncertainty_floor_deg"] = floors
         meta["info"] = json.dumps(info)
         save_file(tensors, str(args.write_model), metadata=meta)
         print(f"scales written into {args.write_model}")

@@ -8,9 +8,11 @@ import numpy as np
 from photocal.camera import Camera
 
 
-def manhattan_image(cam: Camera, seed: int = 0, n: int = 120, yaw_deg: float = 35.0) -> np.ndarray:
-    """Dark segments along three orthogonal directions (world up and two horizontal ones turned
-    ``yaw_deg`` about it) on a light background, as ``cam`` sees them."""
+def manhattan_image(cam: Camera, seed: int = 0, n: int = 120, yaw_deg: float = 35.0,
+                    directions: tuple[int, ...] = (0, 1, 2)) -> np.ndarray:
+    """Dark segments along three orthogonal directions (0 and 2 horizontal, turned ``yaw_deg``
+    about the world's up, 1 up; ``directions`` picks which) on a light background, as ``cam``
+    sees them."""
     rng = np.random.default_rng(seed)
     img = np.full((cam.height, cam.width, 3), 200, np.uint8)
     forward = cam.pixels_to_world(np.array([[cam.width / 2, cam.height / 2]]))[0]
@@ -21,7 +23,7 @@ def manhattan_image(cam: Camera, seed: int = 0, n: int = 120, yaw_deg: float = 3
         centre = forward * rng.uniform(4, 12) + rng.normal(0, 3, 3)
         yaw = np.radians(yaw_deg)
         axes = np.array([[np.cos(yaw), 0, np.sin(yaw)], [0, 1, 0], [-np.sin(yaw), 0, np.cos(yaw)]])
-        axis = axes[rng.integers(3)]
+        axis = axes[directions[rng.integers(len(directions))]]
         ends = np.stack([centre - axis * rng.uniform(0.5, 2), centre + axis * rng.uniform(0.5, 2)])
         cam_dirs = ends @ cam.R.T
         if (cam_dirs[:, 2] < 0.5).any():

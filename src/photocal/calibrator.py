@@ -26,8 +26,10 @@ from .model import HEADS, load_checkpoint
 __all__ = ["Calibrator", "CameraEstimate", "default_model_path", "example_photo_path"]
 
 # The network's (calibrated) pitch sigma above which the pitch is flagged: crops pitched 45-75 deg
-# up or down give 10-14 deg, held-out Table 1 crops a median of 6.8 deg (90th percentile 11).
-LOW_CONFIDENCE_PITCH_STD = math.radians(11.5)
+# up or down give 10.5-18 deg (10th-90th percentile), held-out Table 1 crops a median of 6.4 deg.
+# (11.5 deg until the pitch scale was refitted on every validation crop, 1.083 -> 0.964: the same
+# raw sigma, so the same crops flagged.)
+LOW_CONFIDENCE_PITCH_STD = math.radians(10.25)
 REFINE_HEIGHT = 480  # pixels of height the line refinement decodes (JPEG draft)
 WIDE_VFOV = math.radians(95.0)
 
@@ -64,6 +66,9 @@ class CameraEstimate:
     path: str | None = None
     vfov_source: str = "network"
     refined: bool = False  # the lines refined the network's answer (photocal.refine)
+    # Which refinement: "refined" (vertical lines and more) or "refined_horizon" (few vertical
+    # lines: the horizon line from horizontal ones); not in the JSON.
+    refined_by: str | None = field(default=None, repr=False)
 
     @property
     def focal_px(self) -> float:
@@ -148,8 +153,9 @@ class Calibrator:
         # Per-source, per-parameter factors making +-1 sigma hold the truth 68 % of the time
         # (fitted on validation scenes by benchmarks/uncertainty.py, stored in the checkpoint).
         self.std_scale = (info or {}).get("uncertainty_scale", {})
-        # Degrees added in quadrature to the refinement's posterior sigma (same benchmark).
-        self.std_floor = (info or {}).get("uncertainty_floor_deg", {}).get("refined", {})
+        # Degrees added in quadrature to the refinement's posterior sigma, per kind of
+        # refinement (same benchmark; a checkpoint with one kind uses it for both).
+        self.std_floor = (info or {}).get("uncertainty_floor_deg", {})
         psi = bins["psi"].edges
         if flip_tta and not np.allclose(psi, -psi[::-1]):
             raise ValueError("mirror averaging needs slope bins symmetric about zero")
@@ -261,7 +267,7 @@ class Calibrator:
 
     def _refine(self, est: CameraEstimate, image: np.ndarray, fixed_vfov: bool,
                 fixed_roll: bool, fixed_pitch: bool) -> None:
-        from .refine import refine_camera
+        from .refine import FEW_VERTICAL, refine_camera
 
         r = refine_camera(image, est.roll, est.pitch, est.vfov, est.roll_std, est.pitch_std,
                           est.vfov_std, fix_vfov=fixed_vfov, fix_roll=fixed_roll,
@@ -270,8 +276,10 @@ class Calibrator:
             est.roll, est.pitch, est.vfov = r.roll, r.pitch, r.vfov
             est.roll_std, est.pitch_std, est.vfov_std = r.roll_std, r.pitch_std, r.vfov_std
             est.refined = True
+            est.refined_by = "refined" if r.vertical_length >= FEW_VERTICAL else "refined_horizon"
             self._scale_std(est, "refined")
-            for k, floor in self.std_floor.items():
+            floors = self.std_floor.get(est.refined_by, self.std_floor.get("refined", {}))
+            for k, floor in floors.items():
                 sd = getattr(est, f"{k}_std")
                 if sd:  # a given (fixed) parameter keeps its zero
                     setattr(est, f"{k}_std", math.hypot(sd, math.radians(floor)))

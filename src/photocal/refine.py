@@ -16,8 +16,12 @@ showed wins):
    keeps it. Reassignment and fit alternate twice.
 3. The posterior covariance ``(J^T W J)^-1`` at the solution gives the refined uncertainty.
 
-Too few vertical lines (less total length than ``MIN_VERTICAL_LENGTH`` image diagonals): the
-network's answer stands unchanged.
+Fewer than ``MIN_LINES`` segments on the vertical or a horizontal vanishing point: the network's
+answer stands unchanged. Horizontal lines alone are enough: they give the horizon line (roll and
+pitch), while the focal length leans on the prior. (Until run 9 the fit also asked for vertical
+segments of at least half an image diagonal in total; on the validation scenes dropping that
+refines 330 crops instead of 128 and moves the median roll error 1.28 -> 1.02 deg, pitch 2.95 ->
+2.86, vFoV 7.11 -> 7.36: see docs/BENCHMARKS.md.)
 """
 
 from __future__ import annotations
@@ -30,10 +34,13 @@ import numpy as np
 
 from .lines import _homogeneous_lines, _normalise, _ransac_vp, _residuals, detect_segments
 
-__all__ = ["refine_camera", "Refinement", "MIN_VERTICAL_LENGTH"]
+__all__ = ["refine_camera", "Refinement", "MIN_LINES", "FEW_VERTICAL"]
 
 WORK_SIDE = 512  # long side, pixels, at which segments are detected
-MIN_VERTICAL_LENGTH = 0.5  # total length of vertical segments, in image diagonals
+MIN_LINES = 2  # segments on vanishing points needed to refine at all
+# Below this total length of vertical segments (image diagonals) the fit rests on the horizon
+# line; its answers are looser and their uncertainty gets its own floor (calibrator).
+FEW_VERTICAL = 0.5
 LINE_SIGMA = math.sin(math.radians(1.0))  # Cauchy scale of the angular residuals
 ASSIGN_DEG = 4.0  # a segment within this angle of a vanishing point belongs to it
 
@@ -51,6 +58,7 @@ class Refinement:
     n_vertical: int
     n_horizontal: int
     reason: str | None = None
+    vertical_length: float = 0.0  # of the segments on the vertical point, image diagonals
 
 
 def _vp(direction_cam: np.ndarray, f: float) -> np.ndarray:
@@ -157,13 +165,11 @@ def refine_camera(image: np.ndarray, roll: float, pitch: float, vfov: float, rol
     rng = np.random.default_rng(seed)
     theta = np.array([roll, pitch, math.log(f0)])
     n_v = n_h = 0
+    cov = None
     for _ in range(2):  # assign segments to vanishing points, fit, reassign
         r, p, f = theta[0], theta[1], math.exp(theta[2])
         vz = _vp(_up_cam(r, p), f)
         vert = _residuals(vz[None], seg)[0] < thresh
-        n_v = int(vert.sum())
-        if length[vert].sum() < MIN_VERTICAL_LENGTH * diag:
-            return unchanged("too few vertical lines", n_v)
         # Horizontal vanishing points among the rest, kept if they lie near the horizon.
         remaining = ~vert
         groups, azimuths = [], []
@@ -181,7 +187,12 @@ def refine_camera(image: np.ndarray, roll: float, pitch: float, vfov: float, rol
             groups.append(mask)
             azimuths.append(math.atan2(d_world[0], d_world[2]))
             remaining &= ~mask
-        n_h = int(sum(g.sum() for g in groups))
+        if int(vert.sum()) + int(sum(g.sum() for g in groups)) < MIN_LINES:
+            if cov is None:
+                return unchanged("too few lines on vanishing points", int(vert.sum()))
+            break  # the reassignment lost them: keep the first fit
+        n_v, n_h = int(vert.sum()), int(sum(g.sum() for g in groups))
+        v_len = float(length[vert].sum() / diag)
         start = np.r_[theta, azimuths]
         theta_full, cov = _fit(start, seg[vert], length[vert], [seg[g] for g in groups],
                                [length[g] for g in groups], mu, sigma)
@@ -196,4 +207,4 @@ def refine_camera(image: np.ndarray, roll: float, pitch: float, vfov: float, rol
     std[[fix_roll, fix_pitch, fix_vfov]] = 0.0  # given, not estimated
     vfov_sd = std[2] * math.sin(new_vfov)  # d vfov = sin(vfov) d log f, for small changes
     return Refinement(float(r), float(p), float(new_vfov), float(std[0]), float(std[1]),
-                      float(vfov_sd), True, n, n_v, n_h)
+                      float(vfov_sd), True, n, n_v, n_h, vertical_length=v_len)
