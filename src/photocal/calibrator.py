@@ -25,11 +25,11 @@ from .model import HEADS, load_checkpoint
 
 __all__ = ["Calibrator", "CameraEstimate", "default_model_path", "example_photo_path"]
 
-# The network's (calibrated) pitch sigma above which the pitch is flagged: crops pitched 45-75 deg
-# up or down give 10.5-18 deg (10th-90th percentile), held-out Table 1 crops a median of 6.4 deg.
-# (11.5 deg until the pitch scale was refitted on every validation crop, 1.083 -> 0.964: the same
-# raw sigma, so the same crops flagged.)
-LOW_CONFIDENCE_PITCH_STD = math.radians(10.25)
+# The network's (calibrated) pitch sigma above which the pitch is flagged, set for the shipped
+# run 10: crops pitched 45-75 deg up or down give 9.4-18 deg (10th-90th percentile), the Table 1
+# validation crops a median of 5.9 deg; 9 deg flags 94 % of the first and 18 % of the second.
+# (11.5 deg for run 9 before its scales were refitted; each model's sigmas differ.)
+LOW_CONFIDENCE_PITCH_STD = math.radians(9.0)
 REFINE_HEIGHT = 480  # pixels of height the line refinement decodes (JPEG draft)
 WIDE_VFOV = math.radians(95.0)
 
