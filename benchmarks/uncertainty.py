@@ -40,7 +40,7 @@ def collect(calib: Calibrator, folder: Path, refine: bool = True) -> dict:
         est = calib.calibrate(read_rgb(folder / lab["file"]), refine=refine)
         if est.pitch is None:
             continue
-        src = est.refined_by if est.refined else "network"
+        src = est.refined_by or "network"
         for k in KEYS:
             sd = getattr(est, f"{k}_std")
             err = math.degrees(getattr(est, k)) - lab[f"{k}_deg"]

@@ -65,10 +65,14 @@ class CameraEstimate:
     distributions: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
     path: str | None = None
     vfov_source: str = "network"
-    refined: bool = False  # the lines refined the network's answer (photocal.refine)
-    # Which refinement: "refined" (vertical lines and more) or "refined_horizon" (few vertical
-    # lines: the horizon line from horizontal ones); not in the JSON.
+    # Which refinement changed the network's answer (``photocal.refine.Refinement.kind``):
+    # "refined" (vertical lines and more), "refined_horizon" (the horizon line from horizontal
+    # ones) or None; the JSON says only whether (``refined``).
     refined_by: str | None = field(default=None, repr=False)
+
+    @property
+    def refined(self) -> bool:
+        return self.refined_by is not None
 
     @property
     def focal_px(self) -> float:
@@ -267,7 +271,7 @@ class Calibrator:
 
     def _refine(self, est: CameraEstimate, image: np.ndarray, fixed_vfov: bool,
                 fixed_roll: bool, fixed_pitch: bool) -> None:
-        from .refine import FEW_VERTICAL, refine_camera
+        from .refine import refine_camera
 
         r = refine_camera(image, est.roll, est.pitch, est.vfov, est.roll_std, est.pitch_std,
                           est.vfov_std, fix_vfov=fixed_vfov, fix_roll=fixed_roll,
@@ -275,8 +279,7 @@ class Calibrator:
         if r.refined:
             est.roll, est.pitch, est.vfov = r.roll, r.pitch, r.vfov
             est.roll_std, est.pitch_std, est.vfov_std = r.roll_std, r.pitch_std, r.vfov_std
-            est.refined = True
-            est.refined_by = "refined" if r.vertical_length >= FEW_VERTICAL else "refined_horizon"
+            est.refined_by = r.kind
             self._scale_std(est, "refined")
             floors = self.std_floor.get(est.refined_by, self.std_floor.get("refined", {}))
             for k, floor in floors.items():

@@ -60,6 +60,14 @@ class Refinement:
     reason: str | None = None
     vertical_length: float = 0.0  # of the segments on the vertical point, image diagonals
 
+    @property
+    def kind(self) -> str | None:
+        """``"refined"`` (enough vertical lines), ``"refined_horizon"`` (the horizon line from
+        horizontal ones) or None (not refined); each kind has its own uncertainty floor."""
+        if not self.refined:
+            return None
+        return "refined" if self.vertical_length >= FEW_VERTICAL else "refined_horizon"
+
 
 def _vp(direction_cam: np.ndarray, f: float) -> np.ndarray:
     """Homogeneous vanishing point (normalised image units, y down) of a camera direction."""
@@ -187,11 +195,12 @@ def refine_camera(image: np.ndarray, roll: float, pitch: float, vfov: float, rol
             groups.append(mask)
             azimuths.append(math.atan2(d_world[0], d_world[2]))
             remaining &= ~mask
-        if int(vert.sum()) + int(sum(g.sum() for g in groups)) < MIN_LINES:
+        n_v_pass, n_h_pass = int(vert.sum()), int(sum(g.sum() for g in groups))
+        if n_v_pass + n_h_pass < MIN_LINES:
             if cov is None:
-                return unchanged("too few lines on vanishing points", int(vert.sum()))
+                return unchanged("too few lines on vanishing points", n_v_pass)
             break  # the reassignment lost them: keep the first fit
-        n_v, n_h = int(vert.sum()), int(sum(g.sum() for g in groups))
+        n_v, n_h = n_v_pass, n_h_pass
         v_len = float(length[vert].sum() / diag)
         start = np.r_[theta, azimuths]
         theta_full, cov = _fit(start, seg[vert], length[vert], [seg[g] for g in groups],
