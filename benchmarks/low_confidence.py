@@ -21,26 +21,9 @@ import numpy as np
 from tqdm import tqdm
 
 from photocal import Calibrator
-from photocal.camera import Camera
-from photocal.data.augment import display_encode
 from photocal.eval.labels import load_labels
+from photocal.eval.steep import flagged, steep_crops
 from photocal.imageio import read_rgb
-from photocal.panorama import crop_from_panorama, load_panorama
-
-STEEP_PITCHES_DEG = (-75, -60, -45, 45, 60, 75)
-
-
-def flagged(est) -> bool:
-    return est.pitch is None or any("low confidence" in w for w in est.warnings)
-
-
-def steep_crops(panorama: Path):
-    pano = load_panorama(panorama)
-    for pitch in STEEP_PITCHES_DEG:
-        for yaw in range(0, 360, 45):
-            cam = Camera.from_vfov(640, 480, math.radians(40), math.radians(pitch), 0.0)
-            crop = crop_from_panorama(pano, cam, math.radians(yaw))
-            yield (np.clip(display_encode(crop * 0.6), 0, 1) * 255).astype(np.uint8)
 
 
 def main() -> None:

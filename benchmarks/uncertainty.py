@@ -1,6 +1,7 @@
 """Calibrate the reported uncertainties: ±1 sigma should hold the truth for 68 % of images.
 
-    python benchmarks/uncertainty.py --fit valset/ --test testset/ [--write-model M] [--plot P]
+    python benchmarks/uncertainty.py --fit valset/ --test testset/ \
+        [--steep panoramas/VAL_SCENE.exr ...] [--write-model M] [--plot P]
 
 Fits one scale per parameter (roll, pitch, vFoV) for the network's distributions on the
 validation scenes — the quantile 0.683 of |error| / sigma over every image, refinement off — and
@@ -8,8 +9,11 @@ one floor per parameter, added in quadrature, for the line refinement's posterio
 refinement (with vertical lines; on the horizon line alone), fitted on the validation images
 each kind changes; and reports the coverage of ±1 sigma before and after
 on the test scenes, which neither training nor early stopping saw: per source, and for the
-default pipeline over all images. ``--write-model`` stores the scales in the checkpoint's
-metadata (the calibrator applies them), ``--plot`` draws the reliability diagram.
+default pipeline over all images. With ``--steep`` (the validation panoramas), also the
+"low confidence in pitch" threshold: the calibrated network pitch sigma that 80 % of steep
+crops (pitch +-45-75 deg, ``photocal.eval.steep``) of those panoramas exceed.
+``--write-model`` stores scales, floors and threshold in the checkpoint's metadata (the
+calibrator applies them), ``--plot`` draws the reliability diagram.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from tqdm import tqdm
 
 from photocal import Calibrator
 from photocal.eval.labels import load_labels
+from photocal.eval.steep import steep_crops
 from photocal.imageio import read_rgb
 
 KEYS = ("roll", "pitch", "vfov")
@@ -31,6 +36,9 @@ MIN_FIT = 200
 MIN_FIT_FLOOR = 50  # one additive floor is steadier than a scale on few images
 # The refinement's two kinds (calibrator): with enough vertical lines, and on the horizon line.
 REFINED = ("refined", "refined_horizon")
+# Share of steep validation crops the low-confidence threshold flags: on run 10, 0.8 -> 9.5 deg,
+# 14 % of the Table 1 validation crops flagged; 0.9 -> 8.0 deg, 26 % of them.
+STEEP_FLAGGED = 0.8
 
 
 def collect(calib: Calibrator, folder: Path, refine: bool = True) -> dict:
@@ -66,6 +74,18 @@ def fit_floor(pairs) -> float:
     return hi
 
 
+def fit_low_confidence(calib: Calibrator, panoramas: list[Path]) -> tuple[float, int]:
+    """The pitch sigma (degrees, calibrated) that ``STEEP_FLAGGED`` of the steep crops of
+    ``panoramas`` exceed (a horizon placed outside the image counts as exceeding any), and the
+    number of crops."""
+    sigmas = []
+    for pano in panoramas:
+        for img in tqdm(list(steep_crops(pano)), desc=f"steep {pano.stem}", unit="img"):
+            est = calib.calibrate(img, refine=False)
+            sigmas.append(math.inf if est.pitch is None else math.degrees(est.pitch_std))
+    return float(np.quantile(sigmas, 1 - STEEP_FLAGGED)), len(sigmas)
+
+
 def coverage(z, scale=1.0) -> float:
     z = np.abs(np.asarray(z)) / scale
     return float((z <= 1.0).mean() * 100) if len(z) else float("nan")
@@ -76,6 +96,9 @@ def main() -> None:
     ap.add_argument("--fit", required=True, type=Path)
     ap.add_argument("--test", required=True, type=Path)
     ap.add_argument("--model")
+    ap.add_argument("--steep", type=Path, action="append", default=[], metavar="PANORAMA",
+                    help="a validation panorama to fit the low-confidence threshold on "
+                         "(repeatable)")
     ap.add_argument("--write-model", type=Path)
     ap.add_argument("--plot", type=Path)
     ap.add_argument("--json", type=Path)
@@ -91,8 +114,16 @@ def main() -> None:
     # says does not depend on whether lines follow); the refinement's prior is the scaled
     # network, so its own posterior sigmas are fitted in a second pass with those scales on.
     calib.std_scale, calib.std_floor = {}, {}
-    network = fitted(collect(calib, args.fit, refine=False)["network"])
+    first = collect(calib, args.fit, refine=False)["network"]
+    network = fitted(first)
     calib.std_scale = {"network": network}
+    threshold = None
+    if args.steep:
+        threshold, n_steep = fit_low_confidence(calib, args.steep)
+        sd = np.asarray(first["pitch"], float).reshape(-1, 2)[:, 1] * network["pitch"]
+        print(f"low-confidence threshold: pitch sigma {threshold:.2f} deg flags "
+              f"{100 * STEEP_FLAGGED:.0f} % of {n_steep} steep validation crops and "
+              f"{100 * (sd > threshold).mean():.1f} % of the {len(sd)} validation images")
     second = collect(calib, args.fit)
     # The lines' posterior sigma misses systematic errors (lens, imperfect lines, a focal
     # length only the prior knows): a floor added in quadrature, not a scale, which would blow
@@ -113,6 +144,7 @@ def main() -> None:
                                           + [zs(pipe[s][k], floors[s][k]) for s in REFINED]))
                for k in KEYS}
     result = {"scales": scales, "refined_floor_deg": floors, "test": {},
+              "low_confidence_pitch_std_deg": threshold,
               "n_fit": {s: len(second[s]["roll"]) for s in REFINED}}
     print("| source | parameter | n (test) | ±1σ coverage before | after |")
     print("|---|---|---|---|---|")
@@ -164,6 +196,8 @@ def main() -> None:
         info = json.loads(meta["info"])
         info["uncertainty_scale"] = scales
         info["uncertainty_floor_deg"] = floors
+        if threshold is not None:
+            info["low_confidence_pitch_std_deg"] = threshold
         meta["info"] = json.dumps(info)
         save_file(tensors, str(args.write_model), metadata=meta)
         print(f"scales written into {args.write_model}")

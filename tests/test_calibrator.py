@@ -172,3 +172,15 @@ def test_steep_cameras_get_a_low_confidence_warning(calib):
         est = calib.calibrate(img, refine=False)
         flagged += est.pitch is None or any("low confidence" in w for w in est.warnings)
     assert flagged >= 4  # measured: 5 of 6
+
+
+def test_the_low_confidence_threshold_comes_from_the_checkpoint(calib, crops):
+    img, _ = crops[0]
+
+    def warned(threshold_deg):
+        info = {**calib.info, "low_confidence_pitch_std_deg": threshold_deg}
+        c = Calibrator(calib.model, calib.bins, calib.preprocess, info, refine=False)
+        return any("low confidence" in w for w in c.calibrate(img).warnings)
+
+    sigma = math.degrees(calib.calibrate(img, refine=False).pitch_std)
+    assert warned(sigma * 0.9) and not warned(sigma * 1.1)

@@ -25,11 +25,11 @@ from .model import HEADS, load_checkpoint
 
 __all__ = ["Calibrator", "CameraEstimate", "default_model_path", "example_photo_path"]
 
-# The network's (calibrated) pitch sigma above which the pitch is flagged, set for the shipped
-# run 10: crops pitched 45-75 deg up or down give 9.4-18 deg (10th-90th percentile), the Table 1
-# validation crops a median of 5.9 deg; 9 deg flags 94 % of the first and 18 % of the second.
-# (11.5 deg for run 9 before its scales were refitted; each model's sigmas differ.)
-LOW_CONFIDENCE_PITCH_STD = math.radians(9.0)
+# The network's (calibrated) pitch sigma above which the pitch is flagged, for a checkpoint
+# that does not carry its own (``low_confidence_pitch_std_deg``, fitted by
+# benchmarks/uncertainty.py on steep crops of the validation panoramas): run 10's, read off by
+# hand. Each model's sigmas differ, so a threshold belongs to its checkpoint.
+LOW_CONFIDENCE_PITCH_STD_DEG = 9.0
 REFINE_HEIGHT = 480  # pixels of height the line refinement decodes (JPEG draft)
 WIDE_VFOV = math.radians(95.0)
 
@@ -160,6 +160,9 @@ class Calibrator:
         # Degrees added in quadrature to the refinement's posterior sigma, per kind of
         # refinement (same benchmark; a checkpoint with one kind uses it for both).
         self.std_floor = (info or {}).get("uncertainty_floor_deg", {})
+        # A calibrated pitch sigma above this (radians) earns the "low confidence" warning.
+        self.low_confidence_pitch_std = math.radians(float((info or {}).get(
+            "low_confidence_pitch_std_deg", LOW_CONFIDENCE_PITCH_STD_DEG)))
         psi = bins["psi"].edges
         if flip_tta and not np.allclose(psi, -psi[::-1]):
             raise ValueError("mirror averaging needs slope bins symmetric about zero")
@@ -319,7 +322,7 @@ class Calibrator:
             warnings=warnings, distributions={k: v[0] for k, v in probs.items()}, path=path,
             vfov_source=source)
         self._scale_std(est, "network")
-        if est.pitch_std is not None and est.pitch_std > LOW_CONFIDENCE_PITCH_STD:
+        if est.pitch_std is not None and est.pitch_std > self.low_confidence_pitch_std:
             warnings.append(f"low confidence in pitch (±{math.degrees(est.pitch_std):.0f}°): the "
                             "camera may point far up or down, beyond what the horizon model can "
                             "express")
