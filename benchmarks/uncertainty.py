@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from photocal import Calibrator
 from photocal.eval.labels import load_labels
-from photocal.eval.steep import steep_crops
+from photocal.eval.steep import STEEP_CROPS, steep_crops
 from photocal.imageio import read_rgb
 
 KEYS = ("roll", "pitch", "vfov")
@@ -80,7 +80,8 @@ def fit_low_confidence(calib: Calibrator, panoramas: list[Path]) -> tuple[float,
     number of crops."""
     sigmas = []
     for pano in panoramas:
-        for img in tqdm(list(steep_crops(pano)), desc=f"steep {pano.stem}", unit="img"):
+        crops = steep_crops(pano)
+        for img in tqdm(crops, desc=f"steep {pano.stem}", unit="img", total=STEEP_CROPS):
             est = calib.calibrate(img, refine=False)
             sigmas.append(math.inf if est.pitch is None else math.degrees(est.pitch_std))
     return float(np.quantile(sigmas, 1 - STEEP_FLAGGED)), len(sigmas)

@@ -161,6 +161,7 @@ def test_mirror_averaging_makes_a_mirrored_photo_the_mirrored_camera(calib, crop
 def test_steep_cameras_get_a_low_confidence_warning(calib):
     """The network never saw cameras pitched far down: it must not answer silently."""
     from photocal.data.augment import display_encode
+    from photocal.eval.steep import flagged as is_flagged
     from photocal.panorama import crop_from_panorama, load_panorama
 
     pano = load_panorama(FIXTURE)
@@ -170,7 +171,7 @@ def test_steep_cameras_get_a_low_confidence_warning(calib):
         img = (np.clip(display_encode(crop_from_panorama(pano, cam, math.radians(yaw)) * 0.6),
                        0, 1) * 255).astype(np.uint8)
         est = calib.calibrate(img, refine=False)
-        flagged += est.pitch is None or any("low confidence" in w for w in est.warnings)
+        flagged += is_flagged(est)
     assert flagged >= 4  # measured: 5 of 6
 
 

@@ -19,13 +19,15 @@ from ..data.augment import display_encode
 from ..panorama import crop_from_panorama, load_panorama
 
 STEEP_PITCHES_DEG = (-75, -60, -45, 45, 60, 75)
+STEEP_YAWS_DEG = range(0, 360, 45)
+STEEP_CROPS = len(STEEP_PITCHES_DEG) * len(STEEP_YAWS_DEG)  # a panorama's
 
 
 def steep_crops(panorama: str | Path, vfov_deg: float = 40.0) -> Iterator[np.ndarray]:
     """48 display-encoded 640x480 crops: pitch +-45/60/75 deg at 8 yaws, level, vFoV 40 deg."""
     pano = load_panorama(panorama)
     for pitch in STEEP_PITCHES_DEG:
-        for yaw in range(0, 360, 45):
+        for yaw in STEEP_YAWS_DEG:
             cam = Camera.from_vfov(640, 480, math.radians(vfov_deg), math.radians(pitch), 0.0)
             crop = crop_from_panorama(pano, cam, math.radians(yaw))
             yield (np.clip(display_encode(crop * 0.6), 0, 1) * 255).astype(np.uint8)
