@@ -1,11 +1,14 @@
 import json
 import os
+import shutil
 import struct
+import subprocess
 
 import numpy as np
 import pytest
 
-from photocal.data.sources import cubemap_to_equirect, decode_ktx_cubemap, fetch_panoramas
+from photocal.data.sources import (cubemap_to_equirect, debian_package, decode_ktx_cubemap,
+                                   fetch_panoramas)
 
 
 def _r11g11b10(exponent_r: int, exponent_g: int, exponent_b: int) -> int:
@@ -70,3 +73,22 @@ def test_fetch_real_panoramas_is_idempotent(tmp_path_factory):
     assert {p.name: p.stat().st_mtime_ns for p in folder.glob("*.exr")} == mtimes
     manifest = json.loads((folder / "manifest.json").read_text())
     assert len(manifest["panoramas"]) == 34
+
+
+@pytest.mark.skipif(not shutil.which("dpkg-deb"), reason="needs Debian's dpkg-deb")
+def test_a_debian_package_unpacks_into_a_relative_cache(tmp_path, monkeypatch):
+    """``photocal data fetch panoramas/`` gives a relative cache; dpkg-deb runs inside it."""
+    pkg = tmp_path / "src"
+    (pkg / "DEBIAN").mkdir(parents=True)
+    (pkg / "DEBIAN" / "control").write_text(
+        "Package: tiny\nVersion: 1.2-3\nArchitecture: all\nMaintainer: x <x@y.z>\n"
+        "Description: t\n")
+    (pkg / "usr" / "share").mkdir(parents=True)
+    (pkg / "usr" / "share" / "f.txt").write_text("hello")
+    cache = tmp_path / "panos" / ".downloads"
+    cache.mkdir(parents=True)
+    subprocess.run(["dpkg-deb", "-b", str(pkg), str(cache / "tiny_1.2-3_all.deb")], check=True,
+                   capture_output=True)
+    monkeypatch.chdir(tmp_path)
+    root, version = debian_package("panos/.downloads", "tiny")
+    assert version == "1.2-3" and (root / "usr" / "share" / "f.txt").read_text() == "hello"

@@ -123,7 +123,7 @@ def debian_package(cache: str | Path, package: str) -> tuple[Path, str]:
 
     Returns the unpacked root and the package version; a second call does nothing.
     """
-    cache = Path(cache)
+    cache = Path(cache).resolve()  # the commands below run inside it: a relative path breaks
     deb = _download(cache, f"{package}_*.deb", ["apt-get", "download", package])
     root = cache / package
     if not root.exists():
