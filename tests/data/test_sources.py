@@ -7,8 +7,12 @@ import subprocess
 import numpy as np
 import pytest
 
-from photocal.data.sources import (cubemap_to_equirect, debian_package, decode_ktx_cubemap,
-                                   fetch_panoramas)
+from photocal.data.sources import (
+    cubemap_to_equirect,
+    debian_package,
+    decode_ktx_cubemap,
+    fetch_panoramas,
+)
 
 
 def _r11g11b10(exponent_r: int, exponent_g: int, exponent_b: int) -> int:
