@@ -119,7 +119,7 @@ def _cmd_data_render(args) -> int:
 
     recs = render_scenes(args.out, args.panoramas, args.n, args.width, args.spp, args.seed,
                          progress=not args.quiet, val_scenes=args.val_scenes,
-                         test_scenes=args.test_scenes)
+                         test_scenes=args.test_scenes, generator=args.generator)
     print(f"{len(recs)} rendered panoramas in {args.out}", file=sys.stderr)
     return 0
 
@@ -277,6 +277,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--width", type=int, default=768, help="panorama width in pixels (768)")
     r.add_argument("--spp", type=int, default=8, help="samples per pixel (8)")
     r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--generator", type=int, default=1, choices=(1, 2),
+                   help="scene generator: 1 (the shipped model's five kinds) or 2 (adds squares, "
+                   "slopes, hills, people, photographed ground, eye heights 0.5-8 m) (1)")
     r.add_argument("--val-scenes", type=int, default=4, help="as given to data build (4)")
     r.add_argument("--test-scenes", type=int, default=4, help="as given to data build (4)")
     r.add_argument("-q", "--quiet", action="store_true")

@@ -58,3 +58,46 @@ def test_render_scenes_is_resumable_and_train_only(pano_folder, tmp_path):
     assert all(not s.startswith("render") for s in summary["splits"]["test"]["scenes"])
     assert summary["splits"]["train"]["crops"] == 4 * 2 + 4 * 3
     assert math.isfinite(summary["train_mean_camera"]["vfov_deg"])
+
+
+def _skies(pano_folder):
+    return sorted(pano_folder.glob("synth-*.exr"))
+
+
+def test_the_first_generator_still_draws_the_shipped_models_scenes(pano_folder):
+    """Adding a generator must not change the first: seed for seed, the kinds that the shipped
+    model's rendered manifest records."""
+    from pathlib import Path
+
+    from photocal.data.render import random_scene
+
+    manifest = Path(__file__).parents[2] / "docs" / "model" / "rendered_manifest.json"
+    shipped = json.loads(manifest.read_text())["panoramas"][:12]
+    assert [random_scene(r["seed"], _skies(pano_folder))[2] for r in shipped] == \
+        [r["kind"] for r in shipped]
+
+
+@pytest.mark.parametrize("kind", ["square", "slope", "hills"])
+def test_second_generator_kinds_stand_the_camera_on_lit_ground(pano_folder, kind):
+    """The new outdoor kinds: ground faces up under the eye (a one-sided surface seen from
+    behind renders black), sky above, and the eye height within the generator's range."""
+    from photocal.data.render import KINDS_2, random_scene_2
+
+    seed = next(s for s in range(500)
+                if KINDS_2[int(np.random.default_rng([s, 8]).integers(len(KINDS_2)))] == kind)
+    scene, eye, got, sky = random_scene_2(seed, _skies(pano_folder))
+    assert got == kind and 0.5 <= eye[1] <= 8.0 and sky.startswith("synth-")
+    pano = render_panorama(scene, eye, width=64, spp=4)
+    below, above = pano[26:], pano[:6]  # latitudes under -56 and over 56 degrees
+    assert np.median(below) > 0.01 and np.median(above) > 0.05
+
+
+def test_second_generator_is_named_and_versioned_apart(pano_folder, tmp_path):
+    from photocal.data.render import KINDS_2
+
+    recs = render_scenes(tmp_path / "r", pano_folder, n=2, width=32, spp=1, progress=False,
+                         generator=2, **SPLIT)
+    assert [r["scene"] for r in recs] == ["render2-000-00000", "render2-000-00001"]
+    assert all(r["version"] == "photocal-render-2" and r["kind"] in KINDS_2 for r in recs)
+    with pytest.raises(ValueError, match="no scene generator 3"):
+        render_scenes(tmp_path / "r", pano_folder, n=1, generator=3, progress=False, **SPLIT)
