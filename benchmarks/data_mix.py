@@ -8,6 +8,9 @@ network alone on the crops as the training validation sees them, on
 - crops of the real training scenes (``--train-per-scene`` of each, from the train shards):
   the gap between these and the held-out errors is what more scenes should close.
 
+The held-out medians are also given scene by scene (``held_out_by_scene``): with 8 scenes, one
+hard scene can move the medians, and this shows which.
+
 Also copied: each run's validation medians at every validation step (equal-step comparison).
 
     python benchmarks/data_mix.py --data dataset/ --run real=runs/real --run stel=runs/stel \
@@ -49,6 +52,13 @@ def _train_scene_batches(data: Path, pre, per_scene: int, batch: int = 64):
         yield collate(items)
 
 
+def _noting_scenes(loader, scenes: list):
+    """``loader``'s batches, appending each crop's scene to ``scenes`` on the way."""
+    for images, labels in loader:
+        scenes.extend(label["scene"] for label in labels)
+        yield images, labels
+
+
 def _summary(metrics: dict) -> dict:
     keys = ("n", "roll_median_deg", "pitch_median_deg", "vfov_median_deg", "roll_mean_deg",
             "pitch_mean_deg", "vfov_mean_deg", "score")
@@ -61,15 +71,19 @@ def score_run(path: Path, data: Path, per_scene: int) -> dict:
     model, bins, pre, info = load_checkpoint(ckpt)
     out = {"checkpoint": str(ckpt), "step": (info.get("validation") or {}).get("step")}
     # One pass over each split; the 8 held-out scenes are the two passes together.
-    passes = {}
+    passes, scenes = {}, []
     for split in ("val", "test"):
         loader = DataLoader(ShardStream(data, split, pre, augment=False, shuffle=False),
                             batch_size=64, collate_fn=collate, num_workers=0)
-        passes[split] = split_errors(model, loader, bins)
+        passes[split] = split_errors(model, _noting_scenes(loader, scenes), bins)
         out[split] = _summary(summarise_errors(*passes[split]))
     (ev, lv), (et, lt) = passes["val"], passes["test"]
-    out["held_out"] = _summary(summarise_errors(
-        {k: np.concatenate([ev[k], et[k]]) for k in ev}, lv + lt))
+    held = {k: np.concatenate([ev[k], et[k]]) for k in ev}
+    out["held_out"] = _summary(summarise_errors(held, lv + lt))
+    scenes = np.array(scenes)
+    out["held_out_by_scene"] = {
+        s: {"n": int((scenes == s).sum())} | {f"{k}_median_deg": round(float(np.median(
+            held[k][scenes == s])), 3) for k in held} for s in sorted(set(scenes))}
     out["train_scenes"] = _summary(summarise_errors(
         *split_errors(model, _train_scene_batches(data, pre, per_scene), bins)))
     out["gap"] = {k: round(out["held_out"][k] - out["train_scenes"][k], 3)
