@@ -9,7 +9,10 @@ network alone on the crops as the training validation sees them, on
   the gap between these and the held-out errors is what more scenes should close.
 
 The held-out medians are also given scene by scene (``held_out_by_scene``): with 8 scenes, one
-hard scene can move the medians, and this shows which.
+hard scene can move the medians, and this shows which. ``held_out_sum_90`` is the 5-95 % range of
+the held-out sum of medians when the 8 scenes are drawn again with replacement (2,000 draws), and
+``vs_first_run_90`` the same range for the difference to the first ``--run``, over the same draws
+(paired): a difference whose range straddles 0 is within what the choice of scenes can do.
 
 Also copied: each run's validation medians at every validation step (equal-step comparison).
 
@@ -81,9 +84,12 @@ def score_run(path: Path, data: Path, per_scene: int) -> dict:
     held = {k: np.concatenate([ev[k], et[k]]) for k in ev}
     out["held_out"] = _summary(summarise_errors(held, lv + lt))
     scenes = np.array(scenes)
+    out["held_out_sum_90"] = [round(float(q), 3) for q in
+                              np.percentile(scene_bootstrap(held, scenes), [5, 95])]
     out["held_out_by_scene"] = {
         s: {"n": int((scenes == s).sum())} | {f"{k}_median_deg": round(float(np.median(
             held[k][scenes == s])), 3) for k in held} for s in sorted(set(scenes))}
+    out["_held"] = held, scenes  # for the paired comparison in main(); not written out
     out["train_scenes"] = _summary(summarise_errors(
         *split_errors(model, _train_scene_batches(data, pre, per_scene), bins)))
     out["gap"] = {k: round(out["held_out"][k] - out["train_scenes"][k], 3)
@@ -95,6 +101,20 @@ def score_run(path: Path, data: Path, per_scene: int) -> dict:
                                           "vfov_median_deg", "score")} | {"step": m["step"]}
             for m in map(json.loads, metrics.read_text().splitlines())]
     return out
+
+
+def scene_bootstrap(held: dict[str, np.ndarray], scenes: np.ndarray, draws: int = 2000,
+                    seed: int = 0) -> np.ndarray:
+    """The held-out sum of medians (roll + pitch + vFoV) over ``draws`` resamplings of the
+    scenes with replacement; the same ``seed`` draws the same scene sets for every run."""
+    names = sorted(set(scenes))
+    rows = {n: np.flatnonzero(scenes == n) for n in names}
+    picks = np.random.default_rng(seed).integers(len(names), size=(draws, len(names)))
+    sums = np.empty(draws)
+    for d, pick in enumerate(picks):
+        idx = np.concatenate([rows[names[i]] for i in pick])
+        sums[d] = sum(np.median(held[k][idx]) for k in ("roll", "pitch", "vfov"))
+    return sums
 
 
 def main(argv=None) -> int:
@@ -117,7 +137,16 @@ def main(argv=None) -> int:
               f"{h['roll_median_deg']:.2f} pitch {h['pitch_median_deg']:.2f} vfov "
               f"{h['vfov_median_deg']:.2f} | training scenes ({t['n']}) "
               f"{t['roll_median_deg']:.2f} / {t['pitch_median_deg']:.2f} / "
-              f"{t['vfov_median_deg']:.2f} | gap (sum) {g['score']:.2f}", flush=True)
+              f"{t['vfov_median_deg']:.2f} | gap (sum) {g['score']:.2f} | held-out sum 90 % "
+              f"{r['held_out_sum_90']}", flush=True)
+    first = next(iter(results.values()))["_held"]
+    for name, r in results.items():
+        held, scenes = r.pop("_held")
+        if name != next(iter(results)) and np.array_equal(scenes, first[1]):
+            diff = scene_bootstrap(held, scenes) - scene_bootstrap(*first)
+            r["vs_first_run_90"] = [round(float(q), 3) for q in np.percentile(diff, [5, 95])]
+            print(f"{name:>10} minus {next(iter(results))}: held-out sum 90 % "
+                  f"{r['vs_first_run_90']}")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=1) + "\n")
