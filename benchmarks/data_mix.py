@@ -69,7 +69,8 @@ def _summary(metrics: dict) -> dict:
             for k in keys}
 
 
-def score_run(path: Path, data: Path, per_scene: int) -> dict:
+def score_run(path: Path, data: Path, per_scene: int) -> tuple[dict, np.ndarray, np.ndarray]:
+    """-> (the run's figures, each held-out crop's scene, ``scene_bootstrap`` of its sums)."""
     ckpt = path / "best.safetensors" if path.is_dir() else path
     model, bins, pre, info = load_checkpoint(ckpt)
     out = {"checkpoint": str(ckpt), "step": (info.get("validation") or {}).get("step")}
@@ -84,12 +85,11 @@ def score_run(path: Path, data: Path, per_scene: int) -> dict:
     held = {k: np.concatenate([ev[k], et[k]]) for k in ev}
     out["held_out"] = _summary(summarise_errors(held, lv + lt))
     scenes = np.array(scenes)
-    out["held_out_sum_90"] = [round(float(q), 3) for q in
-                              np.percentile(scene_bootstrap(held, scenes), [5, 95])]
+    sums = scene_bootstrap(held, scenes)
+    out["held_out_sum_90"] = _range_90(sums)
     out["held_out_by_scene"] = {
         s: {"n": int((scenes == s).sum())} | {f"{k}_median_deg": round(float(np.median(
             held[k][scenes == s])), 3) for k in held} for s in sorted(set(scenes))}
-    out["_held"] = held, scenes  # for the paired comparison in main(); not written out
     out["train_scenes"] = _summary(summarise_errors(
         *split_errors(model, _train_scene_batches(data, pre, per_scene), bins)))
     out["gap"] = {k: round(out["held_out"][k] - out["train_scenes"][k], 3)
@@ -100,7 +100,11 @@ def score_run(path: Path, data: Path, per_scene: int) -> dict:
             {k: round(m[k], 3) for k in ("roll_median_deg", "pitch_median_deg",
                                           "vfov_median_deg", "score")} | {"step": m["step"]}
             for m in map(json.loads, metrics.read_text().splitlines())]
-    return out
+    return out, scenes, sums
+
+
+def _range_90(values: np.ndarray) -> list[float]:
+    return [round(float(q), 3) for q in np.percentile(values, [5, 95])]
 
 
 def scene_bootstrap(held: dict[str, np.ndarray], scenes: np.ndarray, draws: int = 2000,
@@ -126,12 +130,13 @@ def main(argv=None) -> int:
     ap.add_argument("--train-per-scene", type=int, default=16)
     ap.add_argument("--out", type=Path, help="write the figures as JSON here too")
     args = ap.parse_args(argv)
-    results = {}
+    results, first = {}, None
     for item in args.run:
         name, _, path = item.partition("=")
         if not path or not Path(path).exists():
             ap.error(f"--run {item!r}: give NAME=PATH of an existing run folder or checkpoint")
-        results[name] = r = score_run(Path(path), args.data, args.train_per_scene)
+        r, scenes, sums = score_run(Path(path), args.data, args.train_per_scene)
+        results[name] = r
         h, t, g = r["held_out"], r["train_scenes"], r["gap"]
         print(f"{name:>10} step {r['step']}: held-out (8 scenes, {h['n']} crops) roll "
               f"{h['roll_median_deg']:.2f} pitch {h['pitch_median_deg']:.2f} vfov "
@@ -139,14 +144,12 @@ def main(argv=None) -> int:
               f"{t['roll_median_deg']:.2f} / {t['pitch_median_deg']:.2f} / "
               f"{t['vfov_median_deg']:.2f} | gap (sum) {g['score']:.2f} | held-out sum 90 % "
               f"{r['held_out_sum_90']}", flush=True)
-    first = next(iter(results.values()))["_held"]
-    for name, r in results.items():
-        held, scenes = r.pop("_held")
-        if name != next(iter(results)) and np.array_equal(scenes, first[1]):
-            diff = scene_bootstrap(held, scenes) - scene_bootstrap(*first)
-            r["vs_first_run_90"] = [round(float(q), 3) for q in np.percentile(diff, [5, 95])]
-            print(f"{name:>10} minus {next(iter(results))}: held-out sum 90 % "
-                  f"{r['vs_first_run_90']}")
+        if first is None:
+            first = name, scenes, sums
+        elif np.array_equal(scenes, first[1]):  # the same crops: the draws pair up
+            r["vs_first_run_90"] = _range_90(sums - first[2])
+            print(f"{name:>10} minus {first[0]}: held-out sum 90 % {r['vs_first_run_90']}",
+                  flush=True)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=1) + "\n")

@@ -158,14 +158,40 @@ def _plane(mi, y, size, bsdf, normal_up=True, centre=(0.0, 0.0)) -> dict:
             @ tr().scale([size / 2, size / 2, 1])}
 
 
+def _sky_env(mi, rng, skies: list[Path]) -> tuple[dict, Path, np.ndarray]:
+    """One of ``skies`` drawn, normalised and turned at random: (Mitsuba envmap, its path, the
+    normalised panorama)."""
+    from ..apps.insert import to_mitsuba_envmap
+    from ..panorama import read_image_file
+
+    sky_path = Path(skies[int(rng.integers(len(skies)))])
+    sky, _ = read_image_file(sky_path)
+    sky = sky[..., :3] / max(float(np.median(sky)), 1e-4) * 0.5
+    env = {"type": "envmap", "bitmap": mi.Bitmap(to_mitsuba_envmap(
+        sky, float(rng.uniform(0, 2 * math.pi)))), "scale": float(rng.uniform(0.5, 2.0))}
+    return env, sky_path, sky
+
+
+def _tree(shapes: dict, k: int, rng, x: float, z: float, y0: float = 0.0,
+          sunk: float = 0.0) -> None:
+    """A tree 3-14 m tall standing at ``(x, y0, z)``: trunk (``sunk`` m into the ground) and
+    crown."""
+    hgt = rng.uniform(3, 14)
+    shapes[f"trunk{k}"] = {"type": "cylinder", "radius": 0.2 + hgt * 0.02,
+                           "p0": [x, y0 - sunk, z], "p1": [x, y0 + hgt * 0.6, z],
+                           "bsdf": _diffuse([0.12, 0.08, 0.05])}
+    shapes[f"crown{k}"] = {"type": "sphere", "radius": hgt * 0.3,
+                           "center": [x, y0 + hgt * 0.75, z],
+                           "bsdf": _diffuse(rng.uniform([0.03, 0.08, 0.02], [0.12, 0.3, 0.08]))}
+
+
 def random_scene(seed: int, skies: list[Path], kind: str | None = None
                  ) -> tuple[dict, tuple[float, float, float], str, str]:
     """-> (Mitsuba scene dict without sensor, eye position, kind, the sky panorama's file name).
 
     The first generator (``photocal-render-1``); ``kind`` forces one of ``KINDS`` (the draw of
     the kind still happens, so without it every seed gives the scene it always gave)."""
-    from ..apps.insert import _mitsuba, to_mitsuba_envmap
-    from ..panorama import read_image_file
+    from ..apps.insert import _mitsuba
 
     mi = _mitsuba()
     rng = np.random.default_rng([seed, 7])
@@ -174,11 +200,7 @@ def random_scene(seed: int, skies: list[Path], kind: str | None = None
     yaw = rng.uniform(0, 2 * math.pi)  # the layout's orientation
     eye_h = float(rng.uniform(1.4, 1.8))
     shapes: dict[str, dict] = {}
-    sky_path = Path(skies[int(rng.integers(len(skies)))])
-    sky, _ = read_image_file(sky_path)
-    sky = sky[..., :3] / max(float(np.median(sky)), 1e-4) * 0.5
-    env = {"type": "envmap", "bitmap": mi.Bitmap(to_mitsuba_envmap(
-        sky, float(rng.uniform(0, 2 * math.pi)))), "scale": float(rng.uniform(0.5, 2.0))}
+    env, sky_path, _ = _sky_env(mi, rng, skies)
     c, s = math.cos(yaw), math.sin(yaw)
 
     def rot(x, z):  # layout coordinates -> world
@@ -218,15 +240,8 @@ def random_scene(seed: int, skies: list[Path], kind: str | None = None
         for k in range(int(rng.integers(5, 40))):
             r, a = rng.uniform(4, 120), rng.uniform(0, 2 * math.pi)
             x, z = r * math.cos(a), r * math.sin(a)
-            if rng.random() < 0.6:  # a tree: trunk and crown
-                hgt = rng.uniform(3, 14)
-                shapes[f"trunk{k}"] = {"type": "cylinder", "radius": 0.2 + hgt * 0.02,
-                                       "p0": [x, 0, z], "p1": [x, hgt * 0.6, z],
-                                       "bsdf": _diffuse([0.12, 0.08, 0.05])}
-                shapes[f"crown{k}"] = {"type": "sphere", "radius": hgt * 0.3,
-                                       "center": [x, hgt * 0.75, z],
-                                       "bsdf": _diffuse(rng.uniform([0.03, 0.08, 0.02],
-                                                                    [0.12, 0.3, 0.08]))}
+            if rng.random() < 0.6:
+                _tree(shapes, k, rng, x, z)
             else:  # a barn or a wall
                 size = (rng.uniform(3, 20), rng.uniform(2.5, 9), rng.uniform(3, 15))
                 tex = _facade(rng, max(1, int(size[1] / 3)), max(1, int(size[2] / 4)))
@@ -439,7 +454,7 @@ def _terrain(mi, rng, bsdf: dict, size: float = 800.0, cells: int = 128):
 def random_scene_2(seed: int, skies: list[Path]
                    ) -> tuple[dict, tuple[float, float, float], str, str]:
     """The second generator (``photocal-render-2``): ``KINDS_2``; as ``random_scene``."""
-    from ..apps.insert import _mitsuba, to_mitsuba_envmap
+    from ..apps.insert import _mitsuba
     from ..panorama import read_image_file
 
     mi = _mitsuba()
@@ -451,8 +466,8 @@ def random_scene_2(seed: int, skies: list[Path]
     if kind in KINDS:
         scene, eye, kind, sky_name = random_scene(int(rng.integers(2 ** 31)), skies, kind)
         if kind in ("street", "field"):
-            sky, _ = read_image_file(Path(skies[[Path(p).name for p in skies].index(sky_name)]))
-            if rng.random() < 0.35:
+            if rng.random() < 0.35:  # the sky the first generator drew, its ground this time
+                sky, _ = read_image_file(next(p for p in map(Path, skies) if p.name == sky_name))
                 scene["ground"]["bsdf"] = _diffuse(_texture(mi, _photo_ground(rng, sky),
                                                             (150, 150)))
             eye = (0.0, eye_h, 0.0)
@@ -463,11 +478,7 @@ def random_scene_2(seed: int, skies: list[Path]
         return scene, eye, kind, sky_name
 
     shapes: dict[str, dict] = {}
-    sky_path = Path(skies[int(rng.integers(len(skies)))])
-    sky, _ = read_image_file(sky_path)
-    sky = sky[..., :3] / max(float(np.median(sky)), 1e-4) * 0.5
-    shapes["env"] = {"type": "envmap", "bitmap": mi.Bitmap(to_mitsuba_envmap(
-        sky, float(rng.uniform(0, 2 * math.pi)))), "scale": float(rng.uniform(0.5, 2.0))}
+    shapes["env"], sky_path, sky = _sky_env(mi, rng, skies)
     yaw = rng.uniform(0, 2 * math.pi)
     ground = _ground(mi, rng, sky, kind)
     tr = mi.ScalarTransform4f
@@ -532,14 +543,7 @@ def random_scene_2(seed: int, skies: list[Path]
             x, z = r * math.cos(a), r * math.sin(a)
             y0 = base(x, z)
             if rng.random() < 0.7:
-                hgt = rng.uniform(3, 14)
-                shapes[f"trunk{k}"] = {"type": "cylinder", "radius": 0.2 + hgt * 0.02,
-                                       "p0": [x, y0 - 1, z], "p1": [x, y0 + hgt * 0.6, z],
-                                       "bsdf": _diffuse([0.12, 0.08, 0.05])}
-                shapes[f"crown{k}"] = {"type": "sphere", "radius": hgt * 0.3,
-                                       "center": [x, y0 + hgt * 0.75, z],
-                                       "bsdf": _diffuse(rng.uniform([0.03, 0.08, 0.02],
-                                                                    [0.12, 0.3, 0.08]))}
+                _tree(shapes, k, rng, x, z, y0, sunk=1.0)
             else:
                 size = (rng.uniform(3, 20), rng.uniform(2.5, 9), rng.uniform(3, 15))
                 tex = _facade(rng, max(1, int(size[1] / 3)), max(1, int(size[2] / 4)))
