@@ -1,8 +1,17 @@
 """From the three predicted distributions to camera parameters with uncertainty.
 
 roll = psi; vfov from its head; pitch = atan(-rho * tan(vfov / 2)) from rho and vfov. The point
-estimate is the distribution's expectation; the spread is its standard deviation, and for pitch
-the spread of the pitch implied by the rho and vfov distributions (Monte Carlo over both).
+estimates of rho and vfov are their distributions' expectations; the spread is the standard
+deviation, and for pitch the spread of the pitch implied by the rho and vfov distributions (Monte
+Carlo over both).
+
+The point estimate of roll is its distribution's median (the estimate of least expected
+absolute error): the slope distributions carry part of their mass far from the peak (on held-out
+crops over 10 deg from the median: 3 % in half the crops, over 35 % in a tenth), which pulls the
+expectation off it. On the 8 held-out real scenes the median lowered the median roll error by
+14-15 % for the mixed-data models (1.79 -> 1.52 deg for the shipped one) and 3 % for the
+real-only one, while for rho and vFoV it moved the errors by under 3 % either way and not in one
+direction, so they keep the expectation (docs/BENCHMARKS.md, "Decoding").
 """
 
 from __future__ import annotations
@@ -21,7 +30,7 @@ def decode_distributions(probs: dict[str, np.ndarray], bins: dict[str, Bins],
     their ``*_std``, and ``rho_saturated`` (most mass in an outermost rho bin)."""
     psi, rho, vfov = (np.asarray(probs[k], dtype=np.float64) for k in ("psi", "rho", "vfov"))
     out = {
-        "roll": bins["psi"].expectation(psi), "roll_std": bins["psi"].std(psi),
+        "roll": bins["psi"].quantile(psi, 0.5), "roll_std": bins["psi"].std(psi),
         "rho": bins["rho"].expectation(rho), "rho_std": bins["rho"].std(rho),
         "vfov": bins["vfov"].expectation(vfov), "vfov_std": bins["vfov"].std(vfov),
     }
