@@ -69,9 +69,29 @@ def _summary(metrics: dict) -> dict:
             for k in keys}
 
 
+def checkpoint_of(path: Path) -> Path:
+    """A run folder's kept checkpoint (its best.safetensors), or the checkpoint file itself."""
+    return path / "best.safetensors" if path.is_dir() else path
+
+
+def parse_run(ap: argparse.ArgumentParser, item: str) -> tuple[str, Path]:
+    """A ``--run NAME=PATH`` value -> (name, path); a usage error when it names no checkpoint."""
+    name, _, path = item.partition("=")
+    if not path or not checkpoint_of(Path(path)).exists():
+        ap.error(f"--run {item!r}: give NAME=PATH of an existing run folder or checkpoint")
+    return name, Path(path)
+
+
+def write_results(path: Path | None, results: dict) -> None:
+    """The figures as JSON at ``path`` (nothing when it is None)."""
+    if path:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(results, indent=1) + "\n")
+
+
 def score_run(path: Path, data: Path, per_scene: int) -> tuple[dict, np.ndarray, np.ndarray]:
     """-> (the run's figures, each held-out crop's scene, ``scene_bootstrap`` of its sums)."""
-    ckpt = path / "best.safetensors" if path.is_dir() else path
+    ckpt = checkpoint_of(path)
     model, bins, pre, info = load_checkpoint(ckpt)
     out = {"checkpoint": str(ckpt), "step": (info.get("validation") or {}).get("step")}
     # One pass over each split; the 8 held-out scenes are the two passes together.
@@ -132,10 +152,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     results, first = {}, None
     for item in args.run:
-        name, _, path = item.partition("=")
-        if not path or not Path(path).exists():
-            ap.error(f"--run {item!r}: give NAME=PATH of an existing run folder or checkpoint")
-        r, scenes, sums = score_run(Path(path), args.data, args.train_per_scene)
+        name, path = parse_run(ap, item)
+        r, scenes, sums = score_run(path, args.data, args.train_per_scene)
         results[name] = r
         h, t, g = r["held_out"], r["train_scenes"], r["gap"]
         print(f"{name:>10} step {r['step']}: held-out (8 scenes, {h['n']} crops) roll "
@@ -150,9 +168,7 @@ def main(argv=None) -> int:
             r["vs_first_run_90"] = _range_90(sums - first[2])
             print(f"{name:>10} minus {first[0]}: held-out sum 90 % {r['vs_first_run_90']}",
                   flush=True)
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(results, indent=1) + "\n")
+    write_results(args.out, results)
     return 0
 
 

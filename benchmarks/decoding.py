@@ -15,12 +15,12 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 import torch
+from data_mix import checkpoint_of, parse_run, write_results  # beside this script
 from torch.utils.data import DataLoader
 
 from photocal.camera import rho_to_pitch
@@ -68,17 +68,12 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     results = {}
     for item in args.run:
-        name, _, path = item.partition("=")
-        ckpt = Path(path) / "best.safetensors" if Path(path).is_dir() else Path(path)
-        if not path or not ckpt.exists():
-            ap.error(f"--run {item!r}: give NAME=PATH of an existing run folder or checkpoint")
-        results[name] = decoded_errors(*held_out_distributions(ckpt, args.data))
+        name, path = parse_run(ap, item)
+        results[name] = decoded_errors(*held_out_distributions(checkpoint_of(path), args.data))
         for combo, errs in results[name].items():
             print(f"{name:>10} {combo}: roll {errs[0]:.2f} pitch {errs[1]:.2f} vfov "
                   f"{errs[2]:.2f} sum {sum(errs):.2f}", flush=True)
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(results, indent=1) + "\n")
+    write_results(args.out, results)
     return 0
 
 
