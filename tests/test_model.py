@@ -22,6 +22,7 @@ def _targets(bins, n, seed=0):
 
 @pytest.mark.parametrize("backbone, head", [("efficientnet-lite0", "pool"),
                                             ("efficientnet-lite0", "spatial"),
+                                            ("efficientnet-lite2", "spatial"),
                                             ("densenet121", "pool")])
 def test_forward_backward_and_loss_decreases(bins, backbone, head):
     torch.manual_seed(0)
@@ -40,6 +41,22 @@ def test_forward_backward_and_loss_decreases(bins, backbone, head):
         opt.step()
         losses.append(loss.item())
     assert losses[-1] < 0.7 * losses[0]
+
+
+@pytest.mark.parametrize("variant", [0, 1, 2])
+def test_imagenet_weights_are_loaded_for_every_lite_backbone(variant):
+    torch.manual_seed(0)
+    name = f"efficientnet-lite{variant}"
+    scratch = CalibrationNet(name, pretrained=False).backbone.state_dict()
+    trained = CalibrationNet(name, pretrained=True).backbone.state_dict()
+    assert scratch.keys() == trained.keys()
+    # Every convolution starts from ImageNet, not from the random initialisation.
+    convs = [k for k, v in trained.items() if k.endswith("weight") and v.ndim == 4]
+    assert len(convs) > 40
+    assert all(not torch.equal(scratch[k], trained[k]) for k in convs)
+    # BatchNorm statistics come with the weights too (a fresh layer has mean 0, var 1).
+    means = [v for k, v in trained.items() if k.endswith("running_mean")]
+    assert all(v.abs().sum() > 0 for v in means)
 
 
 def test_kl_is_zero_for_a_perfect_prediction(bins):
