@@ -1,4 +1,5 @@
 import json
+import math
 
 import pytest
 
@@ -49,9 +50,9 @@ def test_config_errors(tmp_path):
         train(resolve_config([], data=str(tmp_path), out=str(tmp_path / "r")), progress=False)
 
 
-def test_train_with_weight_averaging_and_gentler_backbone(tiny_dataset, tmp_path):
+def test_train_with_weight_averaging_gentler_backbone_and_zoom(tiny_dataset, tmp_path):
     cfg = resolve_config(["pretrained=false", "input_size=64", "batch_size=4", "workers=0",
-                          "epochs=1", "ema_decay=0.9", "backbone_lr_scale=0.1"],
+                          "epochs=1", "ema_decay=0.9", "backbone_lr_scale=0.1", "zoom=0.5"],
                          data=str(tiny_dataset), out=str(tmp_path / "run"))
     best = train(cfg, progress=False)
     assert best["step"] == 6
@@ -108,3 +109,22 @@ def test_max_steps_stops_an_equal_step_comparison(tiny_dataset, tmp_path):
     train(resolve_config(base + ["max_steps=4"], data=str(tiny_dataset), out=str(run)),
           progress=False)
     assert len((run / "metrics.jsonl").read_text().splitlines()) == 2
+
+
+def test_zoom_narrows_the_labelled_view_of_some_training_crops(tiny_dataset):
+    from photocal.data.dataset import ShardStream
+    from photocal.preprocess import Preprocess
+
+    def labels(zoom):
+        stream = ShardStream(tiny_dataset, "train", Preprocess(input_size=64), augment=True,
+                             shuffle=False, zoom=zoom)
+        return [label for _, label in stream]
+
+    plain, zoomed = labels(0.0), labels(1.0)
+    assert len(plain) == len(zoomed) >= 12
+    narrower = [z["vfov"] < p["vfov"] for p, z in zip(plain, zoomed, strict=True)]
+    assert sum(narrower) >= len(plain) // 2  # all but those whose offset would leave range
+    for p, z in zip(plain, zoomed, strict=True):
+        s = z["height"] / p["height"]
+        assert math.tan(z["vfov"] / 2) == pytest.approx(s * math.tan(p["vfov"] / 2))
+        assert z["rho"] == pytest.approx(p["rho"] / s) and z["pitch"] == p["pitch"]

@@ -58,6 +58,7 @@ class TrainConfig:
     init: str = ""  # start from this checkpoint's weights (fine-tuning)
     # > 0: weight each sample's loss by 1 + w * (perceptual sensitivity of its current error) / 100
     perceptual_weight: float = 0.0
+    zoom: float = 0.0  # share of training crops replaced by their zoomed-in centre (augment.py)
 
 
 def resolve_config(overrides: list[str], config_file: str | None = None, **given) -> TrainConfig:
@@ -200,7 +201,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         state = ck["state"]
         print(f"resuming {out} at step {state['step']} (epoch {state['epoch']})", file=sys.stderr)
 
-    train_ds = ShardStream(data, "train", pre, augment=True, shuffle=True, seed=cfg.seed)
+    train_ds = ShardStream(data, "train", pre, augment=True, shuffle=True, seed=cfg.seed,
+                           zoom=cfg.zoom)
     val_ds = ShardStream(data, "val", pre, augment=False, shuffle=False)
     val_loader = DataLoader(val_ds, batch_size=64, collate_fn=collate, num_workers=0)
     summary = json.loads((data / "summary.json").read_text())

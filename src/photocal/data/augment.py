@@ -1,6 +1,8 @@
 """Photometric treatment of crops: tone mapping of HDR radiance and training augmentations.
 
-None of these change the camera, except the horizontal flip, which negates the roll.
+None of these change the camera except the horizontal flip, which negates the roll, and the
+centre-crop zoom (:func:`zoom_crop`), which narrows the field of view and scales the horizon
+offset with it.
 """
 
 from __future__ import annotations
@@ -8,7 +10,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["tonemap", "display_encode", "display_decode", "degrade", "colour_jitter"]
+__all__ = ["tonemap", "display_encode", "display_decode", "degrade", "colour_jitter", "zoom_crop"]
 
 
 def display_encode(linear: np.ndarray) -> np.ndarray:
@@ -63,3 +65,29 @@ def degrade(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         if ok:
             x = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED).reshape(x.shape)
     return x
+
+
+def zoom_crop(image: np.ndarray, label: dict, scale: float, rho_limit: float,
+              vfov_min: float, min_height: int = 16) -> tuple[np.ndarray, dict]:
+    """The centre ``scale`` of a crop, with its camera: the same view, zoomed in.
+
+    A centred crop keeps the principal point, pitch and roll; its focal length in crop heights
+    grows by ``1 / scale``, so ``tan(vfov / 2)`` and the horizon offset's denominator shrink by
+    ``scale``: ``vfov' = 2 atan(scale tan(vfov / 2))``, ``rho' = rho / scale``. The kept size
+    has the parity of the original in each direction so the centre stays exactly centred; the
+    scale actually used is the kept height's share. When the result would leave the offset's or
+    field of view's range, or be under ``min_height`` pixels, the crop comes back unchanged.
+    """
+    h, w = image.shape[:2]
+    ch = h - 2 * int(round(h * (1.0 - scale) / 2.0))
+    cw = w - 2 * int(round(w * (1.0 - scale) / 2.0))
+    if ch < min_height or ch >= h or cw < 1:
+        return image, label
+    s = ch / h
+    vfov = 2.0 * float(np.arctan(s * np.tan(label["vfov"] / 2.0)))
+    rho = label["rho"] / s
+    if abs(rho) > rho_limit or vfov < vfov_min:
+        return image, label
+    y0, x0 = (h - ch) // 2, (w - cw) // 2
+    out = dict(label, vfov=vfov, rho=rho, rho_clipped=rho, height=ch, width=cw)
+    return np.ascontiguousarray(image[y0:y0 + ch, x0:x0 + cw]), out

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -12,7 +13,7 @@ from torch.utils.data import IterableDataset, get_worker_info
 
 from ..bins import Bins
 from ..preprocess import Preprocess, letterbox, to_tensor_layout
-from .augment import colour_jitter, degrade
+from .augment import colour_jitter, degrade, zoom_crop
 from .build import decode_png, iter_shard, list_shards
 
 __all__ = ["ShardStream", "encode_targets"]
@@ -33,22 +34,30 @@ class ShardStream(IterableDataset):
     """Samples from a split's shards: ``(image (3, S, S), label dict)``.
 
     ``augment`` turns on colour jitter, camera-like degradations and horizontal flips (which
-    negate the roll). With ``shuffle`` the shard order changes every epoch and samples pass a
-    shuffle buffer. ``skip`` drops the first samples of the epoch (to resume mid-epoch).
+    negate the roll); ``zoom`` > 0 is the share of training crops replaced by their centre
+    0.6-1.0 (:func:`~photocal.data.augment.zoom_crop`, labels adjusted). With ``shuffle`` the
+    shard order changes every epoch and samples pass a shuffle buffer. ``skip`` drops the first
+    samples of the epoch (to resume mid-epoch).
     """
 
     def __init__(self, folder: str | Path, split: str, preprocess: Preprocess, augment: bool,
-                 shuffle: bool, seed: int = 0, buffer: int = 2000):
+                 shuffle: bool, seed: int = 0, buffer: int = 2000, zoom: float = 0.0):
         self.shards = list_shards(folder, split)
         if not self.shards:
             raise ValueError(f"{folder}: no '{split}' shards (build the dataset first)")
-        self.pre, self.augment, self.shuffle = preprocess, augment, shuffle
+        self.pre, self.augment, self.shuffle, self.zoom = preprocess, augment, shuffle, zoom
+        if zoom > 0:  # the ranges the dataset was built to (its labels' limits)
+            build = json.loads((Path(folder) / "config.json").read_text())["build"]
+            self.rho_limit, self.vfov_min = build["rho_limit"], build["vfov_range"][0]
         self.seed, self.buffer, self.epoch, self.skip = seed, buffer, 0, 0
 
     def _prepare(self, png: bytes, label: dict, rng: np.random.Generator):
         image = decode_png(png)
         label = dict(label)
         if self.augment:
+            if self.zoom > 0 and rng.random() < self.zoom:
+                image, label = zoom_crop(image, label, float(rng.uniform(0.6, 1.0)),
+                                         self.rho_limit, self.vfov_min)
             image = colour_jitter(image, rng)
             image = degrade(image, rng)
             if rng.random() < 0.5:
