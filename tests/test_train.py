@@ -46,6 +46,15 @@ def test_config_errors(tmp_path):
         resolve_config(["nonsense=1"])
     with pytest.raises(ValueError, match="key=value"):
         resolve_config(["batch_size"])
+    with pytest.raises(ValueError, match="'zoom=abc': expected a number"):
+        resolve_config(["zoom=abc"])
+    with pytest.raises(ValueError, match="'epochs=1.5': expected an integer"):
+        resolve_config(["epochs=1.5"])
+    with pytest.raises(ValueError, match="'pretrained=1': expected true or false"):
+        resolve_config(["pretrained=1"])
+    with pytest.raises(ValueError, match="zoom is a share of the training crops"):
+        resolve_config(["zoom=2"])
+    assert resolve_config(["lr=1", "zoom=0.5"]).lr == 1.0
     with pytest.raises(ValueError, match="not a photocal dataset"):
         train(resolve_config([], data=str(tmp_path), out=str(tmp_path / "r")), progress=False)
 

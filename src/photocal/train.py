@@ -60,6 +60,23 @@ class TrainConfig:
     perceptual_weight: float = 0.0
     zoom: float = 0.0  # share of training crops replaced by their zoomed-in centre (augment.py)
 
+    def __post_init__(self):
+        if not 0.0 <= self.zoom <= 1.0:
+            raise ValueError(f"zoom is a share of the training crops, 0 to 1; got {self.zoom}")
+
+
+def _parse_value(item: str, raw: str, kind: str):
+    """A ``key=value`` override's value as its config field's type (JSON syntax)."""
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = None
+    ok, wanted = {"bool": ((bool,), "true or false"), "int": ((int,), "an integer"),
+                  "float": ((int, float), "a number")}[kind]
+    if value is None or not isinstance(value, ok) or (kind != "bool" and isinstance(value, bool)):
+        raise ValueError(f"override '{item}': expected {wanted}")
+    return float(value) if kind == "float" else value
+
 
 def resolve_config(overrides: list[str], config_file: str | None = None, **given) -> TrainConfig:
     """Defaults, then a JSON config file, then keyword arguments, then ``key=value`` strings."""
@@ -74,7 +91,7 @@ def resolve_config(overrides: list[str], config_file: str | None = None, **given
         key, raw = item.split("=", 1)
         if key not in types:
             raise ValueError(f"unknown config key '{key}' (known: {', '.join(types)})")
-        values[key] = json.loads(raw) if types[key] != "str" else raw
+        values[key] = raw if types[key] == "str" else _parse_value(item, raw, types[key])
     unknown = set(values) - set(types)
     if unknown:
         raise ValueError(f"unknown config keys: {', '.join(sorted(unknown))}")
