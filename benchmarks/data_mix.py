@@ -74,6 +74,17 @@ def checkpoint_of(path: Path) -> Path:
     return path / "best.safetensors" if path.is_dir() else path
 
 
+def run_parser(doc: str, data_help: str = "a built dataset (its val/test)"
+               ) -> argparse.ArgumentParser:
+    """The benchmarks' command line: ``--data``, repeatable ``--run NAME=PATH``, ``--out``."""
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    ap.add_argument("--data", required=True, type=Path, help=data_help)
+    ap.add_argument("--run", action="append", required=True, metavar="NAME=PATH",
+                    help="a run folder (its best.safetensors) or a checkpoint; repeatable")
+    ap.add_argument("--out", type=Path, help="write the figures as JSON here too")
+    return ap
+
+
 def parse_run(ap: argparse.ArgumentParser, item: str) -> tuple[str, Path]:
     """A ``--run NAME=PATH`` value -> (name, path); a usage error when it names no checkpoint."""
     name, _, path = item.partition("=")
@@ -142,13 +153,8 @@ def scene_bootstrap(held: dict[str, np.ndarray], scenes: np.ndarray, draws: int 
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data", required=True, type=Path,
-                    help="a dataset whose val/test shards all runs share (the real-only build)")
-    ap.add_argument("--run", action="append", required=True, metavar="NAME=PATH",
-                    help="a run folder (its best.safetensors) or a checkpoint; repeatable")
+    ap = run_parser(__doc__, "a dataset whose val/test shards all runs share (the real-only build)")
     ap.add_argument("--train-per-scene", type=int, default=16)
-    ap.add_argument("--out", type=Path, help="write the figures as JSON here too")
     args = ap.parse_args(argv)
     results, first = {}, None
     for item in args.run:

@@ -13,14 +13,13 @@ every head) for reference.
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import sys
 from pathlib import Path
 
 import numpy as np
 import torch
-from data_mix import checkpoint_of, parse_run, write_results  # beside this script
+from data_mix import checkpoint_of, parse_run, run_parser, write_results  # beside this script
 from torch.utils.data import DataLoader
 
 from photocal.camera import rho_to_pitch
@@ -60,11 +59,7 @@ def decoded_errors(bins, probs, truth) -> dict[str, list[float]]:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data", required=True, type=Path, help="a built dataset (its val/test)")
-    ap.add_argument("--run", action="append", required=True, metavar="NAME=PATH",
-                    help="a run folder (its best.safetensors) or a checkpoint; repeatable")
-    ap.add_argument("--out", type=Path, help="write the figures as JSON here too")
+    ap = run_parser(__doc__)
     args = ap.parse_args(argv)
     results = {}
     for item in args.run:

@@ -16,13 +16,12 @@ knowing nothing about the photo reaches).
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 import numpy as np
 import torch
-from data_mix import checkpoint_of, parse_run, write_results  # beside this script
+from data_mix import checkpoint_of, parse_run, run_parser, write_results  # beside this script
 from scipy.stats import spearmanr
 
 from photocal.data.augment import zoom_crop
@@ -59,8 +58,9 @@ def centre(image: np.ndarray, scale: float) -> tuple[np.ndarray, float]:
     return zoomed, zoomed.shape[0] / image.shape[0]
 
 
-def predicted_vfov(ckpt: Path, images: list[np.ndarray]) -> np.ndarray:
-    model, bins, pre, _ = load_checkpoint(ckpt)
+def predicted_vfov(loaded, images: list[np.ndarray]) -> np.ndarray:
+    """vFoV (expectation) of each image, ``loaded`` as :func:`load_checkpoint` returns it."""
+    model, bins, pre, _ = loaded
     x = torch.from_numpy(np.stack([to_tensor_layout(letterbox(im, pre.input_size), pre.mean,
                                                     pre.std) for im in images]))
     with torch.no_grad():
@@ -70,23 +70,20 @@ def predicted_vfov(ckpt: Path, images: list[np.ndarray]) -> np.ndarray:
 
 
 def zoom_response(ckpt: Path, images: list[np.ndarray], truth: np.ndarray) -> dict:
-    whole = predicted_vfov(ckpt, images)
+    loaded = load_checkpoint(ckpt)
+    whole = predicted_vfov(loaded, images)
     out = {"vfov_median_err_deg": round(float(np.degrees(np.median(np.abs(whole - truth)))), 3),
            "vfov_rank_correlation": round(float(spearmanr(whole, truth).statistic), 3)}
     for s in SCALES:
         crops, kept = zip(*(centre(im, s) for im in images), strict=True)
-        zoomed = predicted_vfov(ckpt, list(crops))
+        zoomed = predicted_vfov(loaded, list(crops))
         ratio = np.log(np.tan(zoomed / 2) / np.tan(whole / 2)) / np.log(np.asarray(kept))
         out[f"response_at_{s}"] = round(float(np.median(ratio)), 3)
     return out
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data", required=True, type=Path, help="a built dataset (its val/test)")
-    ap.add_argument("--run", action="append", required=True, metavar="NAME=PATH",
-                    help="a run folder (its best.safetensors) or a checkpoint; repeatable")
-    ap.add_argument("--out", type=Path, help="write the figures as JSON here too")
+    ap = run_parser(__doc__)
     args = ap.parse_args(argv)
     runs = [parse_run(ap, item) for item in args.run]
     images, truth = held_out_crops(args.data)
