@@ -278,8 +278,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--spp", type=int, default=8, help="samples per pixel (8)")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--generator", type=int, default=1, choices=(1, 2),
-                   help="scene generator: 1 (the shipped model's five kinds) or 2 (adds squares, "
-                   "slopes, hills, people, photographed ground, eye heights 0.5-8 m) (1)")
+                   help="scene generator: 1 (streets, rooms, corridors, halls, fields) or "
+                   "2 (the shipped model's: adds squares, slopes, hills, people, photographed "
+                   "ground, eye heights 0.5-8 m) (1)")
     r.add_argument("--val-scenes", type=int, default=4, help="as given to data build (4)")
     r.add_argument("--test-scenes", type=int, default=4, help="as given to data build (4)")
     r.add_argument("-q", "--quiet", action="store_true")
@@ -318,7 +319,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--data", help="dataset folder (data build)")
     t.add_argument("--out", help="run folder (resumes if it holds a run)")
     t.add_argument("--config", help="JSON config file")
-    t.add_argument("--backbone", help="efficientnet-lite0 (default) or densenet121")
+    t.add_argument("--backbone", help="efficientnet-lite0 (default), efficientnet-lite1, "
+                   "efficientnet-lite2 (the shipped model's) or densenet121")
     t.add_argument("--epochs", type=int)
     t.add_argument("--no-pretrained", action="store_true", help="random initialisation")
     t.add_argument("--max-minutes", type=float, help="stop resumably after this long")

@@ -1,5 +1,6 @@
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -64,17 +65,23 @@ def _skies(pano_folder):
     return sorted(pano_folder.glob("synth-*.exr"))
 
 
-def test_the_first_generator_still_draws_the_shipped_models_scenes(pano_folder):
-    """Adding a generator must not change the first: seed for seed, the kinds that the shipped
-    model's rendered manifest records."""
-    from pathlib import Path
+MODEL_DOCS = Path(__file__).parents[2] / "docs" / "model"
 
-    from photocal.data.render import random_scene
 
-    manifest = Path(__file__).parents[2] / "docs" / "model" / "rendered_manifest.json"
-    shipped = json.loads(manifest.read_text())["panoramas"][:12]
-    assert [random_scene(r["seed"], _skies(pano_folder))[2] for r in shipped] == \
-        [r["kind"] for r in shipped]
+@pytest.mark.parametrize("manifest, generator", [
+    (MODEL_DOCS / "experiments" / "run10_rendered_manifest.json", 1),  # run 10's scenes
+    (MODEL_DOCS / "rendered_manifest.json", 2),  # the shipped model's (run 16's) scenes
+])
+def test_the_generators_still_draw_the_scenes_trained_on(pano_folder, manifest, generator):
+    """A change to the renderer must not change a generator's scenes: seed for seed, the kinds
+    that the manifests of the trained models record."""
+    from photocal.data.render import random_scene, random_scene_2
+
+    draw = {1: random_scene, 2: random_scene_2}[generator]
+    recorded = json.loads(manifest.read_text())["panoramas"][:12]
+    assert {r["version"] for r in recorded} == {f"photocal-render-{generator}"}
+    assert [draw(r["seed"], _skies(pano_folder))[2] for r in recorded] == \
+        [r["kind"] for r in recorded]
 
 
 @pytest.mark.parametrize("kind", ["square", "slope", "hills"])

@@ -12,8 +12,9 @@ The panorama is rendered as six 90° cube faces from an eye height of 1.4-1.8 m 
                          [--generator 2]
 
 A second generator (``--generator 2``, ``random_scene_2``) adds squares, sloped streets and
-hills, people, photographed ground and eye heights of 0.5-8 m; the first stays as it was, so the
-shipped model's rendered scenes are redrawn seed for seed.
+hills, people, photographed ground and eye heights of 0.5-8 m; the shipped model (run 16) was
+trained on its scenes. The first stays as it was, so run 10's rendered scenes are redrawn seed for
+seed (both checked against their manifests in ``docs/model``).
 
 OUT/manifest.json lists the panoramas like ``photocal data fetch`` does (scene ``render-NNNNN``,
 source ``render``, the seed and kind, licence CC0-1.0) so ``photocal data build --extra OUT``
@@ -564,8 +565,9 @@ def render_scenes(out: str | Path, panoramas: str | Path, n: int, width: int = 1
                   test_scenes: int = 4, split_seed: int = 0, generator: int = 1) -> list[dict]:
     """Render (or finish rendering) ``n`` panoramas; returns the manifest records.
 
-    ``generator`` picks the scene generator (``GENERATORS``; 1 draws the shipped model's
-    rendered scenes, seed for seed); its panoramas are named ``render-`` (1) or ``render2-``.
+    ``generator`` picks the scene generator (``GENERATORS``; 2 draws the shipped model's
+    rendered scenes, 1 run 10's, seed for seed); its panoramas are named ``render-`` (1) or
+    ``render2-``.
 
     The skies come from the training split of ``panoramas`` as ``photocal data build`` with the
     same ``val_scenes``, ``test_scenes`` and seed (``split_seed``) assigns it.
