@@ -115,6 +115,14 @@ def test_usage_errors(tmp_path, capsys):
     assert exc.value.code == 2
     assert _run(["calibrate"], capsys)[0] == 2
     assert _run(["calibrate", "x.jpg", "--vfov-deg", "200"], capsys)[0] == 2
+    # Training: a bad override or backbone is refused before any data is read.
+    for bad, says in ((["--set", "zoom=abc"], "'zoom=abc': expected a number"),
+                      (["--set", "nonsense=1"], "unknown config key 'nonsense'"),
+                      (["--backbone", "resnet"], "unknown backbone 'resnet'")):
+        code, _, err = _run(["train", "--data", str(tmp_path), "--out", str(tmp_path / "r"),
+                             *bad], capsys)
+        assert code == 2 and says in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "r").exists()
 
 
 def test_data_crop_cli(tmp_path, capsys):
