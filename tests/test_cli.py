@@ -118,7 +118,8 @@ def test_usage_errors(tmp_path, capsys):
     # Training: a bad override or backbone is refused before any data is read.
     for bad, says in ((["--set", "zoom=abc"], "'zoom=abc': expected a number"),
                       (["--set", "nonsense=1"], "unknown config key 'nonsense'"),
-                      (["--backbone", "resnet"], "unknown backbone 'resnet'")):
+                      (["--backbone", "resnet"], "unknown backbone 'resnet'"),
+                      (["--set", "head=attention"], "unknown head 'attention'")):
         code, _, err = _run(["train", "--data", str(tmp_path), "--out", str(tmp_path / "r"),
                              *bad], capsys)
         assert code == 2 and says in err and len(err.strip().splitlines()) == 1

@@ -135,18 +135,15 @@ def _cmd_data_export(args) -> int:
 
 # --------------------------------------------------------------------------- training
 def _cmd_train(args) -> int:
-    from .model import BACKBONES
     from .train import resolve_config, train
 
-    try:  # a bad key, value or backbone on the command line is a usage error
+    try:  # a bad key, value, backbone or head on the command line is a usage error
         cfg = resolve_config(args.set or [], args.config, data=args.data, out=args.out,
                              backbone=args.backbone, epochs=args.epochs,
                              pretrained=False if args.no_pretrained else None,
                              max_minutes=args.max_minutes)
     except ValueError as exc:
         raise UsageError(str(exc)) from exc
-    if cfg.backbone not in BACKBONES:
-        raise UsageError(f"unknown backbone '{cfg.backbone}' (choose from {', '.join(BACKBONES)})")
     best = train(cfg, progress=not args.quiet)
     if best:
         print(f"best validation: roll {best['roll_median_deg']:.2f}, pitch "

@@ -23,8 +23,8 @@ from torch.nn import functional as F
 from .bins import Bins
 from .preprocess import Preprocess
 
-__all__ = ["CalibrationNet", "BACKBONES", "kl_loss", "save_checkpoint", "load_checkpoint",
-           "read_checkpoint_info", "HEADS"]
+__all__ = ["CalibrationNet", "BACKBONES", "check_architecture", "kl_loss", "save_checkpoint",
+           "load_checkpoint", "read_checkpoint_info", "HEADS"]
 
 HEADS = ("psi", "rho", "vfov")
 
@@ -109,6 +109,13 @@ BACKBONES: dict[str, Callable[[bool], tuple[nn.Module, int]]] = {
 HEAD_TYPES = ("pool", "spatial")
 
 
+def check_architecture(backbone: str, head: str) -> None:
+    """Raise ValueError naming the choices when ``backbone`` or ``head`` is not one of them."""
+    for kind, name, known in (("backbone", backbone, BACKBONES), ("head", head, HEAD_TYPES)):
+        if name not in known:
+            raise ValueError(f"unknown {kind} '{name}' (choose from {', '.join(known)})")
+
+
 class CalibrationNet(nn.Module):
     """Backbone -> pooling -> dropout -> three linear heads of ``num_bins`` logits.
 
@@ -121,10 +128,7 @@ class CalibrationNet(nn.Module):
     def __init__(self, backbone: str = "efficientnet-lite0", pretrained: bool = False,
                  num_bins: int = 256, dropout: float = 0.2, head: str = "pool"):
         super().__init__()
-        if backbone not in BACKBONES:
-            raise ValueError(f"unknown backbone '{backbone}' (choose from {', '.join(BACKBONES)})")
-        if head not in HEAD_TYPES:
-            raise ValueError(f"unknown head '{head}' (choose from {', '.join(HEAD_TYPES)})")
+        check_architecture(backbone, head)
         self.backbone_name, self.head_type = backbone, head
         self.backbone, dim = BACKBONES[backbone](pretrained)
         if head == "spatial":

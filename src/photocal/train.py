@@ -25,7 +25,14 @@ import torch
 
 from .bins import default_bins
 from .decode import decode_distributions
-from .model import HEADS, CalibrationNet, kl_loss, load_checkpoint, save_checkpoint
+from .model import (
+    HEADS,
+    CalibrationNet,
+    check_architecture,
+    kl_loss,
+    load_checkpoint,
+    save_checkpoint,
+)
 from .preprocess import Preprocess
 
 __all__ = ["TrainConfig", "train", "evaluate_split", "resolve_config"]
@@ -61,6 +68,7 @@ class TrainConfig:
     zoom: float = 0.0  # share of training crops replaced by their zoomed-in centre (augment.py)
 
     def __post_init__(self):
+        check_architecture(self.backbone, self.head)
         if not 0.0 <= self.zoom <= 1.0:
             raise ValueError(f"zoom is a share of the training crops, 0 to 1; got {self.zoom}")
 
