@@ -41,19 +41,20 @@ def test_train_writes_a_run_and_resumes(tiny_dataset, tmp_path):
     assert calib.preprocess.input_size == 64
 
 
+@pytest.mark.parametrize("override, message", [
+    ("nonsense=1", "unknown config key"),
+    ("batch_size", "key=value"),
+    ("zoom=abc", "'zoom=abc': expected a number"),
+    ("epochs=1.5", "'epochs=1.5': expected an integer"),
+    ("pretrained=1", "'pretrained=1': expected true or false"),
+    ("zoom=2", "zoom is a share of the training crops"),
+])
+def test_a_bad_override_is_named(override, message):
+    with pytest.raises(ValueError, match=message):
+        resolve_config([override])
+
+
 def test_config_errors(tmp_path):
-    with pytest.raises(ValueError, match="unknown config key"):
-        resolve_config(["nonsense=1"])
-    with pytest.raises(ValueError, match="key=value"):
-        resolve_config(["batch_size"])
-    with pytest.raises(ValueError, match="'zoom=abc': expected a number"):
-        resolve_config(["zoom=abc"])
-    with pytest.raises(ValueError, match="'epochs=1.5': expected an integer"):
-        resolve_config(["epochs=1.5"])
-    with pytest.raises(ValueError, match="'pretrained=1': expected true or false"):
-        resolve_config(["pretrained=1"])
-    with pytest.raises(ValueError, match="zoom is a share of the training crops"):
-        resolve_config(["zoom=2"])
     assert resolve_config(["lr=1", "zoom=0.5"]).lr == 1.0
     with pytest.raises(ValueError, match="not a photocal dataset"):
         train(resolve_config([], data=str(tmp_path), out=str(tmp_path / "r")), progress=False)
