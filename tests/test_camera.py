@@ -10,6 +10,7 @@ from photocal.camera import (
     focal_to_vfov,
     horizon_endpoints,
     horizon_offset,
+    perspective_field,
     pitch_from_horizon_offset,
     pitch_to_rho,
     project,
@@ -121,3 +122,31 @@ def test_impossible_cameras_raise():
             Camera.from_vfov(64, 48, vfov, 0.0, 0.0)
     with pytest.raises(ValueError, match="pitch"):
         Camera.from_vfov(64, 48, 1.0, math.pi / 2, 0.0)
+
+
+@settings(max_examples=100)
+@given(st.floats(0.3, 2.0), st.floats(-1.2, 1.2), rolls)
+def test_perspective_field_follows_the_camera(vfov, pitch, roll):
+    w, h = 640, 480
+    cam = Camera.from_vfov(w, h, vfov, pitch, roll)
+    rng = np.random.default_rng(0)
+    px = rng.uniform([0, 0], [w, h], (50, 2))
+    lat, up = perspective_field(px, pitch, roll, cam.focal_px, w, h)
+    # Latitude: the elevation of each pixel's world ray.
+    rays = cam.pixels_to_world(px)
+    assert np.allclose(lat, np.arcsin(rays[:, 1] / np.linalg.norm(rays, axis=1)), atol=1e-9)
+    # Up: a point a little above each pixel's ray point moves that way in the image.
+    moved = cam.world_to_pixels(rays / np.linalg.norm(rays, axis=1, keepdims=True)
+                                + [0.0, 1e-6, 0.0])
+    step = (moved - px) / np.linalg.norm(moved - px, axis=1, keepdims=True)
+    assert np.allclose(up, step, atol=1e-4)
+
+
+def test_perspective_field_at_the_centre_and_on_the_horizon():
+    pitch, roll, w, h = math.radians(10), math.radians(20), 64, 48
+    f = float(vfov_to_focal(math.radians(50), h))
+    lat, up = perspective_field(np.array([w / 2, h / 2]), pitch, roll, f, w, h)
+    assert math.isclose(lat, pitch, abs_tol=1e-12)
+    assert np.allclose(up, [-math.sin(roll), -math.cos(roll)])  # v points down
+    ends = np.array(horizon_endpoints(pitch, roll, f, w, h))
+    assert np.allclose(perspective_field(ends, pitch, roll, f, w, h)[0], 0.0, atol=1e-12)

@@ -48,6 +48,7 @@ def test_train_writes_a_run_and_resumes(tiny_dataset, tmp_path):
     ("epochs=1.5", "'epochs=1.5': expected an integer"),
     ("pretrained=1", "'pretrained=1': expected true or false"),
     ("zoom=2", "zoom is a share of the training crops"),
+    ("field_weight=1", "needs head=spatial"),
 ])
 def test_a_bad_override_is_named(override, message):
     with pytest.raises(ValueError, match=message):
@@ -138,3 +139,45 @@ def test_zoom_narrows_the_labelled_view_of_some_training_crops(tiny_dataset):
         s = z["height"] / p["height"]
         assert math.tan(z["vfov"] / 2) == pytest.approx(s * math.tan(p["vfov"] / 2))
         assert z["rho"] == pytest.approx(p["rho"] / s) and z["pitch"] == p["pitch"]
+
+
+def test_field_targets_follow_each_crop_through_flips_and_zoom(tiny_dataset):
+    from photocal.data.dataset import ShardStream, field_targets
+    from photocal.preprocess import Preprocess
+
+    stream = ShardStream(tiny_dataset, "train", Preprocess(input_size=64), augment=True,
+                         shuffle=False, zoom=0.5, field=True)
+    samples = [label for _, label in stream]
+    assert len(samples) >= 12 and any(x["roll"] < 0 for x in samples)
+    for x in samples:
+        lat, up = x["field"][0], x["field"][1:]
+        assert x["field"].shape == (3, 3, 3)
+        # The middle cell is the image centre (to letterbox rounding): latitude = pitch, and
+        # up is perpendicular to the horizon of the (possibly mirrored) roll.
+        assert lat[1, 1] == pytest.approx(x["pitch"], abs=0.02)
+        assert up[:, 1, 1] == pytest.approx([-math.sin(x["roll"]), -math.cos(x["roll"])],
+                                            abs=0.02)
+        if abs(x["roll"]) < 0.5:
+            assert lat[0, 1] > lat[1, 1] > lat[2, 1]  # rows go down the image
+    x = samples[0]
+    mirrored = field_targets(dict(x, roll=-x["roll"]), x["width"], x["height"], 64)
+    assert mirrored[0] == pytest.approx(x["field"][0][:, ::-1], abs=1e-6)
+    assert mirrored[1] == pytest.approx(-x["field"][1][:, ::-1], abs=1e-6)
+
+
+def test_train_with_the_perspective_field_as_an_auxiliary_loss(tiny_dataset, tmp_path):
+    run = tmp_path / "run"
+    cfg = resolve_config(["pretrained=false", "input_size=64", "batch_size=4", "workers=0",
+                          "epochs=1", "head=spatial", "field_weight=2"],
+                         data=str(tiny_dataset), out=str(run))
+    train(cfg, progress=False)
+    import torch
+
+    from photocal.calibrator import Calibrator
+
+    ck = torch.load(run / "last.pt", weights_only=False)
+    assert ck["field_head"]["weight"].shape == (3, 64, 1, 1)
+    metrics = json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])
+    assert 0 < metrics["train_field_l1"] < 3
+    calib = Calibrator.load(run / "best.safetensors")  # the saved model has no field head
+    assert not any("field" in k for k in calib.model.state_dict())

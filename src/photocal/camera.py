@@ -35,6 +35,7 @@ __all__ = [
     "horizon_endpoints",
     "project",
     "unproject",
+    "perspective_field",
     "check_camera",
 ]
 
@@ -161,6 +162,24 @@ def unproject(pixels, focal_px, width, height):
     y = height / 2.0 - p[..., 1]
     d = np.stack([x, y, np.broadcast_to(np.asarray(focal_px, float), x.shape)], -1)
     return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def perspective_field(pixels, pitch, roll, focal_px, width, height):
+    """The perspective field at pixels ``(*, 2)``: latitude and up direction (Jin et al. 2023).
+
+    Latitude is the elevation of each pixel's ray above the horizon (radians); the up vector is
+    the unit image direction (u right, v down) in which a point moving straight up in the world
+    moves in the image. Both follow from the camera alone, pixel by pixel, so they can supervise
+    what a network reads locally. Returns ``(latitude (*,), up (*, 2))``.
+    """
+    d = unproject(pixels, focal_px, width, height)
+    up = rotation_matrix(pitch, roll)[..., :, 1]  # world up in camera coordinates
+    up = np.broadcast_to(up[..., None, :], d.shape) if d.ndim > up.ndim else up
+    latitude = np.arcsin(np.clip(np.sum(d * up, -1), -1.0, 1.0))
+    x, y = d[..., 0] / d[..., 2], d[..., 1] / d[..., 2]
+    du, dv = up[..., 0] - x * up[..., 2], -(up[..., 1] - y * up[..., 2])
+    norm = np.maximum(np.hypot(du, dv), 1e-12)
+    return latitude, np.stack([du / norm, dv / norm], -1)
 
 
 def check_camera(vfov: float, pitch: float, roll: float) -> None:

@@ -142,12 +142,18 @@ class CalibrationNet(nn.Module):
         """``(B, 3, S, S)`` normalised images -> logits ``{head: (B, num_bins)}``."""
         if x.ndim != 4 or x.shape[1] != 3:
             raise ValueError(f"expected a (B, 3, H, W) batch, got {tuple(x.shape)}")
+        return self.heads_from(self.feature_map(x))
+
+    def feature_map(self, x: torch.Tensor) -> torch.Tensor:
+        """The pooled map the heads read: ``(B, 64, 3, 3)`` (spatial) or ``(B, C, 1, 1)``."""
         f = self.backbone(x)
         if self.head_type == "spatial":
-            f = F.adaptive_avg_pool2d(self.reduce(f), 3).flatten(1)
-        else:
-            f = F.adaptive_avg_pool2d(f, 1).flatten(1)
-        f = self.dropout(f)
+            return F.adaptive_avg_pool2d(self.reduce(f), 3)
+        return F.adaptive_avg_pool2d(f, 1)
+
+    def heads_from(self, f: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Logits ``{head: (B, num_bins)}`` from :meth:`feature_map`'s output."""
+        f = self.dropout(f.flatten(1))
         return {k: head(f) for k, head in self.heads.items()}
 
 

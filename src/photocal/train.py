@@ -66,11 +66,17 @@ class TrainConfig:
     # > 0: weight each sample's loss by 1 + w * (perceptual sensitivity of its current error) / 100
     perceptual_weight: float = 0.0
     zoom: float = 0.0  # share of training crops replaced by their zoomed-in centre (augment.py)
+    # > 0: also regress the perspective field (latitude, up vector) of each of the spatial
+    # head's 3x3 cells from that cell's features, this weight times its L1 loss (radians)
+    field_weight: float = 0.0
 
     def __post_init__(self):
         check_architecture(self.backbone, self.head)
         if not 0.0 <= self.zoom <= 1.0:
             raise ValueError(f"zoom is a share of the training crops, 0 to 1; got {self.zoom}")
+        if self.field_weight < 0 or (self.field_weight > 0 and self.head != "spatial"):
+            raise ValueError("field_weight must be >= 0, and > 0 needs head=spatial (its cells "
+                             f"are the field's); got {self.field_weight} with head={self.head}")
 
 
 def _parse_value(item: str, raw: str, kind: str):
@@ -123,6 +129,12 @@ def perceptual_weights(logits, labels, bins, strength: float) -> torch.Tensor:
     guess = np.degrees([est["vfov"], est_pitch, est["psi"]])
     s = perceptual_sensitivity(truth, np.clip(guess, [[1], [-89], [-180]], [[179], [89], [180]]))
     return torch.as_tensor(1.0 + strength * np.atleast_1d(s) / 100.0, dtype=torch.float32)
+
+
+def field_loss(pred: torch.Tensor, labels: list[dict]) -> torch.Tensor:
+    """Mean L1 between predicted and true perspective fields, ``(B, 3, 3, 3)`` each."""
+    target = torch.from_numpy(np.stack([x["field"] for x in labels]))
+    return (pred - target).abs().mean()
 
 
 def _lr_lambda(decay: float):
@@ -195,6 +207,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     pre = Preprocess(input_size=cfg.input_size, effective_height=cfg.effective_height)
     model = CalibrationNet(cfg.backbone, pretrained=cfg.pretrained and not cfg.init,
                            head=cfg.head)
+    # the field's 1x1 convolution is a training aid: kept in last.pt, not in best.safetensors
+    field_head = torch.nn.Conv2d(64, 3, 1) if cfg.field_weight > 0 else None
     if cfg.init:
         start, start_bins, _, _ = load_checkpoint(cfg.init)
         if start.head_type != cfg.head or start.backbone_name != cfg.backbone:
@@ -203,8 +217,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         model.load_state_dict(start.state_dict())
     opt = torch.optim.Adam([
         {"params": model.backbone.parameters(), "lr": cfg.lr * cfg.backbone_lr_scale},
-        {"params": [p for n, p in model.named_parameters() if not n.startswith("backbone.")],
-         "lr": cfg.lr},
+        {"params": [p for n, p in model.named_parameters() if not n.startswith("backbone.")]
+         + (list(field_head.parameters()) if field_head is not None else []), "lr": cfg.lr},
     ])
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(cfg.lr_decay))
     ema = None
@@ -223,11 +237,13 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         sched.load_state_dict(ck["scheduler"])
         if ema is not None and "ema" in ck:
             ema.load_state_dict(ck["ema"])
+        if field_head is not None:
+            field_head.load_state_dict(ck["field_head"])
         state = ck["state"]
         print(f"resuming {out} at step {state['step']} (epoch {state['epoch']})", file=sys.stderr)
 
     train_ds = ShardStream(data, "train", pre, augment=True, shuffle=True, seed=cfg.seed,
-                           zoom=cfg.zoom)
+                           zoom=cfg.zoom, field=field_head is not None)
     val_ds = ShardStream(data, "val", pre, augment=False, shuffle=False)
     val_loader = DataLoader(val_ds, batch_size=64, collate_fn=collate, num_workers=0)
     summary = json.loads((data / "summary.json").read_text())
@@ -237,6 +253,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
 
     def save_last():
         extra = {"ema": ema.state_dict()} if ema is not None else {}
+        if field_head is not None:
+            extra["field_head"] = field_head.state_dict()
         torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(),
                     "scheduler": sched.state_dict(), "state": state, **extra}, out / "last.tmp")
         (out / "last.tmp").replace(last)
@@ -246,6 +264,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         metrics = evaluate_split(judged, val_loader, bins)
         metrics.update(step=state["step"], epoch=state["epoch"], lr=sched.get_last_lr()[-1],
                        train_minutes=round(state["seconds"] / 60, 2))
+        if "field_loss" in state:  # running mean over recent training steps (radians)
+            metrics["train_field_l1"] = state["field_loss"]
         improved = metrics["score"] < state["best"]
         if improved:
             state["best"], state["best_metrics"], state["bad_validations"] = (
@@ -280,11 +300,17 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
                    desc=f"epoch {state['epoch'] + 1}/{cfg.epochs}", unit="step",
                    disable=not progress, file=sys.stderr)
         for images, labels in loader:
-            logits = model(images)
+            features = model.feature_map(images)
+            logits = model.heads_from(features)
             weights = (perceptual_weights(logits, labels, bins, cfg.perceptual_weight)
                        if cfg.perceptual_weight > 0 else None)
             loss, parts = kl_loss(logits, encode_targets(labels, bins, cfg.label_smoothing),
                                   weights)
+            if field_head is not None:
+                f_loss = field_loss(field_head(features), labels)
+                loss = loss + cfg.field_weight * f_loss
+                f_now = f_loss.item()
+                state["field_loss"] = 0.98 * state.get("field_loss", f_now) + 0.02 * f_now
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -295,7 +321,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             state["seen_in_epoch"] += len(labels)
             state["seconds"] = seconds_at_start + time.perf_counter() - t_start
             bar.update(1)
-            bar.set_postfix(loss=f"{loss.item():.3f}")
+            bar.set_postfix(loss=f"{loss.item():.3f}", **(
+                {"field": f"{state['field_loss']:.3f}"} if "field_loss" in state else {}))
             if state["step"] % val_every == 0:
                 validate()
                 if state["bad_validations"] >= cfg.patience:

@@ -12,11 +12,12 @@ import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
 from ..bins import Bins
+from ..camera import perspective_field, vfov_to_focal
 from ..preprocess import Preprocess, letterbox, to_tensor_layout
 from .augment import colour_jitter, degrade, zoom_crop
 from .build import decode_png, iter_shard, list_shards
 
-__all__ = ["ShardStream", "encode_targets"]
+__all__ = ["ShardStream", "encode_targets", "field_targets"]
 
 
 def encode_targets(labels: list[dict], bins: dict[str, Bins], smoothing: float) -> dict:
@@ -30,22 +31,44 @@ def encode_targets(labels: list[dict], bins: dict[str, Bins], smoothing: float) 
             for k, v in values.items()}
 
 
+def field_targets(label: dict, width: int, height: int, input_size: int,
+                  grid: int = 3) -> np.ndarray:
+    """The perspective field (latitude, up u, up v) at the centres of a ``grid x grid`` split
+    of the letterboxed network input, for a ``width x height`` crop: ``(3, grid, grid)``.
+
+    The cells are those of :meth:`~photocal.model.CalibrationNet.feature_map`; a centre that
+    falls on the letterbox's grey still gets the field its ray would have.
+    """
+    scale = input_size / max(height, width)
+    nw, nh = max(1, round(width * scale)), max(1, round(height * scale))
+    x0, y0 = (input_size - nw) // 2, (input_size - nh) // 2
+    c = (np.arange(grid) + 0.5) * input_size / grid
+    uu, vv = np.meshgrid((c - x0) * width / nw, (c - y0) * height / nh)
+    focal = float(vfov_to_focal(label["vfov"], height))
+    lat, up = perspective_field(np.stack([uu, vv], -1), label["pitch"], label["roll"], focal,
+                                width, height)
+    return np.concatenate([lat[None], up.transpose(2, 0, 1)]).astype(np.float32)
+
+
 class ShardStream(IterableDataset):
     """Samples from a split's shards: ``(image (3, S, S), label dict)``.
 
     ``augment`` turns on colour jitter, camera-like degradations and horizontal flips (which
     negate the roll); ``zoom`` > 0 is the share of training crops replaced by their centre
-    0.6-1.0 (:func:`~photocal.data.augment.zoom_crop`, labels adjusted). With ``shuffle`` the
+    0.6-1.0 (:func:`~photocal.data.augment.zoom_crop`, labels adjusted); ``field`` adds each
+    sample's :func:`field_targets` to its label as ``"field"``. With ``shuffle`` the
     shard order changes every epoch and samples pass a shuffle buffer. ``skip`` drops the first
     samples of the epoch (to resume mid-epoch).
     """
 
     def __init__(self, folder: str | Path, split: str, preprocess: Preprocess, augment: bool,
-                 shuffle: bool, seed: int = 0, buffer: int = 2000, zoom: float = 0.0):
+                 shuffle: bool, seed: int = 0, buffer: int = 2000, zoom: float = 0.0,
+                 field: bool = False):
         self.shards = list_shards(folder, split)
         if not self.shards:
             raise ValueError(f"{folder}: no '{split}' shards (build the dataset first)")
         self.pre, self.augment, self.shuffle, self.zoom = preprocess, augment, shuffle, zoom
+        self.field = field
         if zoom > 0:  # the ranges the dataset was built to (its labels' limits)
             build = json.loads((Path(folder) / "config.json").read_text())["build"]
             self.rho_limit, self.vfov_min = build["rho_limit"], build["vfov_range"][0]
@@ -67,6 +90,9 @@ class ShardStream(IterableDataset):
         else:
             interp = cv2.INTER_LINEAR
         x = letterbox(np.ascontiguousarray(image), self.pre.input_size, interp)
+        if self.field:
+            label["field"] = field_targets(label, image.shape[1], image.shape[0],
+                                           self.pre.input_size)
         return torch.from_numpy(to_tensor_layout(x, self.pre.mean, self.pre.std)), label
 
     def __iter__(self):
