@@ -26,7 +26,7 @@ from torch.utils.data import DataLoader
 from photocal.bins import default_bins
 from photocal.data.dataset import ShardStream, collate, field_targets
 from photocal.decode import decode_distributions
-from photocal.model import HEADS, CalibrationNet
+from photocal.model import HEADS, CalibrationNet, make_field_head
 from photocal.preprocess import Preprocess
 
 KEYS = ("roll", "pitch", "vfov")
@@ -43,7 +43,7 @@ def load_run(run: Path) -> tuple[CalibrationNet, torch.nn.Conv2d, Preprocess]:
                                if k.startswith("module.")})
     else:
         model.load_state_dict(ck["model"])
-    field = torch.nn.Conv2d(64, 3, 1)
+    field = make_field_head()
     field.load_state_dict(ck["field_head"])
     return model.eval(), field.eval(), Preprocess(cfg["input_size"], cfg["effective_height"])
 

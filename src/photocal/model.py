@@ -107,6 +107,7 @@ BACKBONES: dict[str, Callable[[bool], tuple[nn.Module, int]]] = {
 
 
 HEAD_TYPES = ("pool", "spatial")
+SPATIAL_CHANNELS = 64  # the spatial head's reduced features, per cell of its 3x3 grid
 
 
 def check_architecture(backbone: str, head: str) -> None:
@@ -132,9 +133,10 @@ class CalibrationNet(nn.Module):
         self.backbone_name, self.head_type = backbone, head
         self.backbone, dim = BACKBONES[backbone](pretrained)
         if head == "spatial":
-            self.reduce = nn.Sequential(nn.Conv2d(dim, 64, 1, bias=False), nn.BatchNorm2d(64),
+            c = SPATIAL_CHANNELS
+            self.reduce = nn.Sequential(nn.Conv2d(dim, c, 1, bias=False), nn.BatchNorm2d(c),
                                         nn.ReLU(inplace=True))
-            dim = 64 * 9
+            dim = c * 9
         self.dropout = nn.Dropout(dropout)
         self.heads = nn.ModuleDict({k: nn.Linear(dim, num_bins) for k in HEADS})
 
@@ -155,6 +157,12 @@ class CalibrationNet(nn.Module):
         """Logits ``{head: (B, num_bins)}`` from :meth:`feature_map`'s output."""
         f = self.dropout(f.flatten(1))
         return {k: head(f) for k, head in self.heads.items()}
+
+
+def make_field_head() -> nn.Conv2d:
+    """Each spatial cell's perspective field (latitude, up u, up v) from its features: the
+    training aid of ``field_weight`` (``train.py``), not part of a saved model."""
+    return nn.Conv2d(SPATIAL_CHANNELS, 3, 1)
 
 
 def kl_loss(logits: dict[str, torch.Tensor], targets: dict[str, torch.Tensor],

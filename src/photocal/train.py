@@ -31,6 +31,7 @@ from .model import (
     check_architecture,
     kl_loss,
     load_checkpoint,
+    make_field_head,
     save_checkpoint,
 )
 from .preprocess import Preprocess
@@ -208,7 +209,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     model = CalibrationNet(cfg.backbone, pretrained=cfg.pretrained and not cfg.init,
                            head=cfg.head)
     # the field's 1x1 convolution is a training aid: kept in last.pt, not in best.safetensors
-    field_head = torch.nn.Conv2d(64, 3, 1) if cfg.field_weight > 0 else None
+    field_head = make_field_head() if cfg.field_weight > 0 else None
     if cfg.init:
         start, start_bins, _, _ = load_checkpoint(cfg.init)
         if start.head_type != cfg.head or start.backbone_name != cfg.backbone:
