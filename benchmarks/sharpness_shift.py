@@ -21,13 +21,13 @@ from tqdm import tqdm
 from photocal import Calibrator
 from photocal.eval.labels import load_labels
 from photocal.imageio import read_rgb
+from photocal.preprocess import letterbox_box
 
 
 def degrade_to_input(img: np.ndarray, input_size: int, kind: str) -> np.ndarray:
     """Bring an image to the network's input resolution (long side), then blur it."""
-    h, w = img.shape[:2]
-    s = input_size / max(h, w)
-    small = cv2.resize(img, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
+    _, _, nw, nh = letterbox_box(img.shape[1], img.shape[0], input_size)
+    small = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA)
     if kind == "sharp":
         return small
     if kind == "blur":

@@ -170,11 +170,11 @@ def perspective_field(pixels, pitch, roll, focal_px, width, height):
     Latitude is the elevation of each pixel's ray above the horizon (radians); the up vector is
     the unit image direction (u right, v down) in which a point moving straight up in the world
     moves in the image. Both follow from the camera alone, pixel by pixel, so they can supervise
-    what a network reads locally. Returns ``(latitude (*,), up (*, 2))``.
+    what a network reads locally. One camera (scalar angles). Returns ``(latitude (*,), up (*,
+    2))``.
     """
     d = unproject(pixels, focal_px, width, height)
-    up = rotation_matrix(pitch, roll)[..., :, 1]  # world up in camera coordinates
-    up = np.broadcast_to(up[..., None, :], d.shape) if d.ndim > up.ndim else up
+    up = rotation_matrix(pitch, roll)[:, 1]  # world up in camera coordinates
     latitude = np.arcsin(np.clip(np.sum(d * up, -1), -1.0, 1.0))
     x, y = d[..., 0] / d[..., 2], d[..., 1] / d[..., 2]
     du, dv = up[..., 0] - x * up[..., 2], -(up[..., 1] - y * up[..., 2])

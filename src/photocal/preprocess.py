@@ -15,7 +15,8 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
-__all__ = ["Preprocess", "to_effective_resolution", "letterbox", "to_tensor_layout"]
+__all__ = ["Preprocess", "to_effective_resolution", "letterbox", "letterbox_box",
+           "to_tensor_layout"]
 
 
 @dataclass(frozen=True)
@@ -43,14 +44,19 @@ def to_effective_resolution(image: np.ndarray, height: int) -> np.ndarray:
     return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
 
 
+def letterbox_box(width: int, height: int, size: int) -> tuple[int, int, int, int]:
+    """Where :func:`letterbox` puts a ``width x height`` image in its square: ``(x0, y0, nw,
+    nh)``, the top-left corner and the scaled size in input pixels."""
+    scale = size / max(height, width)
+    nw, nh = max(1, int(round(width * scale))), max(1, int(round(height * scale)))
+    return (size - nw) // 2, (size - nh) // 2, nw, nh
+
+
 def letterbox(image: np.ndarray, size: int, interpolation: int = cv2.INTER_LINEAR) -> np.ndarray:
     """Scale to fit a ``size x size`` square keeping the aspect, centre on grey (uint8 128)."""
-    h, w = image.shape[:2]
-    scale = size / max(h, w)
-    nw, nh = max(1, int(round(w * scale))), max(1, int(round(h * scale)))
+    x0, y0, nw, nh = letterbox_box(image.shape[1], image.shape[0], size)
     resized = cv2.resize(image, (nw, nh), interpolation=interpolation)
     out = np.full((size, size, 3), 128, dtype=np.uint8)
-    y0, x0 = (size - nh) // 2, (size - nw) // 2
     out[y0:y0 + nh, x0:x0 + nw] = resized.reshape(nh, nw, -1)[..., :3]
     return out
 

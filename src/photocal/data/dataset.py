@@ -13,7 +13,7 @@ from torch.utils.data import IterableDataset, get_worker_info
 
 from ..bins import Bins
 from ..camera import perspective_field, vfov_to_focal
-from ..preprocess import Preprocess, letterbox, to_tensor_layout
+from ..preprocess import Preprocess, letterbox, letterbox_box, to_tensor_layout
 from .augment import colour_jitter, degrade, zoom_crop
 from .build import decode_png, iter_shard, list_shards
 
@@ -39,9 +39,7 @@ def field_targets(label: dict, width: int, height: int, input_size: int,
     The cells are those of :meth:`~photocal.model.CalibrationNet.feature_map`; a centre that
     falls on the letterbox's grey still gets the field its ray would have.
     """
-    scale = input_size / max(height, width)
-    nw, nh = max(1, round(width * scale)), max(1, round(height * scale))
-    x0, y0 = (input_size - nw) // 2, (input_size - nh) // 2
+    x0, y0, nw, nh = letterbox_box(width, height, input_size)
     c = (np.arange(grid) + 0.5) * input_size / grid
     uu, vv = np.meshgrid((c - x0) * width / nw, (c - y0) * height / nh)
     focal = float(vfov_to_focal(label["vfov"], height))
