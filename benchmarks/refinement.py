@@ -1,11 +1,16 @@
-"""Geometric refinement against the network alone, on a labelled folder of held-out crops.
+"""The fusion of network and lines against its parts, per scene, on labelled folders of held-out
+crops.
 
-    python benchmarks/refinement.py --folder testset/ [--model M] [--json OUT]
+    python benchmarks/refinement.py --folder testset/ [--folder valset-fold2/ ...] [--model M]
+        [--json OUT]
 
-Groups (the refinement issue's definition): images with lines, where LSD finds at least 30
-segments longer than 5 % of the image diagonal, and the rest. Prints median errors of the network
-alone, the refined estimate, and the refined estimate with the focal length known (true vFoV
-given), per group, and the time refinement adds per image.
+For every crop: the network alone, the default pipeline (network and lines fused,
+``photocal.refine``) and the classical ``vp`` method (``photocal.lines``, which answers only where
+it finds orthogonal vanishing points). Prints median absolute errors (roll / pitch / vFoV,
+degrees) per scene and over all crops, on all crops and on those where ``vp`` answers, the share
+of crops per fusion model, and the time the fusion adds (median, one image at a time, segment
+detection included). The targets it checks: per scene, the pipeline within 1.05 x + 0.1 deg of
+``vp`` where ``vp`` answers and of the network alone on all crops.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ import argparse
 import json
 import math
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -22,67 +28,81 @@ from tqdm import tqdm
 from photocal import Calibrator
 from photocal.eval.labels import load_labels
 from photocal.imageio import read_rgb
-from photocal.lines import detect_segments
-from photocal.refine import refine_camera
+from photocal.lines import calibrate_from_lines
+from photocal.refine import Belief, refine_camera
+
+KEYS = ("roll", "pitch", "vfov")
 
 
-def line_rich(img: np.ndarray) -> bool:
-    seg, _ = detect_segments(img, min_length=0.05)
-    return len(seg) >= 30
+def errors(cam, truth) -> list[float] | None:
+    if cam is None or any(v is None for v in cam):
+        return None
+    return [abs(math.degrees(v) - t) for v, t in zip(cam, truth, strict=True)]
+
+
+def medians(rows, key) -> list[float] | None:
+    vals = [r[key] for r in rows if r.get(key) is not None]
+    return np.median(vals, 0).round(2).tolist() if vals else None
+
+
+def fmt(m) -> str:
+    return "–" if m is None else " / ".join(f"{v:.2f}" for v in m)
+
+
+def within(a, b) -> bool:
+    """``a`` no worse than ``1.05 b + 0.1`` for every parameter."""
+    return a is None or b is None or all(x <= 1.05 * y + 0.1 for x, y in zip(a, b, strict=True))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--folder", required=True, type=Path)
+    ap.add_argument("--folder", required=True, type=Path, action="append")
     ap.add_argument("--model")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     calib = Calibrator.load(args.model)
     rows, times = [], []
-    for lab in tqdm(load_labels(args.folder), desc="refining", unit="img"):
-        img = read_rgb(args.folder / lab["file"])
-        est = calib.calibrate(img, refine=False)
-        truth = {k: lab[f"{k}_deg"] for k in ("roll", "pitch", "vfov")}
-        if est.pitch is None:
-            continue
-        t0 = time.perf_counter()
-        ref = refine_camera(img, est.roll, est.pitch, est.vfov, est.roll_std, est.pitch_std,
-                            est.vfov_std)
-        times.append(time.perf_counter() - t0)
-        known = calib.calibrate(img, vfov=math.radians(truth["vfov"]), refine=False)
-        ref_k = refine_camera(img, known.roll, known.pitch, known.vfov, known.roll_std,
-                              known.pitch_std, 1e-3, fix_vfov=True)
-        row = {"file": lab["file"], "lines": line_rich(img), "refined": ref.refined}
-        for name, cam in (("network", (est.roll, est.pitch, est.vfov)),
-                          ("refined", (ref.roll, ref.pitch, ref.vfov)),
-                          ("network+focal", (known.roll, known.pitch, known.vfov)),
-                          ("refined+focal", (ref_k.roll, ref_k.pitch, ref_k.vfov))):
-            for k, v in zip(("roll", "pitch", "vfov"), cam, strict=True):
-                row[f"{name}_{k}"] = abs(math.degrees(v) - truth[k])
-        row["refined_std"] = [math.degrees(x) for x in (ref.roll_std, ref.pitch_std,
-                                                        ref.vfov_std)]
-        rows.append(row)
-    result = {"n": len(rows), "refine_ms_median": float(np.median(times) * 1000),
-              "groups": {}}
-    for group, sel in (("with lines", [r for r in rows if r["lines"]]),
-                       ("without lines", [r for r in rows if not r["lines"]])):
-        g = {"n": len(sel), "refined_share": float(np.mean([r["refined"] for r in sel]))
-             if sel else 0.0}
-        for name in ("network", "refined", "network+focal", "refined+focal"):
-            for k in ("roll", "pitch", "vfov"):
-                g[f"{name}_{k}"] = float(np.median([r[f"{name}_{k}"] for r in sel])) \
-                    if sel else None
-        result["groups"][group] = g
-    print(f"{result['n']} images; refinement adds {result['refine_ms_median']:.0f} ms (median)")
-    print("| group | n | refined | estimate | roll ° | pitch ° | vFoV ° |")
-    print("|---|---|---|---|---|---|---|")
-    for group, g in result["groups"].items():
-        for name in ("network", "refined", "network+focal", "refined+focal"):
-            cells = " | ".join("–" if g[f"{name}_{k}"] is None else f"{g[f'{name}_{k}']:.2f}"
-                               for k in ("roll", "pitch", "vfov"))
-            print(f"| {group} | {g['n']} | {g['refined_share'] * 100:.0f} % | {name} | {cells} |")
+    for folder in args.folder:
+        for lab in tqdm(load_labels(folder), desc=folder.name, unit="img"):
+            img = read_rgb(folder / lab["file"])
+            truth = [lab[f"{k}_deg"] for k in KEYS]
+            net = calib.calibrate(img, refine=False)
+            row = {"file": str(folder / lab["file"]), "scene": lab.get("scene", folder.name)}
+            vp = calibrate_from_lines(img)
+            row["vp"] = errors((vp.roll, vp.pitch, vp.vfov), truth) if vp.ok else None
+            if net.pitch is None:  # the horizon beyond the network's range: nothing to fuse
+                row.update(network=None, pipeline=None, model="network")
+                rows.append(row)
+                continue
+            t0 = time.perf_counter()
+            fused = refine_camera(img, Belief.from_distributions(net.distributions, calib.bins),
+                                  net.roll, net.pitch, net.vfov)
+            times.append(time.perf_counter() - t0)
+            row["network"] = errors((net.roll, net.pitch, net.vfov), truth)
+            row["pipeline"] = errors((fused.roll, fused.pitch, fused.vfov), truth)
+            row["model"] = fused.model
+            rows.append(row)
+    scenes = sorted({r["scene"] for r in rows})
+    out = {"n": len(rows), "fusion_ms_median": float(np.median(times) * 1000),
+           "models": dict(Counter(r["model"] for r in rows)), "scenes": {}}
+    print(f"{len(rows)} crops; the fusion adds {out['fusion_ms_median']:.1f} ms (median); "
+          f"models {out['models']}")
+    print("| scene | n | network | pipeline | vp answers | vp | pipeline there | targets |")
+    print("|---|---|---|---|---|---|---|---|")
+    for scene in [*scenes, "all"]:
+        sel = rows if scene == "all" else [r for r in rows if r["scene"] == scene]
+        there = [r for r in sel if r["vp"] is not None]
+        g = {"n": len(sel), "network": medians(sel, "network"),
+             "pipeline": medians(sel, "pipeline"), "vp_n": len(there),
+             "vp": medians(there, "vp"), "pipeline_where_vp": medians(there, "pipeline")}
+        g["meets"] = (within(g["pipeline"], g["network"])
+                      and within(g["pipeline_where_vp"], g["vp"]))
+        out["scenes"][scene] = g
+        print(f"| {scene} | {g['n']} | {fmt(g['network'])} | {fmt(g['pipeline'])} | "
+              f"{g['vp_n']} | {fmt(g['vp'])} | {fmt(g['pipeline_where_vp'])} | "
+              f"{'met' if g['meets'] else 'not met'} |")
     if args.json:
-        args.json.write_text(json.dumps({**result, "rows": rows}, indent=1) + "\n")
+        args.json.write_text(json.dumps({**out, "rows": rows}, indent=1) + "\n")
 
 
 if __name__ == "__main__":

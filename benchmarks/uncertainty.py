@@ -30,12 +30,13 @@ from photocal import Calibrator
 from photocal.eval.labels import load_labels
 from photocal.eval.steep import STEEP_CROPS, steep_crops
 from photocal.imageio import read_rgb
+from photocal.refine import MODELS
 
 KEYS = ("roll", "pitch", "vfov")
 MIN_FIT = 200
 MIN_FIT_FLOOR = 50  # one additive floor is steadier than a scale on few images
-# The refinement's two kinds (calibrator): with enough vertical lines, and on the horizon line.
-REFINED = ("refined", "refined_horizon")
+# The fusion's models of the lines (the network alone is the "network" source).
+REFINED = tuple(m for m in MODELS if m != "network")
 # Share of steep validation crops the low-confidence threshold flags: on run 10, 0.8 -> 9.5 deg,
 # 14 % of the Table 1 validation crops flagged; 0.9 -> 8.0 deg, 26 % of them.
 STEEP_FLAGGED = 0.8
@@ -130,7 +131,13 @@ def main() -> None:
     # length only the prior knows): a floor added in quadrature, not a scale, which would blow
     # up the tiny sigmas of line-rich images; one per kind of refinement, since the horizon
     # line alone is looser than a vertical vanishing point.
-    floors = {s: {k: fit_floor(second[s][k]) for k in KEYS} for s in REFINED}
+    # A model with fewer than MIN_FIT_FLOOR images takes the floors of all fused images pooled
+    # (stored as "refined", which the calibrator falls back to).
+    pooled = {k: sum((second[s][k] for s in REFINED), []) for k in KEYS}
+    floors = {"refined": {k: fit_floor(pooled[k]) for k in KEYS}}
+    for s in REFINED:
+        floors[s] = ({k: fit_floor(second[s][k]) for k in KEYS}
+                     if len(second[s]["roll"]) >= MIN_FIT_FLOOR else dict(floors["refined"]))
     for s in REFINED:
         print(f"fitted on {args.fit}: {len(second[s]['roll'])} images {s}; floors (deg) "
               + ", ".join(f"{k} {v:.2f}" for k, v in floors[s].items()))
@@ -138,7 +145,7 @@ def main() -> None:
     calib.std_floor = {}  # test coverage before (the refinement's raw sigma) and after
     pipe = collect(calib, args.test)  # the default pipeline: refined where lines allow
     test = {"network": collect(calib, args.test, refine=False)["network"],
-            **{s: pipe[s] for s in REFINED}}
+            **{s: dict(pipe[s]) for s in REFINED}}  # a copy: the table below rewrites it
     # Over all images as the pipeline reports them: the network's (already scaled) sigma where
     # it was not refined, the refined sigma with its floor where it was.
     overall = {k: coverage(np.concatenate([zs(pipe["network"][k])]
@@ -166,6 +173,21 @@ def main() -> None:
     print(f"default pipeline, all {n_all} test images: ±1σ holds "
           + ", ".join(f"{k} {overall[k]:.1f} %" for k in KEYS))
     result["pipeline"] = {"n": n_all, **{k: overall[k] for k in KEYS}}
+    # Reliability by the reported sigma: a global scale can hold 68 % overall while small
+    # sigmas are overconfident and large ones not.
+    result["pipeline_quartiles"] = {}
+    print("| parameter | ±1σ coverage in each quartile of the reported σ (σ ranges, deg) |")
+    print("|---|---|")
+    for k in KEYS:
+        pairs = [(e, math.hypot(sd, floors[s][k]) if s != "network" else sd)
+                 for s in ("network", *REFINED) for e, sd in pipe[s][k]]
+        a = np.asarray(pairs, float).reshape(-1, 2)
+        edges = np.quantile(a[:, 1], [0, 0.25, 0.5, 0.75, 1])
+        q = np.clip(np.searchsorted(edges[1:-1], a[:, 1], side="right"), 0, 3)
+        cov_q = [coverage(a[q == i, 0] / a[q == i, 1]) for i in range(4)]
+        result["pipeline_quartiles"][k] = {"edges_deg": edges.tolist(), "coverage": cov_q}
+        print(f"| {k} | " + " · ".join(f"{c:.0f} % ({edges[i]:.2f}–{edges[i + 1]:.2f})"
+                                        for i, c in enumerate(cov_q)) + " |")
     if args.plot:
         import matplotlib
 

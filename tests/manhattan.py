@@ -9,10 +9,11 @@ from photocal.camera import Camera
 
 
 def manhattan_image(cam: Camera, seed: int = 0, n: int = 120, yaw_deg: float = 35.0,
-                    directions: tuple[int, ...] = (0, 1, 2)) -> np.ndarray:
-    """Dark segments along three orthogonal directions (0 and 2 horizontal, turned ``yaw_deg``
-    about the world's up, 1 up; ``directions`` picks which) on a light background, as ``cam``
-    sees them."""
+                    directions: tuple[int, ...] = (0, 1, 2),
+                    between_deg: float = 90.0) -> np.ndarray:
+    """Dark segments along three directions (0 and 2 horizontal, turned ``yaw_deg`` about the
+    world's up and ``between_deg`` apart, orthogonal by default; 1 up; ``directions`` picks
+    which) on a light background, as ``cam`` sees them."""
     rng = np.random.default_rng(seed)
     img = np.full((cam.height, cam.width, 3), 200, np.uint8)
     forward = cam.pixels_to_world(np.array([[cam.width / 2, cam.height / 2]]))[0]
@@ -22,7 +23,9 @@ def manhattan_image(cam: Camera, seed: int = 0, n: int = 120, yaw_deg: float = 3
             break
         centre = forward * rng.uniform(4, 12) + rng.normal(0, 3, 3)
         yaw = np.radians(yaw_deg)
-        axes = np.array([[np.cos(yaw), 0, np.sin(yaw)], [0, 1, 0], [-np.sin(yaw), 0, np.cos(yaw)]])
+        other = yaw + np.radians(between_deg)
+        axes = np.array([[np.cos(yaw), 0, np.sin(yaw)], [0, 1, 0],
+                         [np.cos(other), 0, np.sin(other)]])
         axis = axes[directions[rng.integers(len(directions))]]
         ends = np.stack([centre - axis * rng.uniform(0.5, 2), centre + axis * rng.uniform(0.5, 2)])
         cam_dirs = ends @ cam.R.T

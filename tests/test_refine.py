@@ -5,66 +5,125 @@ import numpy as np
 import pytest
 from manhattan import manhattan_image
 
+from photocal.bins import default_bins
 from photocal.camera import Camera, pitch_to_rho
 from photocal.cli import main
 from photocal.imageio import write_image
-from photocal.refine import refine_camera
+from photocal.refine import Belief, refine_camera
 
 rad = np.radians
 
 
+def coarse(roll, pitch, vfov, sd=(2, 4, 8)):
+    """A Gaussian belief as wrong as the network on unseen scenes, and its centre (radians)."""
+    centre = rad([roll, pitch, vfov])
+    return Belief.gaussian(*centre, *rad(sd)), centre
+
+
 @pytest.mark.parametrize("vfov,pitch,roll", [(50, 5, -3), (70, -15, 10), (40, 20, 2)])
-def test_lines_pull_a_coarse_prior_to_the_truth(vfov, pitch, roll):
+def test_manhattan_lines_pull_a_coarse_prior_to_the_truth(vfov, pitch, roll):
     cam = Camera.from_vfov(640, 480, *rad([vfov, pitch, roll]))
     img = manhattan_image(cam, seed=1, yaw_deg=35)
-    # A prior as wrong as the network on unseen scenes: 3 deg roll, 5 deg pitch, 10 deg vFoV.
-    r = refine_camera(img, *rad([roll + 3, pitch - 5, vfov + 10]), *rad([2, 4, 8]))
-    assert r.refined and r.n_vertical >= 30 and r.n_horizontal >= 30
+    # 3 deg roll, 5 deg pitch, 10 deg vFoV off.
+    belief, start = coarse(roll + 3, pitch - 5, vfov + 10)
+    r = refine_camera(img, belief, *start)
+    assert r.model == "manhattan" and r.refined and r.inliers >= 80
     assert math.degrees(r.roll) == pytest.approx(roll, abs=0.3)
     assert math.degrees(r.pitch) == pytest.approx(pitch, abs=0.5)
-    assert math.degrees(r.vfov) == pytest.approx(vfov, abs=2.5)
+    assert math.degrees(r.vfov) == pytest.approx(vfov, abs=1.5)
+    assert r.focal_from_lines  # an orthogonal pair measures the focal length
     # Its own uncertainty is small where the lines are many, and positive.
     assert 0 < math.degrees(r.roll_std) < 1 and 0 < math.degrees(r.pitch_std) < 1.5
+    assert 0 < math.degrees(r.vfov_std) < 3
+    assert r.evidence["manhattan"] > max(r.evidence["network"], r.evidence.get("atlanta", -1e9))
 
 
-@pytest.mark.parametrize("vfov,pitch,roll", [(50, 5, -3), (70, -15, 10), (40, 20, 2)])
-def test_horizontal_lines_alone_give_the_horizon(vfov, pitch, roll):
-    # No vertical line (a facade's courses, a shelf, a road's kerbs): the two horizontal
-    # vanishing points still fix the horizon line, so roll and the horizon's offset come right;
-    # the focal length, unobservable here, leans on the prior.
-    cam = Camera.from_vfov(640, 480, *rad([vfov, pitch, roll]))
+def test_horizontal_lines_alone_give_the_horizon_and_the_focal_length():
+    # No vertical line (a facade's courses, a shelf, a road's kerbs): the two orthogonal
+    # horizontal vanishing points fix the horizon line and, through their orthogonality, the
+    # focal length.
+    cam = Camera.from_vfov(640, 480, *rad([55, 8, -4]))
     img = manhattan_image(cam, seed=1, yaw_deg=35, directions=(0, 2))
-    prior = rad([roll + 3, pitch - 5, vfov + 10])
-    r = refine_camera(img, *prior, *rad([2, 4, 8]))
-    assert r.refined and r.n_horizontal >= 100 and r.n_vertical <= 5
-    assert math.degrees(r.roll) == pytest.approx(roll, abs=0.3)
-    truth = pitch_to_rho(math.radians(pitch), math.radians(vfov))
+    belief, start = coarse(-1, 3, 65)
+    r = refine_camera(img, belief, *start)
+    assert r.model == "manhattan" and r.inliers >= 80
+    assert math.degrees(r.roll) == pytest.approx(-4, abs=0.3)
+    truth = pitch_to_rho(math.radians(8), math.radians(55))
     assert abs(pitch_to_rho(r.pitch, r.vfov) - truth) < 0.01
-    assert abs(pitch_to_rho(prior[1], prior[2]) - truth) > 0.04  # the prior was well off
+    assert math.degrees(r.vfov) == pytest.approx(55, abs=2)
+
+
+def test_non_orthogonal_directions_are_atlanta_and_leave_the_focal_length_to_the_network():
+    # Streets meeting at 60 deg: a Manhattan fit would bend the focal length to make them
+    # orthogonal; the evidence picks the model with free azimuths, whose focal length is the
+    # network's (up to what the vertical vanishing point says at this mild pitch).
+    cam = Camera.from_vfov(640, 480, *rad([50, 3, 2]))
+    img = manhattan_image(cam, seed=5, yaw_deg=20, between_deg=60)
+    belief, start = coarse(0, 0, 50, sd=(2, 4, 4))
+    r = refine_camera(img, belief, *start)
+    assert r.model == "atlanta"
+    assert math.degrees(r.roll) == pytest.approx(2, abs=0.3)
+    assert math.degrees(r.vfov) == pytest.approx(50, abs=3)
+
+
+def _two_peaked_vfov(peaks_deg, width_deg=3.0):
+    bins = default_bins()
+    c = np.degrees(bins["vfov"].centers)
+    p = sum(np.exp(-0.5 * ((c - m) / width_deg) ** 2) for m in peaks_deg)
+    return bins, p / p.sum()
+
+
+def test_a_two_peaked_belief_lets_the_lines_choose_the_peak():
+    bins, p_vfov = _two_peaked_vfov((40, 70))
+    cam = Camera.from_vfov(640, 480, *rad([70, -6, 3]))
+    psi = np.exp(-0.5 * ((bins["psi"].centers - rad(1)) / rad(3)) ** 2)
+    rho0 = pitch_to_rho(rad(-3), rad(55))
+    rho = np.exp(-0.5 * ((bins["rho"].centers - rho0) / 0.15) ** 2)
+    belief = Belief.from_distributions({"psi": psi, "rho": rho, "vfov": p_vfov}, bins)
+    r = refine_camera(manhattan_image(cam, seed=2, yaw_deg=30), belief, *rad([1, -3, 55]))
+    assert math.degrees(r.vfov) == pytest.approx(70, abs=2)
+    # Without lines the belief stands: its expectation, between the peaks, is the network's.
+    blank = refine_camera(np.full((480, 640, 3), 128, np.uint8), belief, *rad([1, -3, 55]))
+    assert blank.model == "network" and math.degrees(blank.vfov) == pytest.approx(55)
+
+
+def test_a_sharp_belief_holds_the_lines_and_a_flat_one_lets_them_decide():
+    cam = Camera.from_vfov(640, 480, *rad([60, 5, -2]))
+    img = manhattan_image(cam, seed=3, yaw_deg=40, n=30)
+    sharp = Belief.gaussian(*rad([-2, 5, 50]), *rad([2, 3, 0.5]))
+    flat = Belief.gaussian(*rad([-2, 5, 50]), *rad([2, 3, 30]))
+    held = refine_camera(img, sharp, *rad([-2, 5, 50]))
+    free = refine_camera(img, flat, *rad([-2, 5, 50]))
+    assert abs(math.degrees(held.vfov) - 50) < 2
+    assert abs(math.degrees(free.vfov) - 60) < 2
 
 
 def test_fixed_parameters_stay_and_improve_the_rest():
     cam = Camera.from_vfov(640, 480, *rad([55, 8, -4]))
     img = manhattan_image(cam, seed=2, yaw_deg=30)
-    r = refine_camera(img, *rad([-1, 3, 55]), *rad([2, 4, 8]), fix_vfov=True)
-    assert math.degrees(r.vfov) == pytest.approx(55, abs=1e-3) and r.vfov_std == 0
+    belief, _ = coarse(-1, 3, 55)
+    r = refine_camera(img, belief, *rad([-1, 3, 55]), fix_vfov=True)
+    assert math.degrees(r.vfov) == pytest.approx(55, abs=1e-9) and r.vfov_std == 0
     assert math.degrees(r.pitch) == pytest.approx(8, abs=0.5)
-    g = refine_camera(img, *rad([-4, 8, 70]), *rad([2, 4, 8]), fix_roll=True, fix_pitch=True)
-    assert math.degrees(g.roll) == pytest.approx(-4, abs=1e-3)
-    assert math.degrees(g.pitch) == pytest.approx(8, abs=1e-3)
-    assert math.degrees(g.vfov) == pytest.approx(55, abs=2.5)  # the horizontal lines' doing
+    belief, _ = coarse(-4, 8, 70)
+    g = refine_camera(img, belief, *rad([-4, 8, 70]), fix_roll=True, fix_pitch=True)
+    assert math.degrees(g.roll) == pytest.approx(-4, abs=1e-9)
+    assert math.degrees(g.pitch) == pytest.approx(8, abs=1e-9)
+    assert math.degrees(g.vfov) == pytest.approx(55, abs=2)  # the orthogonal pair's doing
+    assert g.roll_std == 0 and g.pitch_std == 0
 
 
 def test_without_lines_the_network_stands():
     rng = np.random.default_rng(0)
+    belief, start = coarse(2, 3, 50, sd=(1, 2, 5))
     for img in (np.full((480, 640, 3), 128, np.uint8),
                 rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)):
-        r = refine_camera(img, *rad([2, 3, 50]), *rad([1, 2, 5]))
-        assert not r.refined and r.reason
-        assert (r.roll, r.pitch, r.vfov) == pytest.approx(tuple(rad([2, 3, 50])))
+        r = refine_camera(img, belief, *start)
+        assert not r.refined and r.model == "network" and r.inliers == 0 and r.reason
+        assert (r.roll, r.pitch, r.vfov) == pytest.approx(tuple(start))
 
 
-def test_calibrator_refines_by_default_and_takes_gravity(tmp_path, capsys):
+def test_calibrator_fuses_by_default_explains_and_takes_gravity(tmp_path, capsys):
     from photocal import Calibrator
 
     cam = Camera.from_vfov(640, 480, *rad([60, -10, 5]))
@@ -72,17 +131,25 @@ def test_calibrator_refines_by_default_and_takes_gravity(tmp_path, capsys):
     calib = Calibrator.load()
     raw, ref = calib.calibrate(img, refine=False), calib.calibrate(img)
     assert ref.refined and not raw.refined
+    assert ref.fusion["model"] == "manhattan" and ref.fusion["inliers"] >= 80
+    assert raw.fusion == {"model": "network", "inliers": 0}
     assert abs(ref.pitch_deg + 10) < min(0.6, abs(raw.pitch_deg + 10) + 1e-9)
-    assert abs(ref.roll_deg - 5) < 0.3
+    assert abs(ref.roll_deg - 5) < 0.3 and abs(ref.vfov_deg - 60) < 2
+    assert ref.vfov_source == "lines"
     given = calib.calibrate(img, roll=math.radians(5), pitch=math.radians(-10))
     assert given.roll_deg == pytest.approx(5) and given.pitch_deg == pytest.approx(-10)
     assert given.roll_std == 0 and given.pitch_std == 0
-    assert abs(given.vfov_deg - 60) < 3
+    assert abs(given.vfov_deg - 60) < 2
 
     path = tmp_path / "m.png"
     write_image(path, img)
     assert main(["calibrate", str(path), "--json", "--no-refine"]) == 0
-    assert json.loads(capsys.readouterr().out)["refined"] is False
+    out = json.loads(capsys.readouterr().out)
+    assert out["refined"] is False and out["fusion"] == {"model": "network", "inliers": 0}
+    assert out["vfov_source"] == "network"
+    assert main(["calibrate", str(path), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["refined"] is True and out["fusion"]["model"] == "manhattan"
     assert main(["calibrate", str(path), "--json", "--roll-deg", "5", "--pitch-deg", "-10"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["refined"] is True and out["roll_deg"] == 5 and out["pitch_deg"] == -10
@@ -90,17 +157,15 @@ def test_calibrator_refines_by_default_and_takes_gravity(tmp_path, capsys):
     assert "--pitch-deg 95.0 is impossible" in capsys.readouterr().err
 
 
-def test_each_kind_of_refinement_reports_its_own_floor():
-    # The horizon line alone is looser than a vertical vanishing point: the shipped model's
-    # metadata floors its sigma higher, and the calibrator applies the floor of the kind it used.
+def test_each_model_reports_at_least_its_own_floor():
+    # The calibrator widens the fusion's posterior by the floor fitted for the chosen model.
     from photocal import Calibrator
 
     calib = Calibrator.load()
-    floors = calib.std_floor
-    assert floors["refined_horizon"]["pitch"] > floors["refined"]["pitch"]
     cam = Camera.from_vfov(640, 480, *rad([55, 6, -3]))
-    for directions, kind in (((0, 1, 2), "refined"), ((0, 2), "refined_horizon")):
-        est = calib.calibrate(manhattan_image(cam, seed=4, yaw_deg=30, directions=directions))
-        assert est.refined and est.refined_by == kind
-        assert math.degrees(est.pitch_std) >= floors[kind]["pitch"] - 1e-9
-        assert abs(est.roll_deg + 3) < 0.5  # either kind gets the roll from the lines
+    est = calib.calibrate(manhattan_image(cam, seed=4, yaw_deg=30))
+    floors = calib.std_floor.get(est.refined_by, calib.std_floor.get("refined", {}))
+    assert est.refined_by == "manhattan"
+    for k, floor in floors.items():
+        assert math.degrees(getattr(est, f"{k}_std")) >= floor - 1e-9
+    assert abs(est.roll_deg + 3) < 0.5

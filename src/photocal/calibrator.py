@@ -65,10 +65,12 @@ class CameraEstimate:
     distributions: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
     path: str | None = None
     vfov_source: str = "network"
-    # Which refinement changed the network's answer (``photocal.refine.Refinement.kind``):
-    # "refined" (vertical lines and more), "refined_horizon" (the horizon line from horizontal
-    # ones) or None; the JSON says only whether (``refined``).
+    # The model of the lines that changed the network's answer (``photocal.refine.MODELS``:
+    # "manhattan", "atlanta", "horizon") or None; the JSON says it in ``fusion``.
     refined_by: str | None = field(default=None, repr=False)
+    # The fusion's choice and its support: {"model": ..., "inliers": segments on its vanishing
+    # points}; "network" and 0 when the lines lost or were not looked at.
+    fusion: dict = field(default_factory=lambda: {"model": "network", "inliers": 0})
 
     @property
     def refined(self) -> bool:
@@ -134,6 +136,7 @@ class CameraEstimate:
             "roll_std_deg": round(math.degrees(self.roll_std), 4),
             "vfov_source": self.vfov_source,
             "refined": self.refined,
+            "fusion": dict(self.fusion),
             "warnings": list(self.warnings),
         }
         if self.warnings:
@@ -274,23 +277,25 @@ class Calibrator:
 
     def _refine(self, est: CameraEstimate, image: np.ndarray, fixed_vfov: bool,
                 fixed_roll: bool, fixed_pitch: bool) -> None:
-        from .refine import refine_camera
+        from .refine import Belief, refine_camera
 
-        r = refine_camera(image, est.roll, est.pitch, est.vfov, est.roll_std, est.pitch_std,
-                          est.vfov_std, fix_vfov=fixed_vfov, fix_roll=fixed_roll,
-                          fix_pitch=fixed_pitch)
-        if r.refined:
-            est.roll, est.pitch, est.vfov = r.roll, r.pitch, r.vfov
-            est.roll_std, est.pitch_std, est.vfov_std = r.roll_std, r.pitch_std, r.vfov_std
-            est.refined_by = r.kind
-            self._scale_std(est, "refined")
-            floors = self.std_floor.get(est.refined_by, self.std_floor.get("refined", {}))
-            for k, floor in floors.items():
-                sd = getattr(est, f"{k}_std")
-                if sd:  # a given (fixed) parameter keeps its zero
-                    setattr(est, f"{k}_std", math.hypot(sd, math.radians(floor)))
-            if r.n_horizontal and not fixed_vfov and est.vfov_source == "network":
-                est.vfov_source = "lines"
+        belief = Belief.from_distributions(est.distributions, self.bins)
+        r = refine_camera(image, belief, est.roll, est.pitch, est.vfov, fix_vfov=fixed_vfov,
+                          fix_roll=fixed_roll, fix_pitch=fixed_pitch)
+        est.fusion = {"model": r.model, "inliers": r.inliers}
+        if not r.refined:
+            return
+        est.roll, est.pitch, est.vfov = r.roll, r.pitch, r.vfov
+        est.roll_std, est.pitch_std, est.vfov_std = r.roll_std, r.pitch_std, r.vfov_std
+        est.refined_by = r.model
+        self._scale_std(est, "refined")
+        floors = self.std_floor.get(r.model, self.std_floor.get("refined", {}))
+        for k, floor in floors.items():
+            sd = getattr(est, f"{k}_std")
+            if sd:  # a given (fixed) parameter keeps its zero
+                setattr(est, f"{k}_std", math.hypot(sd, math.radians(floor)))
+        if r.focal_from_lines and est.vfov_source == "network":
+            est.vfov_source = "lines"
 
     def _estimate(self, probs, w, h, prior, source, path, notes) -> CameraEstimate:
         warnings = list(notes)

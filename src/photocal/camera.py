@@ -87,6 +87,16 @@ def rotation_matrix(pitch, roll):
     return rz @ rx
 
 
+def rotation_matrix_scalar(pitch: float, roll: float) -> np.ndarray:
+    """:func:`rotation_matrix` for one camera, built directly (fits call it thousands of times).
+
+    >>> bool(np.allclose(rotation_matrix_scalar(0.3, -0.2), rotation_matrix(0.3, -0.2)))
+    True
+    """
+    cp, sp, cr, sr = math.cos(pitch), math.sin(pitch), math.cos(roll), math.sin(roll)
+    return np.array([[cr, -sr * cp, sr * sp], [sr, cr * cp, -cr * sp], [0.0, sp, cp]])
+
+
 def horizon_offset(pitch, vfov):
     """Signed horizon distance from the image centre in image heights (> 0 above).
 

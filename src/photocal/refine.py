@@ -1,144 +1,417 @@
-"""Geometric refinement: fit roll, pitch and focal length to the image's lines, with the network's
-distributions as the prior.
+"""Fusion: one camera from the network's belief and the image's lines.
 
-The network is robust but coarse (a pitch error of a few degrees); vanishing points are precise
-where straight lines exist and useless elsewhere. Refinement couples them (the direction GeoCalib
-showed wins):
+The network is robust but coarse; vanishing points are precise where straight lines exist and
+silent elsewhere. This module combines them by Bayes' rule and lets the evidence say, per image,
+which geometric model the lines follow:
 
-1. LSD segments (``lines.detect_segments``); each is assigned, by its angle to the vanishing point
-   the network's camera predicts, to the vertical direction, to one of up to two horizontal
-   vanishing points found by RANSAC (kept only if they lie near the network's horizon), or to
-   nothing (outliers).
-2. A robust least-squares fit (iteratively reweighted, Cauchy weights) of roll, pitch, log focal
-   length and one azimuth per horizontal direction, minimising the angles between the segments
-   and their vanishing points plus the network's prior ``((x - mu) / sigma)^2`` for roll, pitch and
-   log focal. Horizontal directions make the focal length observable; without them the prior
-   keeps it. Reassignment and fit alternate twice.
-3. The posterior covariance ``(J^T W J)^-1`` at the solution gives the refined uncertainty.
+``manhattan``
+    an orthogonal pair of horizontal directions (their azimuths differ by 90°), with the vertical
+    direction where vertical segments exist and further horizontal directions of free azimuth.
+    Two orthogonal vanishing points fix the focal length: the model that measures it.
+``atlanta``
+    the vertical direction and horizontal directions of free azimuths (none or several). The
+    horizontal directions fix the horizon line; the focal length is seen only through a vertical
+    vanishing point that lies at a finite distance (a camera pitched up or down).
+``horizon``
+    horizontal directions alone, the near-vertical segments left unexplained (trunks, poles and
+    edges that are not truly vertical): the horizon line, nothing more.
+``network``
+    no line explains anything better than chance: the network's answer stands.
 
-Fewer than ``MIN_LINES`` segments on the vertical or a horizontal vanishing point: the network's
-answer stands unchanged. Horizontal lines alone are enough: they give the horizon line (roll and
-pitch), while the focal length leans on the prior. (Until run 9 the fit also asked for vertical
-segments of at least half an image diagonal in total; on the validation scenes dropping that
-refines 330 crops instead of 128 and moves the median roll error 1.28 -> 1.02 deg, pitch 2.95 ->
-2.86, vFoV 7.11 -> 7.36: see docs/BENCHMARKS.md.)
+**Prior.** The network's whole belief (``Belief``): its 256-bin distributions over roll, the
+horizon offset rho and the vertical field of view, as interpolated log-densities with a small
+uniform share (its tails are never exactly zero), carried to (roll, pitch, log focal) with the
+Jacobian of that change of variables. A flat or two-peaked field-of-view belief lets the lines
+decide; a sharp one holds them.
+
+**Likelihood.** Each LSD segment is explained by one of the model's vanishing points or is an
+outlier: a mixture of a Gaussian in the angle between the segment and the ray from its midpoint
+to the vanishing point (sigma ``hypot(NOISE_DEG, NOISE_PX / length)``: long segments are
+precise) and a uniform angle (mixing weights fitted per image, EM). The maximum a posteriori
+camera is found by iteratively reweighted Gauss-Newton from proposals (RANSAC vanishing points,
+the closed-form focal length of an orthogonal pair), with the noise annealed from four times its
+size so that a prior a few degrees off still finds its lines.
+
+**Choice.** The Laplace approximation of each model's evidence ``p(lines | model)`` (likelihood
+and prior at the optimum, times the posterior volume; azimuths uniform; a BIC term for the
+mixing weights; prior odds for structures with and without a vertical direction) ranks the
+models. The reported camera is the posterior mean averaged over the models by their evidence —
+nearly always one model's alone — and the spread the posterior's: the inverse Hessian for roll
+and pitch, the focal length's marginal along its ridge (``_focal_marginal``), and the models'
+disagreement where two are close. No threshold decides which model applies.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
 
-from .lines import _homogeneous_lines, _normalise, _ransac_vp, _residuals, detect_segments
+from .bins import Bins
+from .camera import focal_to_vfov, pitch_to_rho, rotation_matrix_scalar, vfov_to_focal
+from .lines import _focal_sq, _homogeneous_lines, _normalise, _ransac_vp, detect_segments
 
-__all__ = ["refine_camera", "Refinement", "MIN_LINES", "FEW_VERTICAL"]
+__all__ = ["Belief", "Refinement", "refine_camera", "MODELS", "WORK_SIDE"]
 
+MODELS = ("manhattan", "atlanta", "horizon", "network")
 WORK_SIDE = 512  # long side, pixels, at which segments are detected
-MIN_LINES = 2  # segments on vanishing points needed to refine at all
-# Below this total length of vertical segments (image diagonals) the fit rests on the horizon
-# line; its answers are looser and their uncertainty gets its own floor (calibrator).
-FEW_VERTICAL = 0.5
-LINE_SIGMA = math.sin(math.radians(1.0))  # Cauchy scale of the angular residuals
-ASSIGN_DEG = 4.0  # a segment within this angle of a vanishing point belongs to it
+MAX_SEGMENTS = 150  # the longest segments are kept; more add time and little information
+NOISE_DEG = 0.5  # angular noise of a long segment (edges, blur, lens), degrees
+NOISE_PX = 1.0  # endpoint noise, pixels of the working image: sigma of a short one ~ 1 / length
+# Segments along one edge or texture are not independent observations: each counts this much.
+LINE_WEIGHT = 1.0
+PRIOR_FLOOR = 0.001  # share of each network distribution spread uniformly over its range
+# Prior log-odds of a structure of lines against the network alone, by whether it has a
+# vertical direction. Chance alignments of a few segments on terrain and foliage (ridges,
+# furrows, shadows: nearly horizontal, never vertical) look like horizontal vanishing points,
+# and the search over many proposals finds the best of them; man-made structure almost always
+# shows its verticals. Fitted on the validation scenes.
+STRUCTURE_LOG_PRIOR = {True: -5.0, False: -40.0}
+ANNEAL = (4.0, 2.0, 1.4, 1.0)  # noise multipliers of the first iterations, then 1
+ITERATIONS = 10
+MAX_STEP = 0.25  # radians (and log focal) per iteration at most
+_PROPOSE_DEG = 2.0  # RANSAC inlier angle for proposing vanishing points (proposals only)
+_LOG_UNIFORM = -math.log(math.pi)  # density of an outlier's angle on (-pi/2, pi/2)
+
+
+def _vfov_of(logf: float, h_norm: float) -> float:
+    """Vertical field of view of a focal length ``exp(logf)`` in units of half the long side."""
+    return float(focal_to_vfov(math.exp(logf), h_norm))
+
+
+@dataclass(frozen=True)
+class _Density:
+    """A 1-D log-density, linear between grid points; beyond ``[lo, hi]`` a Gaussian fall-off of
+    width ``tail`` (the outermost bins of a head hold everything beyond its range)."""
+
+    grid: np.ndarray
+    logp: np.ndarray
+    lo: float
+    hi: float
+    step: float  # finite-difference step for its derivatives
+    tail: float
+
+    def __call__(self, x: float) -> float:
+        beyond = max(self.lo - x, x - self.hi, 0.0)
+        return float(np.interp(x, self.grid, self.logp)) - 0.5 * (beyond / self.tail) ** 2
+
+    def moments(self) -> tuple[float, float]:
+        p = np.exp(self.logp - self.logp.max())
+        w = np.gradient(self.grid)
+        p = p * w / (p * w).sum()
+        m = float(p @ self.grid)
+        return m, float(math.sqrt(max(p @ (self.grid - m) ** 2, 0.0)))
+
+
+def _density_from_bins(p: np.ndarray, bins: Bins, floor: float, tail: float) -> _Density:
+    p = np.asarray(p, float)
+    p = p / p.sum()
+    width = np.diff(bins.edges)
+    lo, hi = bins.range
+    dens = (1.0 - floor) * p / width + floor / (hi - lo)
+    return _Density(bins.centers, np.log(dens), lo, hi, float(np.median(width)), tail)
+
+
+def _gaussian_density(mean: float, sigma: float) -> _Density:
+    grid = mean + sigma * np.linspace(-8, 8, 161)
+    logp = -0.5 * ((grid - mean) / sigma) ** 2 - math.log(sigma * math.sqrt(2 * math.pi))
+    return _Density(grid, logp, grid[0], grid[-1], sigma / 10, sigma)
+
+
+@dataclass(frozen=True)
+class Belief:
+    """The network's belief about one camera: log-densities of roll (radians), rho (the
+    horizon's offset in half-heights) and the vertical field of view (radians)."""
+
+    roll: _Density
+    rho: _Density
+    vfov: _Density
+
+    @classmethod
+    def from_distributions(cls, probs: dict[str, np.ndarray], bins: dict[str, Bins],
+                           floor: float = PRIOR_FLOOR) -> Belief:
+        """From the softmax distributions ``{"psi", "rho", "vfov"}`` of one image."""
+        # Beyond its range: roll cannot be, and rho and the field of view fade within a few bins
+        # (a horizon beyond the range is flagged before the fusion and not refined).
+        return cls(*(_density_from_bins(np.ravel(probs[k]), bins[k], floor, tail)
+                     for k, tail in (("psi", 0.02), ("rho", 0.1), ("vfov", 0.01))))
+
+    @classmethod
+    def gaussian(cls, roll: float, pitch: float, vfov: float, roll_std: float,
+                 pitch_std: float, vfov_std: float) -> Belief:
+        """A Gaussian belief (radians): a prior from elsewhere than the network."""
+        rho = float(pitch_to_rho(pitch, vfov))
+        rho_std = pitch_std / (math.cos(pitch) ** 2 * math.tan(vfov / 2))
+        return cls(_gaussian_density(roll, roll_std), _gaussian_density(rho, rho_std),
+                   _gaussian_density(vfov, vfov_std))
+
+    def with_vfov(self, vfov: float, sigma: float) -> Belief:
+        """The same belief with a Gaussian field of view (EXIF, or a value the user gives)."""
+        return replace(self, vfov=_gaussian_density(vfov, sigma))
+
+    def log_prior(self, roll: float, pitch: float, logf: float, h_norm: float) -> float:
+        """Log-density in (roll, pitch, log focal), focal in units of half the long side."""
+        vfov = _vfov_of(logf, h_norm)
+        t = math.tan(vfov / 2)
+        rho = -math.tan(pitch) / t
+        # d rho / d pitch = -sec^2(pitch) / tan(vfov / 2);  d vfov / d log f = -sin(vfov)
+        jac = math.log(1.0 / (math.cos(pitch) ** 2 * t)) + math.log(math.sin(vfov))
+        return self.roll(roll) + self.rho(rho) + self.vfov(vfov) + jac
 
 
 @dataclass
 class Refinement:
+    """The fused camera (radians) and how it was reached."""
+
     roll: float
     pitch: float
     vfov: float
     roll_std: float
     pitch_std: float
     vfov_std: float
-    refined: bool
+    model: str  # one of MODELS
+    inliers: int  # segments assigned to the chosen model's vanishing points
     n_segments: int
-    n_vertical: int
-    n_horizontal: int
+    focal_from_lines: bool = False  # the lines carry at least the network's information on f
     reason: str | None = None
-    vertical_length: float = 0.0  # of the segments on the vertical point, image diagonals
+    evidence: dict[str, float] = field(default_factory=dict)  # log evidence per model tried
 
     @property
-    def kind(self) -> str | None:
-        """``"refined"`` (enough vertical lines), ``"refined_horizon"`` (the horizon line from
-        horizontal ones) or None (not refined); each kind has its own uncertainty floor."""
-        if not self.refined:
-            return None
-        return "refined" if self.vertical_length >= FEW_VERTICAL else "refined_horizon"
+    def refined(self) -> bool:
+        return self.model != "network"
 
 
-def _vp(direction_cam: np.ndarray, f: float) -> np.ndarray:
-    """Homogeneous vanishing point (normalised image units, y down) of a camera direction."""
-    x, y, z = direction_cam
-    return np.array([f * x, -f * y, z])
+@dataclass(frozen=True)
+class _Structure:
+    vertical: bool
+    pair: bool  # the first two horizontal directions are orthogonal (one azimuth for both)
+    n_free: int  # further horizontal directions, each with its own azimuth
+
+    @property
+    def name(self) -> str:
+        return "manhattan" if self.pair else ("atlanta" if self.vertical else "horizon")
+
+    @property
+    def n_azimuths(self) -> int:
+        return int(self.pair) + self.n_free
+
+    @property
+    def n_points(self) -> int:
+        return int(self.vertical) + 2 * int(self.pair) + self.n_free
+
+    def vanishing_points(self, roll, pitch, f, azimuths) -> np.ndarray:
+        """Homogeneous vanishing points ``(K, 3)`` (normalised image units, y down)."""
+        rot = _rotation(roll, pitch)
+        dirs = []
+        if self.vertical:
+            dirs.append(rot[:, 1])
+        az = list(azimuths)
+        if self.pair:
+            a = az.pop(0)
+            dirs += [rot @ _horizontal(a), rot @ _horizontal(a + math.pi / 2)]
+        dirs += [rot @ _horizontal(a) for a in az]
+        d = np.array(dirs).reshape(-1, 3)
+        return d * np.array([f, -f, 1.0])
 
 
 def _rotation(roll: float, pitch: float) -> np.ndarray:
-    """``camera.rotation_matrix`` for scalars, fast (the fit calls it hundreds of times)."""
-    cp, sp, cr, sr = math.cos(pitch), math.sin(pitch), math.cos(roll), math.sin(roll)
-    return np.array([[cr, -sr * cp, sr * sp], [sr, cr * cp, -cr * sp], [0.0, sp, cp]])
+    return rotation_matrix_scalar(pitch, roll)
 
 
-def _up_cam(roll: float, pitch: float) -> np.ndarray:
-    return _rotation(roll, pitch)[:, 1]
+def _horizontal(azimuth: float) -> np.ndarray:
+    return np.array([math.sin(azimuth), 0.0, math.cos(azimuth)])
 
 
-def _horizontal_cam(roll: float, pitch: float, azimuth: float) -> np.ndarray:
-    return _rotation(roll, pitch) @ np.array([math.sin(azimuth), 0.0, math.cos(azimuth)])
+def _signed_residuals(vps: np.ndarray, mid: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """``(K, N)`` signed sine of the angle between each segment (unit direction ``d``, midpoint
+    ``mid``) and the ray from its midpoint to each vanishing point."""
+    to_vp = vps[:, None, :2] - vps[:, None, 2:3] * mid[None]
+    norm = np.maximum(np.linalg.norm(to_vp, axis=-1), 1e-12)
+    return (to_vp[..., 0] * d[None, :, 1] - to_vp[..., 1] * d[None, :, 0]) / norm
 
 
-def _residual_vector(theta, seg_v, seg_h, mu, sigma):
-    roll, pitch, logf = theta[:3]
-    f = math.exp(logf)
-    parts = []
-    if len(seg_v):
-        parts.append(_residuals(_vp(_up_cam(roll, pitch), f)[None], seg_v)[0] / LINE_SIGMA)
-    for j, seg in enumerate(seg_h):
-        if len(seg):
-            vp = _vp(_horizontal_cam(roll, pitch, theta[3 + j]), f)
-            parts.append(_residuals(vp[None], seg)[0] / LINE_SIGMA)
-    lines = np.concatenate(parts) if parts else np.zeros(0)
-    prior = (np.asarray(theta[:3]) - mu) / sigma
-    return lines, prior
+class _Lines:
+    """Segments in normalised units with their noise."""
+
+    def __init__(self, seg: np.ndarray, length_px: np.ndarray):
+        self.seg = seg
+        self.mid = 0.5 * (seg[:, :2] + seg[:, 2:])
+        d = seg[:, 2:] - seg[:, :2]
+        self.d = d / np.linalg.norm(d, axis=1, keepdims=True)
+        self.sigma = np.hypot(math.radians(NOISE_DEG), NOISE_PX / np.maximum(length_px, 1.0))
+        self.n = len(seg)
 
 
-def _fit(theta, seg_v, w_v, seg_h, w_h, mu, sigma, iters=6):
-    """IRLS Gauss-Newton with a numerical Jacobian; returns (theta, covariance)."""
-    theta = np.array(theta, float)
-    weights = np.concatenate([w_v, *w_h]) if (len(w_v) or w_h) else np.zeros(0)
-    eps = 1e-5
-    cov = np.diag(np.r_[sigma ** 2, np.full(len(theta) - 3, 1.0)])
-    for _ in range(iters):
-        r_l, r_p = _residual_vector(theta, seg_v, seg_h, mu, sigma)
-        cauchy = 1.0 / (1.0 + r_l ** 2)  # robust: an outlier line weighs little
-        wl = weights * cauchy
-        jl = np.zeros((len(r_l), len(theta)))
-        jp = np.zeros((len(r_p), len(theta)))
+class _Problem:
+    """One model's posterior over ``theta``: the free ones of (roll, pitch, log f), then the
+    azimuths."""
+
+    def __init__(self, lines: _Lines, belief: Belief, structure: _Structure, h_norm: float,
+                 base: np.ndarray, free: np.ndarray):
+        self.lines, self.belief, self.s, self.h_norm = lines, belief, structure, h_norm
+        self.base, self.free = base, free  # (roll, pitch, log f) with the fixed ones' values
+        self.n_cam = int(free.sum())
+
+    def camera(self, theta) -> tuple[float, float, float, np.ndarray]:
+        cam = self.base.copy()
+        cam[self.free] = theta[:self.n_cam]
+        return cam[0], cam[1], cam[2], theta[self.n_cam:]
+
+    def residuals(self, theta) -> np.ndarray:
+        roll, pitch, logf, az = self.camera(theta)
+        vps = self.s.vanishing_points(roll, pitch, math.exp(logf), az)
+        return _signed_residuals(vps, self.lines.mid, self.lines.d)
+
+    def log_prior(self, theta) -> float:
+        roll, pitch, logf, _ = self.camera(theta)
+        if not abs(pitch) < math.pi / 2 - 1e-3:
+            return -1e12
+        return self.belief.log_prior(roll, pitch, logf, self.h_norm)
+
+    def log_components(self, r, scale, weights) -> np.ndarray:
+        """``(K + 1, N)`` log of weight times density, the outlier last."""
+        sig = self.lines.sigma * scale
+        inl = -0.5 * (r / sig) ** 2 - np.log(sig * math.sqrt(2 * math.pi))
+        out = np.full((1, self.lines.n), _LOG_UNIFORM)
+        return np.log(weights)[:, None] + np.vstack([inl, out])
+
+    def log_likelihood(self, theta, weights, scale=1.0) -> tuple[float, np.ndarray]:
+        comp = self.log_components(self.residuals(theta), scale, weights)
+        top = comp.max(0)
+        total = top + np.log(np.exp(comp - top).sum(0))
+        return LINE_WEIGHT * float(total.sum()), np.exp(comp - total)
+
+    def prior_derivatives(self, theta) -> tuple[np.ndarray, np.ndarray]:
+        """Gradient and (clipped, diagonal) curvature of the negative log prior."""
+        n = len(theta)
+        g, c = np.zeros(n), np.zeros(n)
+        steps = np.array([self.belief.roll.step, 2e-3, 4e-3])[self.free]
+        f0 = -self.log_prior(theta)
+        for k in range(self.n_cam):
+            e = np.zeros(n)
+            e[k] = steps[k]
+            fp, fm = -self.log_prior(theta + e), -self.log_prior(theta - e)
+            g[k] = (fp - fm) / (2 * steps[k])
+            c[k] = max((fp - 2 * f0 + fm) / steps[k] ** 2, 0.0)
+        return g, c
+
+    def jacobian(self, theta, r) -> np.ndarray:
+        """``(n, K, N)`` derivatives of the residuals (forward differences)."""
+        eps = 1e-6
+        out = np.empty((len(theta),) + r.shape)
         for k in range(len(theta)):
             t2 = theta.copy()
             t2[k] += eps
-            a, b = _residual_vector(t2, seg_v, seg_h, mu, sigma)
-            jl[:, k], jp[:, k] = (a - r_l) / eps, (b - r_p) / eps
-        h = jl.T @ (wl[:, None] * jl) + jp.T @ jp
-        g = jl.T @ (wl * r_l) + jp.T @ r_p
-        h += 1e-9 * np.eye(len(theta))
-        step = np.linalg.solve(h, -g)
-        theta = theta + step
-        cov = np.linalg.inv(h)
-        if np.max(np.abs(step)) < 1e-7:
-            break
-    return theta, cov
+            out[k] = (self.residuals(t2) - r) / eps
+        return out
+
+    def normal_equations(self, theta, resp, scale):
+        r = self.residuals(theta)
+        jac = self.jacobian(theta, r)
+        w = LINE_WEIGHT * resp[:-1] / (self.lines.sigma * scale) ** 2  # (K, N)
+        jf = jac.reshape(len(theta), -1)
+        wf, rf = w.ravel(), r.ravel()
+        h = (jf * wf) @ jf.T
+        g = jf @ (wf * rf)
+        gp, cp = self.prior_derivatives(theta)
+        return h + np.diag(cp), g + gp
+
+    def objective(self, theta, weights, scale) -> float:
+        return -(self.log_likelihood(theta, weights, scale)[0] + self.log_prior(theta))
+
+    def fit(self, theta0) -> tuple[np.ndarray, np.ndarray, float]:
+        """MAP ``theta``, the Hessian there, and the log evidence (Laplace)."""
+        theta = np.array(theta0, float)
+        k = self.s.n_points
+        weights = np.r_[np.full(k, 0.5 / k), 0.5]
+        ridge = np.r_[np.full(self.n_cam, 1.0), np.full(len(theta) - self.n_cam, 1e-2)]
+        for it in range(ITERATIONS):
+            scale = ANNEAL[it] if it < len(ANNEAL) else 1.0
+            _, resp = self.log_likelihood(theta, weights, scale)
+            weights = np.maximum(resp.mean(1), 1e-3)
+            weights /= weights.sum()
+            h, g = self.normal_equations(theta, resp, scale)
+            before = self.objective(theta, weights, scale)
+            lam = 1e-3
+            for _ in range(6):  # damped Gauss-Newton step, halved until it helps
+                step = np.linalg.solve(h + np.diag(ridge * lam + 1e-9 * np.diag(h).max()), -g)
+                step *= min(1.0, MAX_STEP / max(np.max(np.abs(step)), 1e-12))
+                if self.objective(theta + step, weights, scale) < before:
+                    theta = theta + step
+                    break
+                lam *= 10
+            else:
+                step = np.zeros_like(theta)
+            if scale == 1.0 and np.max(np.abs(step)) < 1e-6:
+                break
+        loglik, resp = self.log_likelihood(theta, weights)
+        h, _ = self.normal_equations(theta, resp, 1.0)
+        h = h + np.diag(ridge)  # a proper, if wide, bound on what nothing constrains
+        sign, logdet = np.linalg.slogdet(h)
+        d = len(theta)
+        evidence = (loglik + self.log_prior(theta) + self.s.n_azimuths * _LOG_UNIFORM
+                    + 0.5 * d * math.log(2 * math.pi) - 0.5 * logdet
+                    - 0.5 * k * math.log(max(self.lines.n, 2)))
+        self.weights, self.resp = weights, resp
+        return theta, h, float(evidence)
 
 
-def refine_camera(image: np.ndarray, roll: float, pitch: float, vfov: float, roll_std: float,
-                  pitch_std: float, vfov_std: float, fix_vfov: bool = False,
-                  fix_roll: bool = False, fix_pitch: bool = False, seed: int = 0) -> Refinement:
-    """Refine the network's camera (radians) on an RGB uint8 image; see the module docstring.
+def _focal_marginal(prob: _Problem, theta: np.ndarray, cov: np.ndarray):
+    """The posterior over the focal length along its ridge, on a grid: a flat or two-peaked
+    belief that the lines do not resolve keeps its mass where it is, which a Gaussian around
+    the optimum would not. Returns the posterior mean camera (roll, pitch, vfov) and the
+    field of view's standard deviation."""
+    k = prob.n_cam - 1  # log f is the last free camera parameter
+    lo, hi = max(prob.belief.vfov.lo, 0.05), min(prob.belief.vfov.hi, 3.0)
+    logf_of = lambda v: math.log(float(vfov_to_focal(v, prob.h_norm)))  # noqa: E731
+    sd = math.sqrt(cov[k, k])
+    grid = np.unique(np.r_[[logf_of(v) for v in np.linspace(lo, hi, 41)],
+                           theta[k] + sd * np.linspace(-3, 3, 13)])
+    along = cov[:, k] / cov[k, k]  # the other parameters' conditional optimum moves so
+    logpost = np.empty(len(grid))
+    cams = np.empty((len(grid), 3))
+    for i, g in enumerate(grid):
+        t = theta + along * (g - theta[k])
+        logpost[i] = prob.log_likelihood(t, prob.weights)[0] + prob.log_prior(t)
+        roll, pitch, logf, _ = prob.camera(t)
+        cams[i] = roll, pitch, _vfov_of(logf, prob.h_norm)
+    w = np.exp(logpost - logpost.max()) * np.gradient(grid)
+    w /= w.sum()
+    mean = w @ cams
+    return mean, math.sqrt(max(w @ (cams[:, 2] - mean[2]) ** 2, 0.0))  # vfov sd, radians
 
-    ``fix_vfov`` / ``fix_roll`` / ``fix_pitch`` hold those at the given values (known from EXIF,
-    the user or an IMU's gravity): the lines then only improve the rest.
+
+def _azimuth(vp: np.ndarray, roll: float, pitch: float, f: float) -> float:
+    d = np.array([vp[0], -vp[1], f * vp[2]])
+    d = _rotation(roll, pitch).T @ (d / np.linalg.norm(d))
+    return math.atan2(d[0], d[2])
+
+
+def _elevation(vp: np.ndarray, roll: float, pitch: float, f: float) -> float:
+    d = np.array([vp[0], -vp[1], f * vp[2]])
+    d = _rotation(roll, pitch).T @ (d / np.linalg.norm(d))
+    return math.asin(min(1.0, abs(d[1])))
+
+
+def _up_from_vertical(vp: np.ndarray, f: float) -> tuple[float, float]:
+    """Roll and pitch that put the world's up on the vanishing point ``vp``."""
+    up = np.array([vp[0], -vp[1], f * vp[2]])
+    up /= np.linalg.norm(up)
+    if up[1] < 0:
+        up = -up
+    return math.atan2(-up[0], up[1]), math.asin(float(np.clip(up[2], -1, 1)))
+
+
+def refine_camera(image: np.ndarray, belief: Belief, roll: float, pitch: float, vfov: float,
+                  fix_vfov: bool = False, fix_roll: bool = False, fix_pitch: bool = False,
+                  seed: int = 0) -> Refinement:
+    """Fuse the network's ``belief`` with the lines of an RGB uint8 ``image``.
+
+    ``roll``, ``pitch``, ``vfov`` (radians) are the network's answer, returned unchanged when no
+    model of the lines beats it; ``fix_*`` hold a parameter at its given value (EXIF, the user,
+    an IMU's gravity), so the lines improve only the rest.
     """
     # Lines are found at one working resolution, so the answer does not depend on the size of
     # the file (a small photo is upsampled, a large one area-averaged).
@@ -149,71 +422,140 @@ def refine_camera(image: np.ndarray, roll: float, pitch: float, vfov: float, rol
                            interpolation=cv2.INTER_AREA if k < 1 else cv2.INTER_LINEAR)
     h, w = image.shape[:2]
     s = max(w, h) / 2.0
-    seg_px, _ = detect_segments(image, max_side=WORK_SIDE)
+    h_norm = h / s
+    seg_px, _ = detect_segments(image, max_side=WORK_SIDE, max_segments=MAX_SEGMENTS)
     n = len(seg_px)
-    f0 = (h / s) / (2 * math.tan(vfov / 2))
+    network_evidence = LINE_WEIGHT * n * _LOG_UNIFORM
 
-    def unchanged(reason, nv=0, nh=0):
-        return Refinement(roll, pitch, vfov, roll_std, pitch_std, vfov_std, False, n, nv, nh,
-                          reason)
+    def unchanged(reason, evidence=None):
+        roll_sd, pitch_sd, vfov_sd = _belief_spread(belief, pitch, vfov)
+        return Refinement(roll, pitch, vfov, roll_sd, pitch_sd, vfov_sd, "network", 0, n,
+                          reason=reason, evidence=evidence or {"network": network_evidence})
 
     if n < 4:
         return unchanged(f"only {n} line segments")
     seg = _normalise(seg_px, w, h)
-    lines = _homogeneous_lines(seg)
+    lines = _Lines(seg, np.hypot(seg_px[:, 2] - seg_px[:, 0], seg_px[:, 3] - seg_px[:, 1]))
+    hom = _homogeneous_lines(seg)
     length = np.hypot(seg[:, 2] - seg[:, 0], seg[:, 3] - seg[:, 1])
-    diag = math.hypot(w, h) / s
-    # The prior in (roll, pitch, log f); d log f = d vfov / sin(vfov).
-    tiny = 1e-4
-    mu = np.array([roll, pitch, math.log(f0)])
-    sigma = np.array([tiny if fix_roll else max(roll_std, math.radians(0.3)),
-                      tiny if fix_pitch else max(pitch_std, math.radians(0.3)),
-                      tiny if fix_vfov else max(vfov_std / math.sin(vfov), 0.01)])
-    thresh = math.sin(math.radians(ASSIGN_DEG))
+    f0 = float(vfov_to_focal(vfov, h_norm))
+    base = np.array([roll, pitch, math.log(f0)])
+    free = ~np.array([fix_roll, fix_pitch, fix_vfov])
     rng = np.random.default_rng(seed)
-    theta = np.array([roll, pitch, math.log(f0)])
-    n_v = n_h = 0
-    cov = None
-    for _ in range(2):  # assign segments to vanishing points, fit, reassign
-        r, p, f = theta[0], theta[1], math.exp(theta[2])
-        vz = _vp(_up_cam(r, p), f)
-        vert = _residuals(vz[None], seg)[0] < thresh
-        # Horizontal vanishing points among the rest, kept if they lie near the horizon.
-        remaining = ~vert
-        groups, azimuths = [], []
-        up = _up_cam(r, p)
-        for _ in range(2):
-            vp, mask = _ransac_vp(seg, lines, length, remaining, rng, 200, thresh)
-            if vp is None or mask.sum() < 4:
-                break
-            d = np.array([vp[0], -vp[1], f * vp[2]])
-            d /= np.linalg.norm(d)
-            if abs(d @ up) > math.sin(math.radians(8)):  # not a horizontal direction
-                remaining &= ~mask
-                continue
-            d_world = _rotation(r, p).T @ (d if d[2] >= 0 else -d)
-            groups.append(mask)
-            azimuths.append(math.atan2(d_world[0], d_world[2]))
-            remaining &= ~mask
-        n_v_pass, n_h_pass = int(vert.sum()), int(sum(g.sum() for g in groups))
-        if n_v_pass + n_h_pass < MIN_LINES:
-            if cov is None:
-                return unchanged("too few lines on vanishing points", n_v_pass)
-            break  # the reassignment lost them: keep the first fit
-        n_v, n_h = n_v_pass, n_h_pass
-        v_len = float(length[vert].sum() / diag)
-        start = np.r_[theta, azimuths]
-        theta_full, cov = _fit(start, seg[vert], length[vert], [seg[g] for g in groups],
-                               [length[g] for g in groups], mu, sigma)
-        theta = theta_full[:3]
-    r, p, logf = theta
-    f = math.exp(logf)
-    new_vfov = 2 * math.atan((h / s) / (2 * f))
-    # What was given stays exactly as given (the fit held it within 1e-4 rad).
-    r, p, new_vfov = (roll if fix_roll else r), (pitch if fix_pitch else p), \
-        (vfov if fix_vfov else new_vfov)
-    std = np.sqrt(np.clip(np.diag(cov)[:3], 0, None))
-    std[[fix_roll, fix_pitch, fix_vfov]] = 0.0  # given, not estimated
-    vfov_sd = std[2] * math.sin(new_vfov)  # d vfov = sin(vfov) d log f, for small changes
-    return Refinement(float(r), float(p), float(new_vfov), float(std[0]), float(std[1]),
-                      float(vfov_sd), True, n, n_v, n_h, vertical_length=v_len)
+    thresh = math.sin(math.radians(_PROPOSE_DEG))
+
+    # Proposals: the vertical vanishing point near the network's, then horizontal ones.
+    up_vp = _Structure(True, False, 0).vanishing_points(roll, pitch, f0, [])
+    to_up = np.abs(_signed_residuals(up_vp, lines.mid, lines.d)[0])
+    vz, vmask = _ransac_vp(seg, hom, length, to_up < math.sin(math.radians(15)), rng, 150,
+                           thresh)
+    cam_v = (roll, pitch)
+    if vz is not None and vmask.sum() >= 2:
+        r_v, p_v = _up_from_vertical(vz, f0)
+        cam_v = (roll if fix_roll else r_v, pitch if fix_pitch else p_v)
+    else:
+        vmask = np.zeros(n, bool)
+    remaining = ~vmask
+    horizontals = []
+    for _ in range(3):
+        vp, mask = _ransac_vp(seg, hom, length, remaining, rng, 200, thresh)
+        if vp is None or mask.sum() < 3:
+            break
+        remaining &= ~mask
+        if _elevation(vp, *cam_v, f0) < math.radians(12):
+            horizontals.append((vp, mask))
+
+    start_h = (roll, pitch)
+    if len(horizontals) >= 2:  # the horizon through two horizontal vanishing points
+        line = np.cross(horizontals[0][0], horizontals[1][0])  # a x + b y + c = 0, y down
+        if abs(line[1]) > 1e-9:
+            line = line / (np.linalg.norm(line[:2]) * np.sign(line[1]))
+            # roll > 0 raises the right end; the line lies f tan(pitch) below the centre
+            r_h, p_h = math.atan2(line[0], line[1]), math.atan(-line[2] / f0)
+            if abs(r_h - roll) < math.radians(20):
+                start_h = (roll if fix_roll else r_h, pitch if fix_pitch else p_h)
+
+    candidates = []  # (structure, start theta)
+
+    def start(cam, logf, azimuth_vps):
+        full = np.array([cam[0], cam[1], logf])
+        az = [_azimuth(v, cam[0], cam[1], math.exp(logf)) for v in azimuth_vps]
+        return np.r_[full[free], az]
+
+    hv = [v for v, _ in horizontals]
+    if vmask.any() or hv:
+        candidates.append((_Structure(bool(vmask.any()) or not hv, False, len(hv)),
+                           start(cam_v if vmask.any() else start_h, base[2], hv)))
+    if hv and vmask.any():
+        candidates.append((_Structure(False, False, len(hv)), start(start_h, base[2], hv)))
+    for i in range(len(hv)):
+        for j in range(i + 1, len(hv)):
+            others = [v for m, v in enumerate(hv) if m not in (i, j)]
+            logf = base[2]
+            f2 = _focal_sq(hv[i], hv[j])
+            if free[2] and math.isfinite(f2) and belief.vfov.lo <= _vfov_of(
+                    0.5 * math.log(f2), h_norm) <= belief.vfov.hi:
+                logf = 0.5 * math.log(f2)
+            cam = cam_v if vmask.any() else start_h
+            candidates.append((_Structure(bool(vmask.any()), True, len(others)),
+                               start(cam, logf, [hv[i], *others])))
+
+    evidence = {"network": network_evidence}
+    fits = []
+    for structure, theta0 in candidates:
+        prob = _Problem(lines, belief, structure, h_norm, base, free)
+        theta, hess, ev = prob.fit(theta0)
+        ev += STRUCTURE_LOG_PRIOR[structure.vertical]
+        evidence[structure.name] = max(evidence.get(structure.name, -np.inf), ev)
+        fits.append((ev, prob, theta, hess))
+    if not fits or max(f[0] for f in fits) <= network_evidence:
+        return unchanged("no model of the lines beats the network alone", evidence)
+    # The camera is averaged over the models by their posterior probabilities (the evidence):
+    # one model usually holds nearly all of it; where two are close, neither is trusted alone
+    # and their disagreement widens the spread.
+    top = max(f[0] for f in fits)
+    answers = [(network_evidence, np.array([roll, pitch, vfov]),
+                np.array(_belief_spread(belief, pitch, vfov)))]
+    answers += [(ev, *_posterior_camera(prob, theta, hess, vfov))
+                for ev, prob, theta, hess in fits if ev > top - 7.0]  # the rest weigh < 1e-3
+    ev = np.array([a[0] for a in answers])
+    w = np.exp(ev - ev.max())
+    w /= w.sum()
+    means = np.array([a[1] for a in answers])
+    mean = w @ means
+    sd = np.sqrt(w @ (np.array([a[2] for a in answers]) ** 2 + (means - mean) ** 2))
+    sd[~free] = 0.0
+    mean[~free] = base[~free]  # what was given stays exactly as given
+    mean[2] = vfov if fix_vfov else mean[2]
+    best = max(fits, key=lambda f: f[0])[1]
+    inliers = int((best.resp[:-1].max(0) > best.resp[-1]).sum())
+    _, prior_sd = belief.vfov.moments()
+    focal_from_lines = bool(free[2] and sd[2] ** 2 <= 0.5 * prior_sd ** 2)
+    return Refinement(float(mean[0]), float(mean[1]), float(mean[2]), float(sd[0]),
+                      float(sd[1]), float(sd[2]), best.s.name, inliers, n,
+                      focal_from_lines=focal_from_lines, evidence=evidence)
+
+
+def _posterior_camera(prob: _Problem, theta: np.ndarray, hess: np.ndarray, vfov: float):
+    """Posterior mean (roll, pitch, vfov) of one model's fit and its standard deviations."""
+    r, p, logf, _ = prob.camera(theta)
+    full_cov = np.linalg.inv(hess)
+    sd = np.zeros(3)
+    sd[prob.free] = np.sqrt(np.clip(np.diag(full_cov)[:prob.n_cam], 0, None))
+    cam = np.array([r, p, vfov])
+    if prob.free[2]:
+        cam, sd[2] = _focal_marginal(prob, theta, full_cov)
+    return cam, sd
+
+
+def _belief_spread(belief: Belief, pitch: float, vfov: float) -> tuple[float, float, float]:
+    """Standard deviations of the belief itself (roll, pitch, vfov), radians."""
+    _, r_sd = belief.roll.moments()
+    rho_m, rho_sd = belief.rho.moments()
+    _, v_sd = belief.vfov.moments()
+    # pitch = atan(-rho tan(vfov / 2)): first-order propagation
+    t = math.tan(vfov / 2)
+    rho = float(pitch_to_rho(pitch, vfov))
+    dp_drho = -t / (1 + (rho * t) ** 2)
+    dp_dv = -rho / (2 * math.cos(vfov / 2) ** 2) / (1 + (rho * t) ** 2)
+    return r_sd, math.hypot(dp_drho * rho_sd, dp_dv * v_sd), v_sd
