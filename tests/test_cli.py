@@ -97,16 +97,30 @@ def test_exif_rotation_is_honoured(tmp_path, capsys):
     assert code == 0 and (row["width"], row["height"]) == (240, 320)
 
 
-def test_exif_focal_length_prior(tmp_path, capsys):
+def test_exif_focal_length_prior_by_default(tmp_path, capsys):
     exif = Image.Exif()
     exif.get_ifd(0x8769)[0xA405] = 50  # 35 mm equivalent
+    exif.get_ifd(0x8769)[0xA002], exif.get_ifd(0x8769)[0xA003] = 3600, 2400  # a scaled copy
     path = _photo(tmp_path / "exif.jpg", 360, 240, exif=exif)
-    code, out, _ = _run(["calibrate", str(path), "--json", "--use-exif", "-q"], capsys)
-    row = json.loads(out)
-    assert row["vfov_source"] == "exif"
-    assert row["vfov_deg"] == pytest.approx(math.degrees(2 * math.atan(12 / 50)), abs=0.05)
+    truth = math.degrees(2 * math.atan(12 / 50))
+    for flags in ([], ["--use-exif"]):  # the default; the old flag still works, doing nothing
+        code, out, _ = _run(["calibrate", str(path), "--json", "-q", *flags], capsys)
+        row = json.loads(out)
+        assert code == 0 and row["vfov_source"] == "exif"
+        assert row["vfov_deg"] == pytest.approx(truth, abs=0.05)
+        assert row["vfov_std_deg"] == pytest.approx(0.02 * math.sin(math.radians(truth))
+                                                    * 180 / math.pi, rel=0.01)
+    code, out, _ = _run(["calibrate", str(path), "--json", "--no-exif", "-q"], capsys)
+    assert json.loads(out)["vfov_source"] != "exif"
     code, out, _ = _run(["calibrate", str(path), "--json", "--vfov-deg", "30", "-q"], capsys)
     assert json.loads(out)["vfov_deg"] == pytest.approx(30, abs=0.05)
+    # No pixel dimensions to check the focal length against: the network decides, and says why.
+    del exif.get_ifd(0x8769)[0xA002], exif.get_ifd(0x8769)[0xA003]
+    bare = _photo(tmp_path / "bare.jpg", 360, 240, exif=exif)
+    code, out, _ = _run(["calibrate", str(bare), "--json", "-q"], capsys)
+    row = json.loads(out)
+    assert row["vfov_source"] != "exif"
+    assert any("no pixel dimensions" in w for w in row["warnings"])
 
 
 def test_usage_errors(tmp_path, capsys):

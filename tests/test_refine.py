@@ -169,3 +169,20 @@ def test_each_model_reports_at_least_its_own_floor():
     for k, floor in floors.items():
         assert math.degrees(getattr(est, f"{k}_std")) >= floor - 1e-9
     assert abs(est.roll_deg + 3) < 0.5
+
+
+def test_an_uncertain_field_of_view_is_said_in_words(tmp_path, capsys):
+    # A blank photo: no lines, and the network cannot see the field of view.
+    from photocal import Calibrator
+
+    est = Calibrator.load().calibrate(np.full((480, 640, 3), 128, np.uint8))
+    assert math.degrees(est.vfov_std) > 10
+    assert f"field of view uncertain: ±{math.degrees(est.vfov_std):.0f}°" in est.warnings
+    path = tmp_path / "blank.png"
+    write_image(path, np.full((480, 640, 3), 128, np.uint8))
+    assert main(["calibrate", str(path)]) == 0
+    assert "(field of view uncertain: ±" in capsys.readouterr().out
+    # A line-rich photo whose lines measure the focal length says nothing of the kind.
+    cam = Camera.from_vfov(640, 480, *rad([55, 6, -3]))
+    sure = Calibrator.load().calibrate(manhattan_image(cam, seed=4, yaw_deg=30))
+    assert not any(w.startswith("field of view uncertain") for w in sure.warnings)

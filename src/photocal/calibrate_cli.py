@@ -50,7 +50,8 @@ def _table_row(d: dict) -> str:
     return (f"{d['path']}  {d['width']}x{d['height']}  vfov {_fmt(d['vfov_deg'])}"
             f"±{_fmt(d['vfov_std_deg'])}°  pitch {_fmt(d['pitch_deg'])}"
             f"±{_fmt(d['pitch_std_deg'])}°  roll {_fmt(d['roll_deg'])}±{_fmt(d['roll_std_deg'])}°"
-            f"  focal {_fmt(d['focal_px'], 0)} px  horizon {_fmt(d['horizon_offset'], 3)} h")
+            f"  focal {_fmt(d['focal_px'], 0)} px  horizon {_fmt(d['horizon_offset'], 3)} h"
+            + "".join(f"  ({w})" for w in d["warnings"] if w.startswith("field of view uncertain")))
 
 
 def _cmd_calibrate(args) -> int:
@@ -111,7 +112,7 @@ def _cmd_calibrate(args) -> int:
 
     def run(path: Path):
         try:
-            est = calib.calibrate(path, use_exif=args.use_exif, vfov=vfov,
+            est = calib.calibrate(path, use_exif=not args.no_exif, vfov=vfov,
                                   focal_px=args.focal_px, roll=roll, pitch=pitch)
             if overlay_dir is not None:
                 write_overlay(path, est, overlay_dir / (path.stem + ".jpg"))
@@ -174,8 +175,11 @@ def add_calibrate_parser(sub) -> None:
     c.add_argument("-o", "--output", metavar="FILE.jsonl",
                    help="also append JSON Lines to FILE; a rerun skips inputs already done")
     c.add_argument("--model", help="a .safetensors checkpoint (default: the shipped model)")
+    c.add_argument("--no-exif", action="store_true",
+                   help="ignore the EXIF focal length (by default it is the field of view's "
+                        "prior, sigma 2 %%, where the file's dimensions are consistent with it)")
     c.add_argument("--use-exif", action="store_true",
-                   help="use the EXIF focal length as the field of view when present")
+                   help="the default, kept for old scripts (no effect)")
     c.add_argument("--vfov-deg", type=float, help="known vertical field of view (degrees)")
     c.add_argument("--focal-px", type=float, help="known focal length in pixels")
     c.add_argument("--roll-deg", type=float, help="known roll (e.g. from the phone's gravity)")

@@ -19,7 +19,7 @@ import torch
 from .bins import Bins
 from .camera import Camera, horizon_endpoints, rho_to_pitch, vfov_to_focal
 from .decode import decode_distributions
-from .exif import exif_crop_warning, exif_vfov
+from .exif import EXIF_FOCAL_REL_STD, exif_prior
 from .imageio import open_photo
 from .model import HEADS, load_checkpoint
 
@@ -32,6 +32,7 @@ __all__ = ["Calibrator", "CameraEstimate", "default_model_path", "example_photo_
 LOW_CONFIDENCE_PITCH_STD_DEG = 9.0
 REFINE_HEIGHT = 480  # pixels of height the line refinement decodes (JPEG draft)
 WIDE_VFOV = math.radians(95.0)
+UNCERTAIN_VFOV_DEG = 10.0  # a reported vFoV sigma above this is said in words
 
 
 def default_model_path() -> Path:
@@ -197,8 +198,8 @@ class Calibrator:
         # The network needs little resolution; line refinement wants a few hundred pixels.
         target = REFINE_HEIGHT if self.refine else 4 * self.preprocess.effective_height
         pil, (w, h), exif = open_photo(path, draft_height=target, with_exif=True)
-        notes = [m for m in [exif_crop_warning(exif, w, h)] if m]
-        return np.asarray(pil), w, h, exif_vfov(exif, w, h), str(path), notes
+        exif_v, note = exif_prior(exif, w, h)
+        return np.asarray(pil), w, h, exif_v, str(path), [note] if note else []
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
@@ -222,12 +223,15 @@ class Calibrator:
                      for k, p in probs.items()}
         return probs
 
-    def calibrate(self, image, use_exif: bool = False, vfov: float | None = None,
+    def calibrate(self, image, use_exif: bool = True, vfov: float | None = None,
                   focal_px: float | None = None, roll: float | None = None,
                   pitch: float | None = None, refine: bool | None = None) -> CameraEstimate:
         """One image (path, PIL image or uint8 RGB array) -> :class:`CameraEstimate`.
 
-        ``use_exif`` takes the focal length from the photo's EXIF as a prior when it has one;
+        ``use_exif`` (default) takes the focal length from the photo's EXIF as a prior (sigma
+        2 % of it; the lines may move it within that) where the file is consistent with it
+        (``photocal.exif.exif_prior``), with a warning where it is not used or where the
+        network's belief puts it beyond 3 sigma (the photo may be cropped);
         ``vfov`` (radians) or ``focal_px`` fix the field of view; ``roll`` / ``pitch`` (radians,
         e.g. gravity from a phone's IMU) fix those. What is fixed constrains the rest through
         the line refinement. ``refine`` overrides the calibrator's setting for this call.
@@ -235,7 +239,7 @@ class Calibrator:
         return self.calibrate_batch([image], use_exif=use_exif, vfov=vfov, focal_px=focal_px,
                                     roll=roll, pitch=pitch, refine=refine)[0]
 
-    def calibrate_batch(self, images: Iterable, use_exif: bool = False,
+    def calibrate_batch(self, images: Iterable, use_exif: bool = True,
                         vfov: float | None = None, focal_px: float | None = None,
                         roll: float | None = None, pitch: float | None = None,
                         refine: bool | None = None) -> list[CameraEstimate]:
@@ -250,21 +254,29 @@ class Calibrator:
         out = []
         for i, (arr, w, h, exif_v, path, notes) in enumerate(loaded):
             p = {k: v[i:i + 1] for k, v in probs.items()}
-            prior, source = None, "network"
+            prior, prior_std, source = None, 0.0, "network"
             if focal_px is not None:
                 prior, source = 2 * math.atan(h / (2 * focal_px)), "given"
             elif vfov is not None:
                 prior, source = vfov, "given"
             elif use_exif and exif_v is not None:
-                prior, source = exif_v, "exif"
-            est = self._estimate(p, w, h, prior, source, path, notes)
+                # sigma of the focal length 2 %: d vfov = sin(vfov) d log f
+                prior, prior_std, source = exif_v, EXIF_FOCAL_REL_STD * math.sin(exif_v), "exif"
+                net = self._estimate(p, w, h, None, "network", path, [])
+                if abs(net.vfov - exif_v) > 3 * net.vfov_std:
+                    notes = [*notes, f"the EXIF field of view ({math.degrees(exif_v):.1f}°) is "
+                             f"beyond 3σ of what the photo shows ({net.vfov_deg:.0f}° ± "
+                             f"{math.degrees(net.vfov_std):.0f}°): the photo may be cropped"]
+            est = self._estimate(p, w, h, prior, source, path, notes, prior_std)
             if roll is not None:
                 est.roll, est.roll_std = float(roll), 0.0
             if pitch is not None:
                 est.pitch, est.pitch_std = float(pitch), 0.0
             if refine and est.pitch is not None:
-                self._refine(est, arr, fixed_vfov=prior is not None,
+                self._refine(est, arr, fixed_vfov=source == "given",
                              fixed_roll=roll is not None, fixed_pitch=pitch is not None)
+            if math.degrees(est.vfov_std) > UNCERTAIN_VFOV_DEG:
+                est.warnings.append(f"field of view uncertain: ±{math.degrees(est.vfov_std):.0f}°")
             out.append(est)
         return out
 
@@ -280,6 +292,8 @@ class Calibrator:
         from .refine import Belief, refine_camera
 
         belief = Belief.from_distributions(est.distributions, self.bins)
+        if est.vfov_source == "exif":
+            belief = belief.with_vfov(est.vfov, est.vfov_std)
         r = refine_camera(image, belief, est.roll, est.pitch, est.vfov, fix_vfov=fixed_vfov,
                           fix_roll=fixed_roll, fix_pitch=fixed_pitch)
         est.fusion = {"model": r.model, "inliers": r.inliers}
@@ -292,18 +306,21 @@ class Calibrator:
         floors = self.std_floor.get(r.model, self.std_floor.get("refined", {}))
         for k, floor in floors.items():
             sd = getattr(est, f"{k}_std")
+            if k == "vfov" and est.vfov_source == "exif":
+                continue  # the floor is the lines' focal error; this focal length is EXIF's
             if sd:  # a given (fixed) parameter keeps its zero
                 setattr(est, f"{k}_std", math.hypot(sd, math.radians(floor)))
         if r.focal_from_lines and est.vfov_source == "network":
             est.vfov_source = "lines"
 
-    def _estimate(self, probs, w, h, prior, source, path, notes) -> CameraEstimate:
+    def _estimate(self, probs, w, h, prior, source, path, notes,
+                  prior_std: float = 0.0) -> CameraEstimate:
         warnings = list(notes)
         if prior is not None:
             if not 0 < prior < math.pi:
                 raise ValueError(f"field of view prior {math.degrees(prior):g} deg is impossible")
             probs = dict(probs)
-            probs["vfov"] = _gaussian_on_bins(self.bins["vfov"], prior, 1e-3)[None]
+            probs["vfov"] = _gaussian_on_bins(self.bins["vfov"], prior, max(prior_std, 1e-3))[None]
         d = decode_distributions(probs, self.bins)
         vfov = float(prior) if prior is not None else float(d["vfov"][0])
         pitch_std = float(d["pitch_std"][0])
@@ -322,11 +339,13 @@ class Calibrator:
                             "stitched, so its principal point may not be at the centre")
         est = CameraEstimate(
             width=w, height=h, vfov=vfov, pitch=pitch, roll=float(d["roll"][0]),
-            vfov_std=0.0 if prior is not None else float(d["vfov_std"][0]),
+            vfov_std=prior_std if prior is not None else float(d["vfov_std"][0]),
             pitch_std=pitch_std, roll_std=float(d["roll_std"][0]), rho=float(d["rho"][0]),
             warnings=warnings, distributions={k: v[0] for k, v in probs.items()}, path=path,
             vfov_source=source)
         self._scale_std(est, "network")
+        if prior is not None:  # given or EXIF: its own sigma, not the network's
+            est.vfov_std = prior_std
         if est.pitch_std is not None and est.pitch_std > self.low_confidence_pitch_std:
             warnings.append(f"low confidence in pitch (±{math.degrees(est.pitch_std):.0f}°): the "
                             "camera may point far up or down, beyond what the horizon model can "

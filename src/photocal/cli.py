@@ -84,7 +84,7 @@ def _cmd_data_crop(args) -> int:
 
 def _cmd_data_build(args) -> int:
     from .data.build import BuildConfig, build_dataset
-    from .sampling import SamplerConfig
+    from .sampling import camera_preset
 
     cfg = BuildConfig(seed=args.seed, val_scenes=args.val_scenes, test_scenes=args.test_scenes,
                       shard_size=args.shard_size,
@@ -93,7 +93,8 @@ def _cmd_data_build(args) -> int:
                                           "test": args.eval_crops_per_panorama},
                       effective_heights=tuple(args.effective_heights),
                       extra_crops_per_panorama=_one_or_list(args.extra_crops_per_panorama),
-                      sampler=SamplerConfig(extreme_pitch_prob=args.extreme_pitch_share))
+                      sampler=camera_preset(args.cameras,
+                                            extreme_pitch_prob=args.extreme_pitch_share))
     summary = build_dataset(args.panoramas, args.out, cfg, progress=not args.quiet,
                             extra=args.extra or [])
     s = summary["splits"]
@@ -265,6 +266,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--extra-crops-per-panorama", type=int, action="append", metavar="K",
                    help="training crops per extra panorama (default: as for real ones); "
                         "repeat it to give each --extra folder its own count, in order")
+    b.add_argument("--cameras", choices=("table1", "wide", "mix"), default="table1",
+                   help="camera distribution: the paper's Table 1 (default), 'wide' (vFoV "
+                        "uniform in 20-100 deg, pitch and roll uniform in +-45 deg, a third "
+                        "portrait) or 'mix' (half each); validation and test follow it")
     b.add_argument("--extreme-pitch-share", type=float, default=0.0,
                    help="share of cameras pitched 35-85 deg up or down, beyond Table 1 (0)")
     b.add_argument("--export-test", metavar="DIR",

@@ -5,13 +5,24 @@
 is ``2 atan(21.63 / f35 * h / diag)`` for an image of height ``h`` and diagonal ``diag`` pixels
 (which gives ``2 atan(12 / f35)`` for a 3:2 image). Without it, ``FocalLength`` in mm with the
 focal-plane resolution tags gives the focal length in pixels. With neither there is no prior.
+
+The value is used only when the file is consistent with it (``exif_prior``): the EXIF pixel
+dimensions (after orientation) equal the image's or are a uniform scaling of it, same aspect
+within 1 %. A crop to another aspect, or a file that records no dimensions to check, leaves the
+field of view to the network, with a warning that says why. A crop that keeps the aspect cannot be
+seen in the dimensions; the calibrator warns when the network's belief puts the EXIF value
+beyond 3 sigma.
 """
 
 from __future__ import annotations
 
 import math
 
-__all__ = ["exif_vfov", "exif_crop_warning"]
+__all__ = ["exif_vfov", "exif_crop_warning", "exif_prior", "EXIF_FOCAL_REL_STD",
+           "ASPECT_TOLERANCE"]
+
+EXIF_FOCAL_REL_STD = 0.02  # the EXIF focal length as a prior: sigma 2 % of it
+ASPECT_TOLERANCE = 0.01  # EXIF and file dimensions agree if their aspects differ by at most this
 
 FRAME_HALF_DIAGONAL_MM = math.hypot(36.0, 24.0) / 2.0
 # EXIF tag ids (ExifIFD)
@@ -66,8 +77,24 @@ def exif_crop_warning(exif: dict | None, width: int, height: int) -> str | None:
     if not exif:
         return None
     dims = _orig_dims(exif, width, height)
-    if dims and abs(dims[0] / dims[1] - width / height) > 0.02 * (width / height):
+    if dims and abs(dims[0] / dims[1] - width / height) > ASPECT_TOLERANCE * (width / height):
         return (f"the photo ({width}x{height}) has another shape than the original recorded in "
                 f"its EXIF ({int(dims[0])}x{int(dims[1])}): it looks cropped, so its principal "
                 "point may be off-centre")
     return None
+
+
+def exif_prior(exif: dict | None, width: int, height: int) -> tuple[float | None, str | None]:
+    """``(vfov, warning)``: the EXIF vertical field of view (radians) where the file is
+    consistent with it (see the module docstring), else None and, where EXIF has a focal length
+    that is not used, why; a crop warning also without one."""
+    crop = exif_crop_warning(exif, width, height)
+    vfov = exif_vfov(exif, width, height)
+    if vfov is None:
+        return None, crop
+    if crop:
+        return None, crop + "; its EXIF focal length is not used"
+    if _orig_dims(exif, width, height) is None:
+        return None, ("EXIF focal length not used: the file records no pixel dimensions to check "
+                      "it against (it may be cropped or resized)")
+    return vfov, None

@@ -9,12 +9,20 @@
 - aspect ratio: 1:1, 5:4, 4:3, 3:2, 16:9 with probabilities 0.1, 0.1, 0.6, 0.1, 0.1, drawn in
   portrait orientation with probability ``portrait_prob``.
 
+A "wide" part (``SamplerConfig.wide_prob``) replaces a share of Table 1's cameras with the fields
+of view today's photos have — vfov uniform in ``wide_vfov_deg`` (phones' main cameras near 53°
+landscape and 67° portrait, their ultra-wides near 90°, where Table 1 has almost nothing), portrait
+with probability ``wide_portrait_prob``, and, with ``wide_angles``, pitch and roll uniform in
+``±wide_angle_deg`` (GeoCalib's and AnyCalib's training cameras). ``CAMERAS`` names the presets of
+``photocal data build --cameras``.
+
 The sampler draws the distribution as it is (no truncation); the dataset builder rejects cameras a
-source cannot resolve and reports how far its accepted distribution departs from Table 1.
+source cannot resolve and reports how far its accepted distribution departs from the sampler's.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,7 +30,7 @@ import numpy as np
 from .camera import pitch_to_rho, rho_to_pitch
 
 __all__ = ["CameraSample", "SamplerConfig", "sample_cameras", "iter_cameras", "focal_mm_to_vfov",
-           "vfov_to_focal_mm"]
+           "vfov_to_focal_mm", "CAMERAS", "camera_preset"]
 
 SENSOR_HALF_HEIGHT_MM = 12.0
 
@@ -52,6 +60,12 @@ class SamplerConfig:
     # radians), whose horizon lies outside the image, so the network learns to say so.
     extreme_pitch_prob: float = 0.0
     extreme_pitch_range: tuple[float, float] = (0.61, 1.48)  # 35 to 85 degrees
+    # Beyond Table 1: today's fields of view (see the module docstring).
+    wide_prob: float = 0.0
+    wide_vfov_deg: tuple[float, float] = (20.0, 100.0)
+    wide_portrait_prob: float = 0.35
+    wide_angles: bool = True
+    wide_angle_deg: float = 45.0
 
 
 @dataclass(frozen=True)
@@ -81,6 +95,22 @@ def sample_cameras(n: int, rng: np.random.Generator, config: SamplerConfig | Non
     portrait = rng.random(n) < c.portrait_prob
     aspect = np.where(portrait, 1.0 / aspect, aspect)
     pitch = rho_to_pitch(rho, vfov)
+    if c.wide_prob > 0:
+        wide = rng.random(n) < c.wide_prob
+        lo, hi = np.radians(c.wide_vfov_deg)
+        vfov = np.where(wide, rng.uniform(lo, hi, n), vfov)
+        focal_mm = vfov_to_focal_mm(vfov)
+        base = np.where(aspect < 1, 1.0 / aspect, aspect)
+        aspect = np.where(wide, np.where(rng.random(n) < c.wide_portrait_prob, 1 / base, base),
+                          aspect)
+        portrait = aspect < 1
+        if c.wide_angles:
+            a = math.radians(c.wide_angle_deg)
+            pitch = np.where(wide, rng.uniform(-a, a, n), rho_to_pitch(rho, vfov))
+            roll = np.where(wide, rng.uniform(-a, a, n), roll)
+            rho = pitch_to_rho(pitch, vfov)
+        else:  # Table 1's horizon offset at the new field of view
+            pitch = rho_to_pitch(rho, vfov)
     if c.extreme_pitch_prob > 0:
         extreme = rng.random(n) < c.extreme_pitch_prob
         lo, hi = c.extreme_pitch_range
@@ -96,6 +126,23 @@ def sample_cameras(n: int, rng: np.random.Generator, config: SamplerConfig | Non
         "rho": rho,
         "portrait": portrait,
     }
+
+
+CAMERAS = {
+    "table1": SamplerConfig(),  # the paper's (SUN360's cameras)
+    "wide": SamplerConfig(wide_prob=1.0),
+    "mix": SamplerConfig(wide_prob=0.5),
+}
+
+
+def camera_preset(name: str, **changes) -> SamplerConfig:
+    """A ``CAMERAS`` preset with ``changes`` (e.g. ``extreme_pitch_prob``)."""
+    from dataclasses import replace
+
+    if name not in CAMERAS:
+        raise ValueError(f"unknown camera distribution '{name}' (choose from "
+                         f"{', '.join(CAMERAS)})")
+    return replace(CAMERAS[name], **changes)
 
 
 def iter_cameras(rng: np.random.Generator, config: SamplerConfig | None = None, chunk: int = 256):
