@@ -75,3 +75,33 @@ def test_extreme_pitch_share_puts_horizons_outside():
     assert 0.08 < steep.mean() < 0.13
     assert np.all(np.abs(d["rho"][steep]) > 0.3)
     np.testing.assert_allclose(d["rho"], pitch_to_rho(d["pitch"], d["vfov"]), atol=1e-9)
+
+
+def test_camera_presets_for_todays_photos():
+    from dataclasses import replace
+
+    from photocal.sampling import CAMERAS, SamplerConfig, camera_preset
+
+    # Table 1 stays exactly the paper's: the preset draws what the default config draws.
+    a = sample_cameras(1000, np.random.default_rng(7), CAMERAS["table1"])
+    b = sample_cameras(1000, np.random.default_rng(7), SamplerConfig())
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    wide = sample_cameras(N, np.random.default_rng(8), CAMERAS["wide"])
+    v = np.degrees(wide["vfov"])
+    assert v.min() >= 20 and v.max() <= 100
+    assert np.histogram(v, bins=4, range=(20, 100))[0].min() > 0.23 * N  # uniform
+    assert np.abs(np.degrees(wide["pitch"])).max() <= 45 + 1e-9
+    assert np.quantile(np.abs(np.degrees(wide["roll"])), 0.9) > 35  # beyond Table 1's tails
+    assert 0.3 < wide["portrait"].mean() < 0.4
+    np.testing.assert_allclose(wide["rho"], pitch_to_rho(wide["pitch"], wide["vfov"]), atol=1e-9)
+    np.testing.assert_allclose(wide["vfov"], 2 * np.arctan(12 / wide["focal_mm"]), atol=1e-9)
+    mix = sample_cameras(N, np.random.default_rng(9), CAMERAS["mix"])
+    # half of 30/80 of the wide part, and the few percent Table 1 has there
+    assert 0.17 < (np.degrees(mix["vfov"]) > 70).mean() < 0.23
+    # A wide field of view with Table 1's horizon (the wide validation crops).
+    flat = sample_cameras(N, np.random.default_rng(10),
+                          replace(CAMERAS["wide"], wide_angles=False))
+    assert np.quantile(np.abs(np.degrees(flat["roll"])), 0.5) < 5
+    assert camera_preset("mix", extreme_pitch_prob=0.1).extreme_pitch_prob == 0.1
+    with pytest.raises(ValueError, match="unknown camera distribution 'fisheye'"):
+        camera_preset("fisheye")

@@ -121,3 +121,25 @@ def test_extras_lit_by_a_held_out_sky_stay_out(pano_folder, tmp_path):
     assert {"render-test-1", "render-test-3"} <= got and not {"render-test-0",
                                                               "render-test-2"} & got
     assert summary["splits"]["train"]["crops"] == 4 * 2 + 2 * 3
+
+
+def test_build_cameras_option_cuts_wide_crops_that_the_source_resolves(pano_folder, tmp_path,
+                                                                       capsys):
+    from photocal.cli import main
+
+    out = tmp_path / "wide"
+    assert main(["data", "build", "--panoramas", str(pano_folder), "--out", str(out),
+                 "--cameras", "wide", "--crops-per-panorama", "30",
+                 "--eval-crops-per-panorama", "10", "--val-scenes", "1", "--test-scenes", "1",
+                 "--seed", "3", "-q"]) == 0
+    labels = [lab for split in ("train", "val") for shard in list_shards(out, split)
+              for _, lab in iter_shard(shard)]
+    v = np.degrees([lab["vfov"] for lab in labels])
+    assert v.max() > 70 and v.min() >= 20
+    # The sharpness trap stays closed: every accepted crop is resolved by its source.
+    hi = BuildConfig().effective_heights[1]
+    assert all(lab["source_density"] * hi / lab["height"] >= 1.0 - 1e-9 for lab in labels)
+    with pytest.raises(SystemExit) as exc:  # argparse: a usage error
+        main(["data", "build", "--panoramas", str(pano_folder), "--out", str(out),
+              "--cameras", "fisheye"])
+    assert exc.value.code == 2

@@ -1,0 +1,97 @@
+"""The whole default pipeline against the classical lu-vp-detect, photo file to JSON, one thread.
+
+    pip install --no-deps lu-vp-detect==1.0.4      # the reference (uses OpenCV's LSD only)
+    python benchmarks/pipeline_speed.py --folder testset/ [--n 200] [--height 384] [--model M]
+
+The labelled folder's crops are first written as JPEGs ``--height`` pixels tall (aspect kept) to a
+temporary folder; then, one photo at a time in one process on one thread: ``photocal``'s default
+pipeline (decode, network with and without mirror averaging, fusion with the lines, the JSON
+object serialised), the fusion alone (on the decoded pixels, network excluded), and lu-vp-detect's
+``find_vps`` with the true focal length given (it decodes the file itself). Prints median and mean
+milliseconds per photo and the ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from photocal import Calibrator
+from photocal.eval.labels import load_labels
+from photocal.imageio import read_rgb, write_image
+
+
+def timed(fn, items) -> np.ndarray:
+    fn(items[0])  # warm
+    out = []
+    for it in items:
+        t = time.perf_counter()
+        fn(it)
+        out.append(time.perf_counter() - t)
+    return np.array(out) * 1000
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--folder", required=True, type=Path)
+    ap.add_argument("--n", type=int, default=200)
+    ap.add_argument("--height", type=int, default=384)
+    ap.add_argument("--model")
+    args = ap.parse_args()
+    from lu_vp_detect import VPDetection
+
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    labels = load_labels(args.folder)[:args.n]
+    with tempfile.TemporaryDirectory() as tmp:
+        items = []
+        for lab in labels:
+            img = read_rgb(args.folder / lab["file"])
+            h, w = img.shape[:2]
+            width = round(w * args.height / h)
+            img = cv2.resize(img, (width, args.height), interpolation=cv2.INTER_AREA)
+            path = Path(tmp) / (Path(lab["file"]).stem + ".jpg")
+            write_image(path, img)
+            focal = args.height / (2 * math.tan(math.radians(lab["vfov_deg"]) / 2))
+            items.append((path, focal, width))
+        rows = {}
+        for tta in (True, False):
+            calib = Calibrator.load(args.model, flip_tta=tta)
+            rows[f"photocal, mirror averaging {'on' if tta else 'off'}"] = timed(
+                lambda it, c=calib: json.dumps(c.calibrate(it[0]).to_json()), items)
+        calib = Calibrator.load(args.model)
+        from photocal.refine import Belief, refine_camera
+
+        prepared = []
+        for path, _, _ in items:
+            img = read_rgb(path)
+            est = calib.calibrate(img, refine=False)
+            prepared.append((img, Belief.from_distributions(est.distributions, calib.bins), est))
+        rows["photocal fusion alone"] = timed(
+            lambda it: refine_camera(it[0], it[1], it[2].roll, it[2].pitch or 0.0, it[2].vfov),
+            prepared)
+
+        def lu(it):
+            path, focal, width = it
+            VPDetection(length_thresh=30, principal_point=(width / 2, args.height / 2),
+                        focal_length=focal, seed=0).find_vps(str(path))
+
+        rows["lu-vp-detect (focal given)"] = timed(lu, items)
+    ref = np.median(rows["lu-vp-detect (focal given)"])
+    print(f"{len(items)} photos, {args.height} px tall, one thread")
+    print("| method | median ms | mean ms | median / lu-vp-detect |")
+    print("|---|---|---|---|")
+    for name, t in rows.items():
+        print(f"| {name} | {np.median(t):.1f} | {t.mean():.1f} | {np.median(t) / ref:.2f} |")
+
+
+if __name__ == "__main__":
+    main()
