@@ -1,6 +1,7 @@
 """Fields of view real cameras have: models compared on wide validation crops and on Table 1's.
 
     python benchmarks/cameras.py --panoramas panoramas/ --wide valset-wide/   # build the crops once
+    python benchmarks/cameras.py --panoramas panoramas/ --wide testset-wide/ --split test
     python benchmarks/cameras.py --wide valset-wide/ --table1 valset/ \\
         --run shipped=src/photocal/models/default.safetensors --run mix=runs/mix/best.safetensors \\
         [--json OUT]
@@ -31,17 +32,17 @@ BANDS = ((25, 40), (40, 55), (55, 70), (70, 85), (85, 100))
 WIDE = {"wide_prob": 1.0, "wide_vfov_deg": (25.0, 100.0), "wide_angles": False}
 
 
-def build_wide(panoramas: Path, out: Path) -> None:
+def build_wide(panoramas: Path, out: Path, split: str = "val") -> None:
     from photocal.data.build import BuildConfig, build_dataset, export_labelled_folder
     from photocal.sampling import SamplerConfig
 
     shards = out.with_name(out.name + "-shards")
     cfg = BuildConfig(sampler=SamplerConfig(**WIDE), crops_per_panorama={"train": 1, "val": 100,
-                                                                          "test": 1})
+                                                                          "test": 100})
     build_dataset(panoramas, shards, cfg)
-    export_labelled_folder(panoramas, shards, out, split="val")
+    export_labelled_folder(panoramas, shards, out, split=split)
     v = [lab["vfov_deg"] for lab in load_labels(out)]
-    print(f"{len(v)} wide validation crops in {out}; accepted vFoV 5-95 %: "
+    print(f"{len(v)} wide {split} crops in {out}; accepted vFoV 5-95 %: "
           f"{np.percentile(v, 5):.1f}-{np.percentile(v, 95):.1f} deg "
           f"(min {min(v):.1f}, max {max(v):.1f})")
 
@@ -82,12 +83,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--panoramas", type=Path, help="build the wide crops into --wide")
     ap.add_argument("--wide", type=Path, required=True)
+    ap.add_argument("--split", default="val", choices=("val", "test"),
+                    help="the split --panoramas cuts into --wide")
     ap.add_argument("--table1", type=Path)
     ap.add_argument("--run", action="append", default=[], metavar="NAME=PATH")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     if args.panoramas:
-        build_wide(args.panoramas, args.wide)
+        build_wide(args.panoramas, args.wide, args.split)
     result = {}
     for spec in args.run:
         name, _, path = spec.partition("=")

@@ -81,8 +81,11 @@ def main() -> None:
 
         def lu(it):
             path, focal, width = it
-            VPDetection(length_thresh=30, principal_point=(width / 2, args.height / 2),
-                        focal_length=focal, seed=0).find_vps(str(path))
+            try:
+                VPDetection(length_thresh=30, principal_point=(width / 2, args.height / 2),
+                            focal_length=focal, seed=0).find_vps(str(path))
+            except (IndexError, ValueError):  # it crashes on a photo without enough lines
+                pass
 
         rows["lu-vp-detect (focal given)"] = timed(lu, items)
     ref = np.median(rows["lu-vp-detect (focal given)"])
