@@ -102,6 +102,9 @@ def test_camera_presets_for_todays_photos():
     flat = sample_cameras(N, np.random.default_rng(10),
                           replace(CAMERAS["wide"], wide_angles=False))
     assert np.quantile(np.abs(np.degrees(flat["roll"])), 0.5) < 5
+    level = sample_cameras(N, np.random.default_rng(11), CAMERAS["mix-level"])
+    assert 0.17 < (np.degrees(level["vfov"]) > 70).mean() < 0.23
+    assert np.quantile(np.abs(np.degrees(level["roll"])), 0.5) < 5  # Table 1's roll
     assert camera_preset("mix", extreme_pitch_prob=0.1).extreme_pitch_prob == 0.1
     with pytest.raises(ValueError, match="unknown camera distribution 'fisheye'"):
         camera_preset("fisheye")

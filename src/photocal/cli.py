@@ -266,10 +266,13 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--extra-crops-per-panorama", type=int, action="append", metavar="K",
                    help="training crops per extra panorama (default: as for real ones); "
                         "repeat it to give each --extra folder its own count, in order")
-    b.add_argument("--cameras", choices=("table1", "wide", "mix"), default="table1",
+    b.add_argument("--cameras", choices=("table1", "wide", "mix", "mix-level"),
+                   default="table1",
                    help="camera distribution: the paper's Table 1 (default), 'wide' (vFoV "
                         "uniform in 20-100 deg, pitch and roll uniform in +-45 deg, a third "
-                        "portrait) or 'mix' (half each); validation and test follow it")
+                        "portrait), 'mix' (half each) or 'mix-level' (half Table 1, half the "
+                        "wide fields of view with Table 1's horizon and roll); validation and "
+                        "test follow it")
     b.add_argument("--extreme-pitch-share", type=float, default=0.0,
                    help="share of cameras pitched 35-85 deg up or down, beyond Table 1 (0)")
     b.add_argument("--export-test", metavar="DIR",

@@ -132,6 +132,8 @@ CAMERAS = {
     "table1": SamplerConfig(),  # the paper's (SUN360's cameras)
     "wide": SamplerConfig(wide_prob=1.0),
     "mix": SamplerConfig(wide_prob=0.5),
+    # half Table 1, half today's fields of view with Table 1's horizon and roll
+    "mix-level": SamplerConfig(wide_prob=0.5, wide_angles=False),
 }
 
 
