@@ -1,4 +1,4 @@
-"""The sharpness-shortcut check of the model issue: does the predicted vFoV move with blur?
+"""The sharpness-shortcut check (docs/DATASET.md): does the predicted vFoV move with blur?
 
     python benchmarks/sharpness_shift.py --folder testset/ [--model M] [--json OUT]
 

@@ -7,7 +7,7 @@ from photocal.exif import exif_crop_warning, exif_prior, exif_vfov
 
 
 def test_35mm_equivalent_is_a_diagonal_equivalent():
-    # 3:2 photo: the diagonal rule gives exactly the 24 mm-height rule of DESIGN.md.
+    # 3:2 photo: the diagonal rule gives exactly the 24 mm-height rule of docs/CONVENTIONS.md.
     assert exif_vfov({0xA405: 50}, 3000, 2000) == pytest.approx(2 * math.atan(12 / 50))
     # 4:3 photo of the same 35 mm equivalent: a taller vertical field of view.
     v43 = exif_vfov({0xA405: 50}, 4000, 3000)

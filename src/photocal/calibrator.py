@@ -113,7 +113,7 @@ class CameraEstimate:
         return (float(x0), float(y0)), (float(x1), float(y1))
 
     def to_json(self) -> dict:
-        """The JSON object of DESIGN.md (degrees at the edge, never NaN)."""
+        """The JSON object of docs/CONVENTIONS.md (degrees at the edge, never NaN)."""
         ends = self.horizon_endpoints()
         cam = self.camera
         f = self.focal_px

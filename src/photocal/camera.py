@@ -1,4 +1,4 @@
-"""Camera model, conversions and the horizon line (DESIGN.md conventions).
+"""Camera model, conversions and the horizon line (docs/CONVENTIONS.md).
 
 Camera axes: x right, y up, z forward. ``R = Rz(roll) @ Rx(pitch)`` maps world to camera
 coordinates, world y is up. Pitch > 0 looks up (the horizon then lies below the image centre);

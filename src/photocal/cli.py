@@ -307,7 +307,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.set_defaults(func=_cmd_data_export)
 
     ev = sub.add_parser("evaluate", help="score calibration methods on a labelled folder")
-    ev.add_argument("folder", help="images plus labels.json (DESIGN.md)")
+    ev.add_argument("folder", help="images plus labels.json (docs/CONVENTIONS.md)")
     ev.add_argument("--methods", default="photocal,photocal-raw,constant,vp",
                     help="comma-separated methods (photocal,photocal-raw,constant,vp)")
     ev.add_argument("--out", required=True, help="report folder (predictions are cached there)")

@@ -1,4 +1,4 @@
-"""Focal length and crop hints from a photo's EXIF (DESIGN.md sensor convention).
+"""Focal length and crop hints from a photo's EXIF (the sensor convention of docs/CONVENTIONS.md).
 
 ``FocalLengthIn35mmFilm`` is a 35 mm equivalent, defined on the diagonal of a 36x24 mm frame
 (43.27 mm): the photo's diagonal field of view equals that frame's, so its vertical field of view

@@ -10,7 +10,7 @@ the lines cannot give are reported as failures (``None``), never guessed.
 Coordinates: segments are in pixels (u right, v down); internally the image is centred on the
 principal point and divided by ``s = max(W, H) / 2``. A vanishing point is a homogeneous 3-vector
 ``(x, y, w)`` in those units (``w = 0`` at infinity); its camera ray is ``(x, -y, f w)`` (camera y
-up, DESIGN.md) with ``f`` the focal length in the same units.
+up, docs/CONVENTIONS.md) with ``f`` the focal length in the same units.
 """
 
 from __future__ import annotations

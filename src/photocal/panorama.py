@@ -1,8 +1,9 @@
 """Equirectangular panoramas and antialiased pinhole crops cut from them.
 
-Convention (DESIGN.md): column = longitude from -180 deg (left edge) to +180 deg, longitude 0 at the
-centre column; row = latitude from +90 deg (top) to -90 deg; pixel centres at half-integers; world
-y up, and a crop's yaw is the longitude of its optical axis (positive yaw turns right, towards +x).
+Convention (docs/CONVENTIONS.md): column = longitude from -180 deg (left edge) to +180 deg,
+longitude 0 at the centre column; row = latitude from +90 deg (top) to -90 deg; pixel centres
+at half-integers; world y up, and a crop's yaw is the longitude of its optical axis (positive
+yaw turns right, towards +x).
 
 Antialiasing: a mip pyramid of the panorama (each level a Gaussian-filtered 2x reduction that wraps
 across the 180 deg seam and over the poles), sampled trilinearly with a level of detail computed

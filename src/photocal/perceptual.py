@@ -6,10 +6,10 @@ and the errors of pitch, roll and vFoV, Euclidean after scaling 1:0.2 (pitch, in
 units), 1:12° (roll) and 1:15° (vFoV), predicts the share of study participants who chose the
 ground-truth composite; 50-100 % (confusion to certain detection) maps to a sensitivity of 0-100 %.
 
-Pitch is measured as the horizon in image units (half-heights, DESIGN.md): the value is the true
-horizon offset rho, the error the displacement of the horizon the estimated camera (its pitch and
-vFoV) puts in the image. Roll and vFoV errors are signed (estimate - truth): the paper found people
-tolerate a too-narrow field of view far more than a too-wide one.
+Pitch is measured as the horizon in image units (half-heights, docs/CONVENTIONS.md): the value
+is the true horizon offset rho, the error the displacement of the horizon the estimated camera
+(its pitch and vFoV) puts in the image. Roll and vFoV errors are signed (estimate - truth): the
+paper found people tolerate a too-narrow field of view far more than a too-wide one.
 
 The default measure is **not fitted to real study data** — none exist yet. It is fitted to records
 reconstructed from the tolerances the paper reports (``reconstructed_records``): pitch errors up

@@ -4,7 +4,7 @@ A photo is first brought to a fixed *effective resolution* (its height in pixels
 downsampling, then letterboxed into the square network input: scaled to fit, aspect kept, centred
 on a neutral grey. Training crops are rendered at a random effective resolution drawn independently
 of their camera and go through the same letterbox, so image sharpness carries no information about
-the field of view (the trap described in the model issue), and the horizon's slope in the input is
+the field of view (the sharpness trap, docs/DATASET.md), and the horizon's slope in the input is
 the photo's true roll (squashing to a square would change it by the aspect ratio).
 """
 

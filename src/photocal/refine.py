@@ -51,7 +51,7 @@ import numpy as np
 
 from .bins import Bins
 from .camera import focal_to_vfov, pitch_to_rho, rotation_matrix_scalar, vfov_to_focal
-from .lines import _focal_sq, _homogeneous_lines, _normalise, _ransac_vp, detect_segments
+from .lines import _focal_sq, _homogeneous_lines, _normalise, _ransac_vp, _ray, detect_segments
 
 __all__ = ["Belief", "Refinement", "refine_camera", "MODELS", "WORK_SIDE"]
 
@@ -383,22 +383,23 @@ def _focal_marginal(prob: _Problem, theta: np.ndarray, cov: np.ndarray):
     return mean, math.sqrt(max(w @ (cams[:, 2] - mean[2]) ** 2, 0.0))  # vfov sd, radians
 
 
+def _world_direction(vp: np.ndarray, roll: float, pitch: float, f: float) -> np.ndarray:
+    """The world direction of a vanishing point seen by the camera (roll, pitch, f)."""
+    return _rotation(roll, pitch).T @ _ray(vp, f)
+
+
 def _azimuth(vp: np.ndarray, roll: float, pitch: float, f: float) -> float:
-    d = np.array([vp[0], -vp[1], f * vp[2]])
-    d = _rotation(roll, pitch).T @ (d / np.linalg.norm(d))
+    d = _world_direction(vp, roll, pitch, f)
     return math.atan2(d[0], d[2])
 
 
 def _elevation(vp: np.ndarray, roll: float, pitch: float, f: float) -> float:
-    d = np.array([vp[0], -vp[1], f * vp[2]])
-    d = _rotation(roll, pitch).T @ (d / np.linalg.norm(d))
-    return math.asin(min(1.0, abs(d[1])))
+    return math.asin(min(1.0, abs(_world_direction(vp, roll, pitch, f)[1])))
 
 
 def _up_from_vertical(vp: np.ndarray, f: float) -> tuple[float, float]:
     """Roll and pitch that put the world's up on the vanishing point ``vp``."""
-    up = np.array([vp[0], -vp[1], f * vp[2]])
-    up /= np.linalg.norm(up)
+    up = _ray(vp, f)
     if up[1] < 0:
         up = -up
     return math.atan2(-up[0], up[1]), math.asin(float(np.clip(up[2], -1, 1)))

@@ -1,10 +1,10 @@
 """Random cameras following the paper's Table 1.
 
 - focal length (mm): lognormal, s = 0.8, loc = 14, scale = 17, on a 36x24 mm full-frame sensor
-  whose 24 mm side is the image height: ``vfov = 2 atan(12 / f_mm)`` (DESIGN.md);
-- horizon: normal, mu = 0.046, sigma = 0.6, in the paper's image units (half-heights, DESIGN.md),
-  the perpendicular offset rho of the horizon from the image centre; pitch follows from it and the
-  vfov;
+  whose 24 mm side is the image height: ``vfov = 2 atan(12 / f_mm)`` (docs/CONVENTIONS.md);
+- horizon: normal, mu = 0.046, sigma = 0.6, in the paper's image units (half-heights,
+  docs/CONVENTIONS.md), the perpendicular offset rho of the horizon from the image centre;
+  pitch follows from it and the vfov;
 - roll (rad): Cauchy, x0 = 0, gamma 0.001 or 0.1 with probabilities 0.33 and 0.66 (renormalised);
 - aspect ratio: 1:1, 5:4, 4:3, 3:2, 16:9 with probabilities 0.1, 0.1, 0.6, 0.1, 0.1, drawn in
   portrait orientation with probability ``portrait_prob``.
@@ -85,7 +85,7 @@ def sample_cameras(n: int, rng: np.random.Generator, config: SamplerConfig | Non
     ``focal_mm``, ``rho``, ``portrait``)."""
     c = config or SamplerConfig()
     focal_mm = c.focal_loc_mm + c.focal_scale_mm * np.exp(c.focal_s * rng.standard_normal(n))
-    vfov = focal_mm_to_vfov(focal_mm)  # DESIGN.md: 24 mm is the image height, every aspect
+    vfov = focal_mm_to_vfov(focal_mm)  # 24 mm is the image height, every aspect
     rho = rng.normal(c.horizon_mu, c.horizon_sigma, n)
     probs = np.asarray(c.roll_probs) / np.sum(c.roll_probs)
     gamma = np.asarray(c.roll_gammas)[rng.choice(len(probs), size=n, p=probs)]

@@ -9,7 +9,7 @@ multiplied by their ratio (the object's shadow; 1 wherever the object takes no l
 object itself, rendered with its material, is pasted where it covers (an antialiased coverage
 mask), its exposure matched to the photo's ground.
 
-World frame (DESIGN.md): y up, the camera at ``(0, h, 0)`` with ``R = Rz(roll) Rx(pitch)``
+World frame (docs/CONVENTIONS.md): y up, the camera at ``(0, h, 0)`` with ``R = Rz(roll) Rx(pitch)``
 mapping world to camera coordinates, looking along its +z.
 """
 
@@ -65,7 +65,8 @@ def ground_point(camera: Camera, x: float, y: float, camera_height: float) -> np
 
 
 def to_mitsuba_envmap(pano: np.ndarray, yaw: float = 0.0) -> np.ndarray:
-    """Resample a panorama in photocal's convention (DESIGN.md; ``yaw`` = the longitude the
+    """Resample a panorama in photocal's convention (docs/CONVENTIONS.md;
+    ``yaw`` = the longitude the
     camera faces) into Mitsuba's envmap parameterisation for the camera's world frame."""
     h, w = pano.shape[:2]
     u, v = np.meshgrid((np.arange(w) + 0.5) / w, (np.arange(h) + 0.5) / h)

@@ -349,7 +349,7 @@ def _departure(labels: list[dict], cfg: BuildConfig) -> dict:
 def export_labelled_folder(panoramas: str | Path, dataset: str | Path, out: str | Path,
                            split: str = "test", long_side: int = 640,
                            progress: bool = True) -> int:
-    """Write a split's cameras as unsquashed JPEG crops plus ``labels.json`` (DESIGN.md).
+    """Write a split's cameras as unsquashed JPEG crops plus ``labels.json`` (docs/CONVENTIONS.md).
 
     The crops repeat the cameras and yaws of the split's shards, rendered at ``long_side`` pixels
     on the long side (upsampled and thus soft where the panorama is small).

@@ -1,6 +1,6 @@
 """Rendered training panoramas: random streets, rooms, corridors, halls and fields, path traced.
 
-33 real scenes are too few (the data issue); geometry — vanishing lines, horizons, ground planes —
+33 real scenes are too few (docs/DATASET.md); geometry — vanishing lines, horizons, ground planes —
 is what the network must learn, and a renderer can vary it without end. Each scene is drawn from
 its own seed: a kind, a layout of boxes, cylinders and planes with procedural textures (facades
 with window grids, tiles, asphalt, grass), and, outdoors, one of the real HDR panoramas of the

@@ -1,4 +1,4 @@
-"""The real training panoramas, fetched from the package registries (DESIGN.md).
+"""The real training panoramas, fetched from the package registries (docs/CONVENTIONS.md).
 
 - Debian ``blender-data``: 8 studio-light worlds, 1024x512 float EXR, CC0 (Poly Haven);
 - npm ``@pmndrs/assets@1.7.0``: 17 base64-embedded EXRs, 512x256 half float, CC0 (``sky`` has no
@@ -174,7 +174,8 @@ def decode_ktx_cubemap(data: bytes) -> np.ndarray:
 
 
 def cubemap_to_equirect(faces: np.ndarray, width: int = 1024) -> np.ndarray:
-    """Resample OpenGL-ordered cube faces into an equirectangular image (DESIGN.md axes)."""
+    """Resample OpenGL-ordered cube faces into an equirectangular image (axes as in
+    docs/CONVENTIONS.md)."""
     import cv2
 
     height = width // 2

@@ -83,7 +83,7 @@ def _directions(width: int) -> tuple[np.ndarray, np.ndarray]:
 def native_width(folder: str | Path, cap: int = 2048) -> int:
     """The equirectangular width of the landscape's own angular resolution, rounded down to a
     power of two (a crop is never sampled finer than the photograph holds; see the sharpness
-    trap in the model issue)."""
+    trap, docs/DATASET.md)."""
     folder = Path(folder)
     ini = read_landscape_ini(folder / "landscape.ini")
     from PIL import Image

@@ -1,4 +1,4 @@
-"""Labelled folders (DESIGN.md): images plus ``labels.json``, a list of
+"""Labelled folders (docs/CONVENTIONS.md): images plus ``labels.json``, a list of
 ``{"file", "vfov_deg", "pitch_deg", "roll_deg"[, "scene"]}``, ``file`` relative to the folder."""
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ def load_labels(folder: str | Path, ignore: str | Path | None = None) -> list[di
     path = folder / "labels.json"
     if not path.exists():
         raise ValueError(f"{folder}: no labels.json (a labelled folder holds images and a "
-                         "labels.json listing their cameras; see DESIGN.md)")
+                         "labels.json listing their cameras; see docs/CONVENTIONS.md)")
     try:
         records = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
