@@ -37,14 +37,17 @@ def build_wide(panoramas: Path, out: Path, split: str = "val") -> None:
     from photocal.sampling import SamplerConfig
 
     shards = out.with_name(out.name + "-shards")
-    cfg = BuildConfig(sampler=SamplerConfig(**WIDE), crops_per_panorama={"train": 1, "val": 100,
-                                                                          "test": 100})
+    cfg = BuildConfig(
+        sampler=SamplerConfig(**WIDE), crops_per_panorama={"train": 1, "val": 100, "test": 100}
+    )
     build_dataset(panoramas, shards, cfg)
     export_labelled_folder(panoramas, shards, out, split=split)
     v = [lab["vfov_deg"] for lab in load_labels(out)]
-    print(f"{len(v)} wide {split} crops in {out}; accepted vFoV 5-95 %: "
-          f"{np.percentile(v, 5):.1f}-{np.percentile(v, 95):.1f} deg "
-          f"(min {min(v):.1f}, max {max(v):.1f})")
+    print(
+        f"{len(v)} wide {split} crops in {out}; accepted vFoV 5-95 %: "
+        f"{np.percentile(v, 5):.1f}-{np.percentile(v, 95):.1f} deg "
+        f"(min {min(v):.1f}, max {max(v):.1f})"
+    )
 
 
 def measure(calib: Calibrator, folder: Path) -> dict:
@@ -67,15 +70,19 @@ def measure(calib: Calibrator, folder: Path) -> dict:
         ok = [r for r in rows if r[name] is not None]
         out[name] = {k: float(np.median([abs(r[name][k]) for r in ok])) for k in KEYS}
         out[name]["failures"] = len(rows) - len(ok)
-        out[name]["coverage"] = {k: float(np.mean([abs(r[name][k]) <= r[name + "_std"][k]
-                                                   for r in ok])) for k in KEYS}
+        out[name]["coverage"] = {
+            k: float(np.mean([abs(r[name][k]) <= r[name + "_std"][k] for r in ok])) for k in KEYS
+        }
         answers = [r[name + "_vfov"] for r in ok]
         out[name]["vfov_answers_5_95"] = np.percentile(answers, [5, 95]).round(1).tolist()
         out[name]["signed_vfov_by_band"] = {
-            f"{lo}-{hi}": (float(np.median([r[name]["vfov"] for r in ok
-                                            if lo <= r["true_vfov"] < hi]))
-                           if any(lo <= r["true_vfov"] < hi for r in ok) else None)
-            for lo, hi in BANDS}
+            f"{lo}-{hi}": (
+                float(np.median([r[name]["vfov"] for r in ok if lo <= r["true_vfov"] < hi]))
+                if any(lo <= r["true_vfov"] < hi for r in ok)
+                else None
+            )
+            for lo, hi in BANDS
+        }
     return out
 
 
@@ -83,8 +90,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--panoramas", type=Path, help="build the wide crops into --wide")
     ap.add_argument("--wide", type=Path, required=True)
-    ap.add_argument("--split", default="val", choices=("val", "test"),
-                    help="the split --panoramas cuts into --wide")
+    ap.add_argument(
+        "--split",
+        default="val",
+        choices=("val", "test"),
+        help="the split --panoramas cuts into --wide",
+    )
     ap.add_argument("--table1", type=Path)
     ap.add_argument("--run", action="append", default=[], metavar="NAME=PATH")
     ap.add_argument("--json", type=Path)
@@ -103,14 +114,18 @@ def main() -> None:
             result[name][label] = m
             for src in ("pipeline", "network"):
                 g = m[src]
-                print(f"{name} {label} {src}: median roll/pitch/vFoV "
-                      + " / ".join(f"{g[k]:.2f}" for k in KEYS)
-                      + f" (sum {sum(g[k] for k in KEYS):.2f}); vFoV answers 5-95 % "
-                      f"{g['vfov_answers_5_95']}; ±1σ "
-                      + " / ".join(f"{100 * g['coverage'][k]:.0f} %" for k in KEYS)
-                      + "; signed vFoV error by true band "
-                      + ", ".join(f"{b}: {'–' if v is None else f'{v:+.1f}'}"
-                                  for b, v in g["signed_vfov_by_band"].items()))
+                print(
+                    f"{name} {label} {src}: median roll/pitch/vFoV "
+                    + " / ".join(f"{g[k]:.2f}" for k in KEYS)
+                    + f" (sum {sum(g[k] for k in KEYS):.2f}); vFoV answers 5-95 % "
+                    f"{g['vfov_answers_5_95']}; ±1σ "
+                    + " / ".join(f"{100 * g['coverage'][k]:.0f} %" for k in KEYS)
+                    + "; signed vFoV error by true band "
+                    + ", ".join(
+                        f"{b}: {'–' if v is None else f'{v:+.1f}'}"
+                        for b, v in g["signed_vfov_by_band"].items()
+                    )
+                )
     if args.json:
         args.json.write_text(json.dumps(result, indent=1) + "\n")
 

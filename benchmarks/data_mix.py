@@ -38,8 +38,11 @@ from photocal.train import split_errors, summarise_errors
 
 def _train_scene_batches(data: Path, pre, per_scene: int, batch: int = 64):
     """Unaugmented training crops, ``per_scene`` of every real training scene."""
-    real = {r["scene"] for r in json.loads((data / "config.json").read_text())["panoramas"]
-            if not r.get("extra")}
+    real = {
+        r["scene"]
+        for r in json.loads((data / "config.json").read_text())["panoramas"]
+        if not r.get("extra")
+    }
     stream = ShardStream(data, "train", pre, augment=False, shuffle=False)
     taken: dict[str, int] = {}
     items = []
@@ -63,10 +66,17 @@ def _noting_scenes(loader, scenes: list):
 
 
 def _summary(metrics: dict) -> dict:
-    keys = ("n", "roll_median_deg", "pitch_median_deg", "vfov_median_deg", "roll_mean_deg",
-            "pitch_mean_deg", "vfov_mean_deg", "score")
-    return {k: round(metrics[k], 3) if isinstance(metrics[k], float) else metrics[k]
-            for k in keys}
+    keys = (
+        "n",
+        "roll_median_deg",
+        "pitch_median_deg",
+        "vfov_median_deg",
+        "roll_mean_deg",
+        "pitch_mean_deg",
+        "vfov_mean_deg",
+        "score",
+    )
+    return {k: round(metrics[k], 3) if isinstance(metrics[k], float) else metrics[k] for k in keys}
 
 
 def checkpoint_of(path: Path) -> Path:
@@ -74,13 +84,19 @@ def checkpoint_of(path: Path) -> Path:
     return path / "best.safetensors" if path.is_dir() else path
 
 
-def run_parser(doc: str, data_help: str = "a built dataset (its val/test)"
-               ) -> argparse.ArgumentParser:
+def run_parser(
+    doc: str, data_help: str = "a built dataset (its val/test)"
+) -> argparse.ArgumentParser:
     """The benchmarks' command line: ``--data``, repeatable ``--run NAME=PATH``, ``--out``."""
     ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     ap.add_argument("--data", required=True, type=Path, help=data_help)
-    ap.add_argument("--run", action="append", required=True, metavar="NAME=PATH",
-                    help="a run folder (its best.safetensors) or a checkpoint; repeatable")
+    ap.add_argument(
+        "--run",
+        action="append",
+        required=True,
+        metavar="NAME=PATH",
+        help="a run folder (its best.safetensors) or a checkpoint; repeatable",
+    )
     ap.add_argument("--out", type=Path, help="write the figures as JSON here too")
     return ap
 
@@ -108,8 +124,12 @@ def score_run(path: Path, data: Path, per_scene: int) -> tuple[dict, np.ndarray,
     # One pass over each split; the 8 held-out scenes are the two passes together.
     passes, scenes = {}, []
     for split in ("val", "test"):
-        loader = DataLoader(ShardStream(data, split, pre, augment=False, shuffle=False),
-                            batch_size=64, collate_fn=collate, num_workers=0)
+        loader = DataLoader(
+            ShardStream(data, split, pre, augment=False, shuffle=False),
+            batch_size=64,
+            collate_fn=collate,
+            num_workers=0,
+        )
         passes[split] = split_errors(model, _noting_scenes(loader, scenes), bins)
         out[split] = _summary(summarise_errors(*passes[split]))
     (ev, lv), (et, lt) = passes["val"], passes["test"]
@@ -119,18 +139,27 @@ def score_run(path: Path, data: Path, per_scene: int) -> tuple[dict, np.ndarray,
     sums = scene_bootstrap(held, scenes)
     out["held_out_sum_90"] = _range_90(sums)
     out["held_out_by_scene"] = {
-        s: {"n": int((scenes == s).sum())} | {f"{k}_median_deg": round(float(np.median(
-            held[k][scenes == s])), 3) for k in held} for s in sorted(set(scenes))}
-    out["train_scenes"] = _summary(summarise_errors(
-        *split_errors(model, _train_scene_batches(data, pre, per_scene), bins)))
-    out["gap"] = {k: round(out["held_out"][k] - out["train_scenes"][k], 3)
-                  for k in ("roll_median_deg", "pitch_median_deg", "vfov_median_deg", "score")}
+        s: {"n": int((scenes == s).sum())}
+        | {f"{k}_median_deg": round(float(np.median(held[k][scenes == s])), 3) for k in held}
+        for s in sorted(set(scenes))
+    }
+    out["train_scenes"] = _summary(
+        summarise_errors(*split_errors(model, _train_scene_batches(data, pre, per_scene), bins))
+    )
+    out["gap"] = {
+        k: round(out["held_out"][k] - out["train_scenes"][k], 3)
+        for k in ("roll_median_deg", "pitch_median_deg", "vfov_median_deg", "score")
+    }
     metrics = path / "metrics.jsonl" if path.is_dir() else None
     if metrics and metrics.exists():
         out["validations"] = [
-            {k: round(m[k], 3) for k in ("roll_median_deg", "pitch_median_deg",
-                                          "vfov_median_deg", "score")} | {"step": m["step"]}
-            for m in map(json.loads, metrics.read_text().splitlines())]
+            {
+                k: round(m[k], 3)
+                for k in ("roll_median_deg", "pitch_median_deg", "vfov_median_deg", "score")
+            }
+            | {"step": m["step"]}
+            for m in map(json.loads, metrics.read_text().splitlines())
+        ]
     return out, scenes, sums
 
 
@@ -138,8 +167,9 @@ def _range_90(values: np.ndarray) -> list[float]:
     return [round(float(q), 3) for q in np.percentile(values, [5, 95])]
 
 
-def scene_bootstrap(held: dict[str, np.ndarray], scenes: np.ndarray, draws: int = 2000,
-                    seed: int = 0) -> np.ndarray:
+def scene_bootstrap(
+    held: dict[str, np.ndarray], scenes: np.ndarray, draws: int = 2000, seed: int = 0
+) -> np.ndarray:
     """The held-out sum of medians (roll + pitch + vFoV) over ``draws`` resamplings of the
     scenes with replacement; the same ``seed`` draws the same scene sets for every run."""
     names = sorted(set(scenes))
@@ -162,18 +192,22 @@ def main(argv=None) -> int:
         r, scenes, sums = score_run(path, args.data, args.train_per_scene)
         results[name] = r
         h, t, g = r["held_out"], r["train_scenes"], r["gap"]
-        print(f"{name:>10} step {r['step']}: held-out (8 scenes, {h['n']} crops) roll "
-              f"{h['roll_median_deg']:.2f} pitch {h['pitch_median_deg']:.2f} vfov "
-              f"{h['vfov_median_deg']:.2f} | training scenes ({t['n']}) "
-              f"{t['roll_median_deg']:.2f} / {t['pitch_median_deg']:.2f} / "
-              f"{t['vfov_median_deg']:.2f} | gap (sum) {g['score']:.2f} | held-out sum 90 % "
-              f"{r['held_out_sum_90']}", flush=True)
+        print(
+            f"{name:>10} step {r['step']}: held-out (8 scenes, {h['n']} crops) roll "
+            f"{h['roll_median_deg']:.2f} pitch {h['pitch_median_deg']:.2f} vfov "
+            f"{h['vfov_median_deg']:.2f} | training scenes ({t['n']}) "
+            f"{t['roll_median_deg']:.2f} / {t['pitch_median_deg']:.2f} / "
+            f"{t['vfov_median_deg']:.2f} | gap (sum) {g['score']:.2f} | held-out sum 90 % "
+            f"{r['held_out_sum_90']}",
+            flush=True,
+        )
         if first is None:
             first = name, scenes, sums
         elif np.array_equal(scenes, first[1]):  # the same crops: the draws pair up
             r["vs_first_run_90"] = _range_90(sums - first[2])
-            print(f"{name:>10} minus {first[0]}: held-out sum 90 % {r['vs_first_run_90']}",
-                  flush=True)
+            print(
+                f"{name:>10} minus {first[0]}: held-out sum 90 % {r['vs_first_run_90']}", flush=True
+            )
     write_results(args.out, results)
     return 0
 

@@ -40,21 +40,32 @@ def held_out_distributions(ckpt: Path, data: Path):
                     probs[k].append(torch.softmax(logits[k], -1).numpy())
                 for k in truth:
                     truth[k].extend(label[k] for label in labels)
-    return (bins, {k: np.concatenate(v) for k, v in probs.items()},
-            {k: np.asarray(v) for k, v in truth.items()})
+    return (
+        bins,
+        {k: np.concatenate(v) for k, v in probs.items()},
+        {k: np.asarray(v) for k, v in truth.items()},
+    )
 
 
 def decoded_errors(bins, probs, truth) -> dict[str, list[float]]:
     """Decoding -> median absolute [roll, pitch, vfov] errors in degrees."""
-    point = {k: {"E": bins[k].expectation(probs[k]), "M": bins[k].quantile(probs[k], 0.5),
-                 "A": bins[k].argmax(probs[k])} for k in HEADS}
+    point = {
+        k: {
+            "E": bins[k].expectation(probs[k]),
+            "M": bins[k].quantile(probs[k], 0.5),
+            "A": bins[k].argmax(probs[k]),
+        }
+        for k in HEADS
+    }
     combos = ["".join(c) for c in itertools.product("EM", repeat=3)] + ["AAA"]
     out = {}
     for c in combos:
         roll, rho, vfov = (point[k][d] for k, d in zip(HEADS, c, strict=True))
         est = {"roll": roll, "pitch": rho_to_pitch(rho, vfov), "vfov": vfov}
-        out[c] = [round(float(np.median(np.degrees(np.abs(est[k] - truth[k])))), 3)
-                  for k in ("roll", "pitch", "vfov")]
+        out[c] = [
+            round(float(np.median(np.degrees(np.abs(est[k] - truth[k])))), 3)
+            for k in ("roll", "pitch", "vfov")
+        ]
     return out
 
 
@@ -66,8 +77,11 @@ def main(argv=None) -> int:
         name, path = parse_run(ap, item)
         results[name] = decoded_errors(*held_out_distributions(checkpoint_of(path), args.data))
         for combo, errs in results[name].items():
-            print(f"{name:>10} {combo}: roll {errs[0]:.2f} pitch {errs[1]:.2f} vfov "
-                  f"{errs[2]:.2f} sum {sum(errs):.2f}", flush=True)
+            print(
+                f"{name:>10} {combo}: roll {errs[0]:.2f} pitch {errs[1]:.2f} vfov "
+                f"{errs[2]:.2f} sum {sum(errs):.2f}",
+                flush=True,
+            )
     write_results(args.out, results)
     return 0
 

@@ -39,8 +39,9 @@ def load_run(run: Path) -> tuple[CalibrationNet, torch.nn.Conv2d, Preprocess]:
         raise SystemExit(f"{run}: not trained with field_weight > 0 (no field head in last.pt)")
     model = CalibrationNet(cfg["backbone"], head="spatial")
     if "ema" in ck:
-        model.load_state_dict({k.removeprefix("module."): v for k, v in ck["ema"].items()
-                               if k.startswith("module.")})
+        model.load_state_dict(
+            {k.removeprefix("module."): v for k, v in ck["ema"].items() if k.startswith("module.")}
+        )
     else:
         model.load_state_dict(ck["model"])
     field = make_field_head()
@@ -56,8 +57,13 @@ def fit_camera(label: dict, start: dict, predicted: np.ndarray, input_size: int)
         cam = dict(zip(("pitch", "roll", "vfov"), p, strict=True))
         return (field_targets(cam, w, h, input_size) - predicted).ravel()
 
-    r = least_squares(residual, [start["pitch"], start["roll"], start["vfov"]],
-                      bounds=([-1.5, -1.5, 0.2], [1.5, 1.5, 2.5]), loss="soft_l1", f_scale=0.1)
+    r = least_squares(
+        residual,
+        [start["pitch"], start["roll"], start["vfov"]],
+        bounds=([-1.5, -1.5, 0.2], [1.5, 1.5, 2.5]),
+        loss="soft_l1",
+        f_scale=0.1,
+    )
     return dict(zip(("pitch", "roll", "vfov"), r.x, strict=True))
 
 
@@ -78,7 +84,8 @@ def main(argv=None) -> int:
                 f = model.feature_map(images)
                 logits = model.heads_from(f)
                 est = decode_distributions(
-                    {k: torch.softmax(logits[k], -1).numpy() for k in HEADS}, bins)
+                    {k: torch.softmax(logits[k], -1).numpy() for k in HEADS}, bins
+                )
                 for i, (label, pred) in enumerate(zip(labels, field(f).numpy(), strict=True)):
                     start = {k: float(est[k][i]) for k in KEYS}
                     fitted = fit_camera(label, start, pred, pre.input_size)
@@ -86,15 +93,22 @@ def main(argv=None) -> int:
                     for k in KEYS:
                         errors["heads"][k].append(np.degrees(abs(start[k] - label[k])))
                         errors["field"][k].append(np.degrees(abs(fitted[k] - label[k])))
-    out = {"run": str(args.run), "n": len(latitude),
-           "field_latitude_error_median_deg": round(float(np.median(latitude)), 2)}
+    out = {
+        "run": str(args.run),
+        "n": len(latitude),
+        "field_latitude_error_median_deg": round(float(np.median(latitude)), 2),
+    }
     for how, errs in errors.items():
         out[how] = {f"{k}_median_deg": round(float(np.median(v)), 2) for k, v in errs.items()}
-        print(f"{how:>6}: roll {out[how]['roll_median_deg']:.2f} pitch "
-              f"{out[how]['pitch_median_deg']:.2f} vfov {out[how]['vfov_median_deg']:.2f} deg "
-              f"(median, {out['n']} held-out crops)")
-    print(f"field latitude error per cell (median over crops of the mean): "
-          f"{out['field_latitude_error_median_deg']:.2f} deg")
+        print(
+            f"{how:>6}: roll {out[how]['roll_median_deg']:.2f} pitch "
+            f"{out[how]['pitch_median_deg']:.2f} vfov {out[how]['vfov_median_deg']:.2f} deg "
+            f"(median, {out['n']} held-out crops)"
+        )
+    print(
+        f"field latitude error per cell (median over crops of the mean): "
+        f"{out['field_latitude_error_median_deg']:.2f} deg"
+    )
     write_results(args.out, out)
     return 0
 

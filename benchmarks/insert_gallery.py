@@ -37,8 +37,10 @@ PHOTO = [("camel", 330, 520, -25), ("cone", 560, 480, 0)]
 
 def insert_into_crops(panoramas: Path, out: Path, spp: int) -> tuple[list[float], list]:
     """The held-out crops with their true cameras: (seconds per insertion, gallery rows)."""
-    files = {r["scene"]: r["file"] for r in
-             json.loads((panoramas / "manifest.json").read_text())["panoramas"]}
+    files = {
+        r["scene"]: r["file"]
+        for r in json.loads((panoramas / "manifest.json").read_text())["panoramas"]
+    }
     times, rows = [], []
     for scene, vfov, pitch, roll, yaw, objects in CROPS:
         pano = load_panorama(panoramas / files[scene])
@@ -48,9 +50,16 @@ def insert_into_crops(panoramas: Path, out: Path, spp: int) -> tuple[list[float]
         img = (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
         write_image(out / f"{scene}_before.jpg", img)
         for mesh, x, y, oy in objects:
-            res = insert_object(img, cam, (x, y), load_mesh(mesh), yaw_deg=oy,
-                                envmap=pano.image * exposure, envmap_yaw=math.radians(yaw),
-                                spp=spp)
+            res = insert_object(
+                img,
+                cam,
+                (x, y),
+                load_mesh(mesh),
+                yaw_deg=oy,
+                envmap=pano.image * exposure,
+                envmap_yaw=math.radians(yaw),
+                spp=spp,
+            )
             img = res.image
             times.append(res.seconds)
             print(f"{scene}: {mesh} at ({x}, {y}) in {res.seconds:.1f} s")
@@ -68,11 +77,16 @@ def insert_into_photo(out: Path, spp: int) -> tuple[str, str]:
     for mesh, x, y, oy in PHOTO:
         res = insert_object(img, cam, (x, y), load_mesh(mesh), yaw_deg=oy, spp=spp)
         img = res.image
-        print(f"example photo: {mesh} at ({x}, {y}) in {res.seconds:.1f} s "
-              f"({photo.shape[1]}x{photo.shape[0]})")
+        print(
+            f"example photo: {mesh} at ({x}, {y}) in {res.seconds:.1f} s "
+            f"({photo.shape[1]}x{photo.shape[0]})"
+        )
     write_image(out / "example_after.jpg", img)
-    return ("example", f"vFoV {est.vfov_deg:.1f}°, pitch {est.pitch_deg:.1f}°, roll "
-                       f"{est.roll_deg:.1f}° (estimated by the shipped model)")
+    return (
+        "example",
+        f"vFoV {est.vfov_deg:.1f}°, pitch {est.pitch_deg:.1f}°, roll "
+        f"{est.roll_deg:.1f}° (estimated by the shipped model)",
+    )
 
 
 def main() -> None:
@@ -80,8 +94,11 @@ def main() -> None:
     ap.add_argument("--panoramas", type=Path, help="the fetched panoramas (not with --photo-only)")
     ap.add_argument("--out", type=Path, default=Path("docs/gallery"))
     ap.add_argument("--spp", type=int, default=64)
-    ap.add_argument("--photo-only", action="store_true",
-                    help="redo the example photo only; keep the crops' rows in gallery.json")
+    ap.add_argument(
+        "--photo-only",
+        action="store_true",
+        help="redo the example photo only; keep the crops' rows in gallery.json",
+    )
     args = ap.parse_args()
     if not args.photo_only and args.panoramas is None:
         ap.error("--panoramas is required (or --photo-only)")
@@ -94,11 +111,14 @@ def main() -> None:
         rows = [r for r in kept["rows"] if r[0] != "example"]
     else:
         times, rows = insert_into_crops(args.panoramas, args.out, args.spp)
-        print(f"\n640x480 at {args.spp} spp: median {np.median(times):.1f} s per insertion "
-              f"(min {min(times):.1f}, max {max(times):.1f})")
+        print(
+            f"\n640x480 at {args.spp} spp: median {np.median(times):.1f} s per insertion "
+            f"(min {min(times):.1f}, max {max(times):.1f})"
+        )
     rows.append(insert_into_photo(args.out, args.spp))
-    (args.out / "gallery.json").write_text(json.dumps(
-        {"spp": args.spp, "seconds_640x480": times, "rows": rows}, indent=1) + "\n")
+    (args.out / "gallery.json").write_text(
+        json.dumps({"spp": args.spp, "seconds_640x480": times, "rows": rows}, indent=1) + "\n"
+    )
 
 
 if __name__ == "__main__":

@@ -31,8 +31,13 @@ from photocal.imageio import read_rgb
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--folder", required=True, type=Path, help="a labelled folder (test crops)")
-    ap.add_argument("--panorama", required=True, type=Path, action="append",
-                    help="a held-out panorama to cut the steep cameras from (repeatable)")
+    ap.add_argument(
+        "--panorama",
+        required=True,
+        type=Path,
+        action="append",
+        help="a held-out panorama to cut the steep cameras from (repeatable)",
+    )
     ap.add_argument("--model")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
@@ -43,8 +48,10 @@ def main() -> None:
         est = calib.calibrate(read_rgb(args.folder / lab["file"]))
         err = math.inf if est.pitch is None else abs(est.pitch_deg - lab["pitch_deg"])
         errors[flagged(est)].append(err)
-    by_panorama = {pano.stem: [flagged(calib.calibrate(img)) for img in steep_crops(pano)]
-                   for pano in tqdm(args.panorama, desc="steep panoramas", unit="pano")}
+    by_panorama = {
+        pano.stem: [flagged(calib.calibrate(img)) for img in steep_crops(pano)]
+        for pano in tqdm(args.panorama, desc="steep panoramas", unit="pano")
+    }
     steep = [f for flags in by_panorama.values() for f in flags]
     n = len(errors[True]) + len(errors[False])
     result = {
@@ -56,11 +63,13 @@ def main() -> None:
         "steep_flagged_share": float(np.mean(steep)),
         "steep_flagged_share_by_panorama": {k: float(np.mean(v)) for k, v in by_panorama.items()},
     }
-    print(f"steep crops flagged: {sum(steep)} of {len(steep)} "
-          f"({100 * result['steep_flagged_share']:.0f} %); test crops flagged "
-          f"{len(errors[True])} of {n} ({100 * result['test_flagged_share']:.0f} %), median pitch "
-          f"error flagged {result['pitch_median_deg_flagged']:.1f}°, unflagged "
-          f"{result['pitch_median_deg_unflagged']:.1f}°")
+    print(
+        f"steep crops flagged: {sum(steep)} of {len(steep)} "
+        f"({100 * result['steep_flagged_share']:.0f} %); test crops flagged "
+        f"{len(errors[True])} of {n} ({100 * result['test_flagged_share']:.0f} %), median pitch "
+        f"error flagged {result['pitch_median_deg_flagged']:.1f}°, unflagged "
+        f"{result['pitch_median_deg_unflagged']:.1f}°"
+    )
     for name, share in result["steep_flagged_share_by_panorama"].items():
         print(f"  {name}: {100 * share:.0f} % of its steep crops flagged")
     if args.json:

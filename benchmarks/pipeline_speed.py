@@ -50,7 +50,7 @@ def main() -> None:
 
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
-    labels = load_labels(args.folder)[:args.n]
+    labels = load_labels(args.folder)[: args.n]
     with tempfile.TemporaryDirectory() as tmp:
         items = []
         for lab in labels:
@@ -66,7 +66,8 @@ def main() -> None:
         for tta in (True, False):
             calib = Calibrator.load(args.model, flip_tta=tta)
             rows[f"photocal, mirror averaging {'on' if tta else 'off'}"] = timed(
-                lambda it, c=calib: json.dumps(c.calibrate(it[0]).to_json()), items)
+                lambda it, c=calib: json.dumps(c.calibrate(it[0]).to_json()), items
+            )
         calib = Calibrator.load(args.model)
         from photocal.refine import Belief, refine_camera
 
@@ -77,13 +78,18 @@ def main() -> None:
             prepared.append((img, Belief.from_distributions(est.distributions, calib.bins), est))
         rows["photocal fusion alone"] = timed(
             lambda it: refine_camera(it[0], it[1], it[2].roll, it[2].pitch or 0.0, it[2].vfov),
-            prepared)
+            prepared,
+        )
 
         def lu(it):
             path, focal, width = it
             try:
-                VPDetection(length_thresh=30, principal_point=(width / 2, args.height / 2),
-                            focal_length=focal, seed=0).find_vps(str(path))
+                VPDetection(
+                    length_thresh=30,
+                    principal_point=(width / 2, args.height / 2),
+                    focal_length=focal,
+                    seed=0,
+                ).find_vps(str(path))
             except (IndexError, ValueError):  # it crashes on a photo without enough lines
                 pass
 

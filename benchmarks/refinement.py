@@ -75,32 +75,49 @@ def main() -> None:
                 rows.append(row)
                 continue
             t0 = time.perf_counter()
-            fused = refine_camera(img, Belief.from_distributions(net.distributions, calib.bins),
-                                  net.roll, net.pitch, net.vfov)
+            fused = refine_camera(
+                img,
+                Belief.from_distributions(net.distributions, calib.bins),
+                net.roll,
+                net.pitch,
+                net.vfov,
+            )
             times.append(time.perf_counter() - t0)
             row["network"] = errors((net.roll, net.pitch, net.vfov), truth)
             row["pipeline"] = errors((fused.roll, fused.pitch, fused.vfov), truth)
             row["model"] = fused.model
             rows.append(row)
     scenes = sorted({r["scene"] for r in rows})
-    out = {"n": len(rows), "fusion_ms_median": float(np.median(times) * 1000),
-           "models": dict(Counter(r["model"] for r in rows)), "scenes": {}}
-    print(f"{len(rows)} crops; the fusion adds {out['fusion_ms_median']:.1f} ms (median); "
-          f"models {out['models']}")
+    out = {
+        "n": len(rows),
+        "fusion_ms_median": float(np.median(times) * 1000),
+        "models": dict(Counter(r["model"] for r in rows)),
+        "scenes": {},
+    }
+    print(
+        f"{len(rows)} crops; the fusion adds {out['fusion_ms_median']:.1f} ms (median); "
+        f"models {out['models']}"
+    )
     print("| scene | n | network | pipeline | vp answers | vp | pipeline there | targets |")
     print("|---|---|---|---|---|---|---|---|")
     for scene in [*scenes, "all"]:
         sel = rows if scene == "all" else [r for r in rows if r["scene"] == scene]
         there = [r for r in sel if r["vp"] is not None]
-        g = {"n": len(sel), "network": medians(sel, "network"),
-             "pipeline": medians(sel, "pipeline"), "vp_n": len(there),
-             "vp": medians(there, "vp"), "pipeline_where_vp": medians(there, "pipeline")}
-        g["meets"] = (within(g["pipeline"], g["network"])
-                      and within(g["pipeline_where_vp"], g["vp"]))
+        g = {
+            "n": len(sel),
+            "network": medians(sel, "network"),
+            "pipeline": medians(sel, "pipeline"),
+            "vp_n": len(there),
+            "vp": medians(there, "vp"),
+            "pipeline_where_vp": medians(there, "pipeline"),
+        }
+        g["meets"] = within(g["pipeline"], g["network"]) and within(g["pipeline_where_vp"], g["vp"])
         out["scenes"][scene] = g
-        print(f"| {scene} | {g['n']} | {fmt(g['network'])} | {fmt(g['pipeline'])} | "
-              f"{g['vp_n']} | {fmt(g['vp'])} | {fmt(g['pipeline_where_vp'])} | "
-              f"{'met' if g['meets'] else 'not met'} |")
+        print(
+            f"| {scene} | {g['n']} | {fmt(g['network'])} | {fmt(g['pipeline'])} | "
+            f"{g['vp_n']} | {fmt(g['vp'])} | {fmt(g['pipeline_where_vp'])} | "
+            f"{'met' if g['meets'] else 'not met'} |"
+        )
     if args.json:
         args.json.write_text(json.dumps({**out, "rows": rows}, indent=1) + "\n")
 

@@ -50,15 +50,20 @@ def main() -> None:
     for lab in tqdm(labels, desc="calibrating", unit="img"):
         img = read_rgb(args.folder / lab["file"])
         kinds = ("sharp", "blur", "downup")
-        ests = calib.calibrate_batch([degrade_to_input(img, calib.preprocess.input_size, k)
-                                      for k in kinds])
+        ests = calib.calibrate_batch(
+            [degrade_to_input(img, calib.preprocess.input_size, k) for k in kinds]
+        )
         for k, e in zip(kinds[1:], ests[1:], strict=True):
             shifts[k].append(abs(e.vfov_deg - ests[0].vfov_deg))
-    result = {"n": len(labels),
-              "vfov_shift_median_deg": {k: float(np.median(v)) for k, v in shifts.items()}}
+    result = {
+        "n": len(labels),
+        "vfov_shift_median_deg": {k: float(np.median(v)) for k, v in shifts.items()},
+    }
     sh = result["vfov_shift_median_deg"]
-    print(f"{len(labels)} crops: median vFoV shift, sharp vs blurred (sigma 1.5 px at input "
-          f"resolution) {sh['blur']:.2f}°; vs 4x down-up {sh['downup']:.2f}°")
+    print(
+        f"{len(labels)} crops: median vFoV shift, sharp vs blurred (sigma 1.5 px at input "
+        f"resolution) {sh['blur']:.2f}°; vs 4x down-up {sh['downup']:.2f}°"
+    )
     if args.json:
         args.json.write_text(json.dumps(result, indent=1) + "\n")
 

@@ -26,9 +26,11 @@ def peak_memory_mib() -> tuple[float, float]:
 
     Run before this script imports torch: Linux carries a parent's peak RSS over into a child.
     """
-    code = ("import resource, photocal; c = photocal.Calibrator.load(); "
-            f"c.calibrate({str(EXAMPLE)!r}); "
-            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+    code = (
+        "import resource, photocal; c = photocal.Calibrator.load(); "
+        f"c.calibrate({str(EXAMPLE)!r}); "
+        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
+    )
     t = time.perf_counter()
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     return int(out.stdout) / 1024, time.perf_counter() - t
@@ -65,12 +67,14 @@ def main() -> None:
     torch.set_num_threads(1)
     calib.calibrate(photo)
     lat = _median_time(lambda: calib.calibrate(photo), 50)
-    rows.append(("latency, batch 1, 1 thread (with mirror averaging)",
-                 f"{lat * 1000:.1f} ms / image"))
+    rows.append(
+        ("latency, batch 1, 1 thread (with mirror averaging)", f"{lat * 1000:.1f} ms / image")
+    )
     plain = Calibrator(calib.model, calib.bins, calib.preprocess, flip_tta=False, refine=False)
     lat1 = _median_time(lambda: plain.calibrate(photo), 50)
-    rows.append(("latency, batch 1, 1 thread, network alone (no mirror)",
-                 f"{lat1 * 1000:.1f} ms / image"))
+    rows.append(
+        ("latency, batch 1, 1 thread, network alone (no mirror)", f"{lat1 * 1000:.1f} ms / image")
+    )
     # The default pipeline on a photo with lines (the bundled example, 640x480): the network
     # with mirror averaging, then the line refinement.
     import cv2
@@ -82,15 +86,24 @@ def main() -> None:
     full = Calibrator.load(args.model)
     full.calibrate(lines)
     lat2 = _median_time(lambda: full.calibrate(lines), 30)
-    rows.append(("latency, batch 1, 1 thread, default pipeline with line refinement "
-                 "(640x480 photo with lines)", f"{lat2 * 1000:.1f} ms / image"))
+    rows.append(
+        (
+            "latency, batch 1, 1 thread, default pipeline with line refinement "
+            "(640x480 photo with lines)",
+            f"{lat2 * 1000:.1f} ms / image",
+        )
+    )
     batch = [photo] * 32
     for threads in (1, 2):
         torch.set_num_threads(threads)
         calib.calibrate_batch(batch)
         dt = _median_time(lambda: calib.calibrate_batch(batch), 5)
-        rows.append((f"throughput, batch 32, {threads} thread{'s' if threads > 1 else ''}",
-                     f"{32 / dt:.0f} images/s"))
+        rows.append(
+            (
+                f"throughput, batch 32, {threads} thread{'s' if threads > 1 else ''}",
+                f"{32 / dt:.0f} images/s",
+            )
+        )
     rows.append(("model load (Calibrator.load)", f"{load_s * 1000:.0f} ms"))
 
     rows.append(("peak memory, load + one photo (RSS)", f"{peak:.0f} MiB"))
@@ -105,11 +118,14 @@ def main() -> None:
     for w, h in ((640, 480), (75, 56)):
         cam = Camera.from_vfov(w, h, math.radians(60), math.radians(5), math.radians(2))
         dt = _median_time(lambda cam=cam: crop_from_panorama(pano, cam, 0.3), 20)
-        rows.append((f"crop {w}x{h} from a {pano.width}x{pano.height} panorama",
-                     f"{1 / dt:.0f} crops/s"))
+        rows.append(
+            (f"crop {w}x{h} from a {pano.width}x{pano.height} panorama", f"{1 / dt:.0f} crops/s")
+        )
 
-    print(f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, "
-          f"Python {platform.python_version()}, torch {torch.__version__}\n")
+    print(
+        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, "
+        f"Python {platform.python_version()}, torch {torch.__version__}\n"
+    )
     print("| measure | value |\n|---|---|")
     for k, v in rows:
         print(f"| {k} | {v} |")

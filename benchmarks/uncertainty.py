@@ -98,9 +98,14 @@ def main() -> None:
     ap.add_argument("--fit", required=True, type=Path)
     ap.add_argument("--test", required=True, type=Path)
     ap.add_argument("--model")
-    ap.add_argument("--steep", type=Path, action="append", default=[], metavar="PANORAMA",
-                    help="a validation panorama to fit the low-confidence threshold on "
-                         "(repeatable)")
+    ap.add_argument(
+        "--steep",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="PANORAMA",
+        help="a validation panorama to fit the low-confidence threshold on (repeatable)",
+    )
     ap.add_argument("--write-model", type=Path)
     ap.add_argument("--plot", type=Path)
     ap.add_argument("--json", type=Path)
@@ -109,8 +114,9 @@ def main() -> None:
 
     def fitted(z):
         # A scale from fewer than MIN_FIT images would be noise: keep those sigmas as they are.
-        return {k: float(np.quantile(zs(z[k]), 0.6827)) if len(z[k]) >= MIN_FIT else 1.0
-                for k in KEYS}
+        return {
+            k: float(np.quantile(zs(z[k]), 0.6827)) if len(z[k]) >= MIN_FIT else 1.0 for k in KEYS
+        }
 
     # The network's sigmas first, on every image with the refinement off (what the network
     # says does not depend on whether lines follow); the refinement's prior is the scaled
@@ -123,9 +129,11 @@ def main() -> None:
     if args.steep:
         threshold, n_steep = fit_low_confidence(calib, args.steep)
         sd = np.asarray(first["pitch"], float).reshape(-1, 2)[:, 1] * network["pitch"]
-        print(f"low-confidence threshold: pitch sigma {threshold:.2f} deg flags "
-              f"{100 * STEEP_FLAGGED:.0f} % of {n_steep} steep validation crops and "
-              f"{100 * (sd > threshold).mean():.1f} % of the {len(sd)} validation images")
+        print(
+            f"low-confidence threshold: pitch sigma {threshold:.2f} deg flags "
+            f"{100 * STEEP_FLAGGED:.0f} % of {n_steep} steep validation crops and "
+            f"{100 * (sd > threshold).mean():.1f} % of the {len(sd)} validation images"
+        )
     second = collect(calib, args.fit)
     # The lines' posterior sigma misses systematic errors (lens, imperfect lines, a focal
     # length only the prior knows): a floor added in quadrature, not a scale, which would blow
@@ -136,24 +144,40 @@ def main() -> None:
     pooled = {k: sum((second[s][k] for s in REFINED), []) for k in KEYS}
     floors = {"refined": {k: fit_floor(pooled[k]) for k in KEYS}}
     for s in REFINED:
-        floors[s] = ({k: fit_floor(second[s][k]) for k in KEYS}
-                     if len(second[s]["roll"]) >= MIN_FIT_FLOOR else dict(floors["refined"]))
+        floors[s] = (
+            {k: fit_floor(second[s][k]) for k in KEYS}
+            if len(second[s]["roll"]) >= MIN_FIT_FLOOR
+            else dict(floors["refined"])
+        )
     for s in REFINED:
-        print(f"fitted on {args.fit}: {len(second[s]['roll'])} images {s}; floors (deg) "
-              + ", ".join(f"{k} {v:.2f}" for k, v in floors[s].items()))
+        print(
+            f"fitted on {args.fit}: {len(second[s]['roll'])} images {s}; floors (deg) "
+            + ", ".join(f"{k} {v:.2f}" for k, v in floors[s].items())
+        )
     scales = {"network": network, **{s: {k: 1.0 for k in KEYS} for s in REFINED}}
     calib.std_floor = {}  # test coverage before (the refinement's raw sigma) and after
     pipe = collect(calib, args.test)  # the default pipeline: refined where lines allow
-    test = {"network": collect(calib, args.test, refine=False)["network"],
-            **{s: dict(pipe[s]) for s in REFINED}}  # a copy: the table below rewrites it
+    test = {
+        "network": collect(calib, args.test, refine=False)["network"],
+        **{s: dict(pipe[s]) for s in REFINED},
+    }  # a copy: the table below rewrites it
     # Over all images as the pipeline reports them: the network's (already scaled) sigma where
     # it was not refined, the refined sigma with its floor where it was.
-    overall = {k: coverage(np.concatenate([zs(pipe["network"][k])]
-                                          + [zs(pipe[s][k], floors[s][k]) for s in REFINED]))
-               for k in KEYS}
-    result = {"scales": scales, "refined_floor_deg": floors, "test": {},
-              "low_confidence_pitch_std_deg": threshold,
-              "n_fit": {s: len(second[s]["roll"]) for s in REFINED}}
+    overall = {
+        k: coverage(
+            np.concatenate(
+                [zs(pipe["network"][k])] + [zs(pipe[s][k], floors[s][k]) for s in REFINED]
+            )
+        )
+        for k in KEYS
+    }
+    result = {
+        "scales": scales,
+        "refined_floor_deg": floors,
+        "test": {},
+        "low_confidence_pitch_std_deg": threshold,
+        "n_fit": {s: len(second[s]["roll"]) for s in REFINED},
+    }
     print("| source | parameter | n (test) | ±1σ coverage before | after |")
     print("|---|---|---|---|---|")
     for s in scales:
@@ -166,12 +190,13 @@ def main() -> None:
                 after_z = zs(test[s][k], floors[s][k])
             before, after = coverage(z), coverage(after_z)
             test[s][k] = after_z  # for the plot: after calibration
-            result["test"][f"{s}_{k}"] = {"n": len(test[s][k]), "before": before,
-                                          "after": after}
+            result["test"][f"{s}_{k}"] = {"n": len(test[s][k]), "before": before, "after": after}
             print(f"| {s} | {k} | {len(test[s][k])} | {before:.1f} % | {after:.1f} % |")
     n_all = len(pipe["network"]["roll"]) + sum(len(pipe[s]["roll"]) for s in REFINED)
-    print(f"default pipeline, all {n_all} test images: ±1σ holds "
-          + ", ".join(f"{k} {overall[k]:.1f} %" for k in KEYS))
+    print(
+        f"default pipeline, all {n_all} test images: ±1σ holds "
+        + ", ".join(f"{k} {overall[k]:.1f} %" for k in KEYS)
+    )
     result["pipeline"] = {"n": n_all, **{k: overall[k] for k in KEYS}}
     # Reliability by the reported sigma: a global scale can hold 68 % overall while small
     # sigmas are overconfident and large ones not.
@@ -179,15 +204,23 @@ def main() -> None:
     print("| parameter | ±1σ coverage in each quartile of the reported σ (σ ranges, deg) |")
     print("|---|---|")
     for k in KEYS:
-        pairs = [(e, math.hypot(sd, floors[s][k]) if s != "network" else sd)
-                 for s in ("network", *REFINED) for e, sd in pipe[s][k]]
+        pairs = [
+            (e, math.hypot(sd, floors[s][k]) if s != "network" else sd)
+            for s in ("network", *REFINED)
+            for e, sd in pipe[s][k]
+        ]
         a = np.asarray(pairs, float).reshape(-1, 2)
         edges = np.quantile(a[:, 1], [0, 0.25, 0.5, 0.75, 1])
         q = np.clip(np.searchsorted(edges[1:-1], a[:, 1], side="right"), 0, 3)
         cov_q = [coverage(a[q == i, 0] / a[q == i, 1]) for i in range(4)]
         result["pipeline_quartiles"][k] = {"edges_deg": edges.tolist(), "coverage": cov_q}
-        print(f"| {k} | " + " · ".join(f"{c:.0f} % ({edges[i]:.2f}–{edges[i + 1]:.2f})"
-                                        for i, c in enumerate(cov_q)) + " |")
+        print(
+            f"| {k} | "
+            + " · ".join(
+                f"{c:.0f} % ({edges[i]:.2f}–{edges[i + 1]:.2f})" for i, c in enumerate(cov_q)
+            )
+            + " |"
+        )
     if args.plot:
         import matplotlib
 
@@ -202,8 +235,11 @@ def main() -> None:
             for k in KEYS:
                 z = np.abs(test[s][k])
                 if len(z):
-                    ax.plot(2 * norm.cdf(grid) - 1, [(z <= q).mean() for q in grid],
-                            label=f"{s} {k} (n={len(z)})")
+                    ax.plot(
+                        2 * norm.cdf(grid) - 1,
+                        [(z <= q).mean() for q in grid],
+                        label=f"{s} {k} (n={len(z)})",
+                    )
         ax.set_xlabel("expected share within ±z sigma (Gaussian)")
         ax.set_ylabel("observed share on the test scenes")
         ax.legend(fontsize=7)

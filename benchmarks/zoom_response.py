@@ -44,12 +44,18 @@ def held_out_crops(data: Path) -> tuple[list[np.ndarray], np.ndarray]:
 
 def constant_floor(data: Path, held_vfov: np.ndarray) -> dict:
     """Median error of answering the training crops' median vFoV for every held-out crop."""
-    train = np.asarray([label["vfov"] for shard in list_shards(data, "train")
-                        for _, label in iter_shard(shard, decode=False)])
+    train = np.asarray(
+        [
+            label["vfov"]
+            for shard in list_shards(data, "train")
+            for _, label in iter_shard(shard, decode=False)
+        ]
+    )
     median = float(np.median(train))
-    return {"train_median_vfov_deg": round(float(np.degrees(median)), 2),
-            "vfov_median_err_deg": round(float(np.degrees(np.median(np.abs(held_vfov - median)))),
-                                         3)}
+    return {
+        "train_median_vfov_deg": round(float(np.degrees(median)), 2),
+        "vfov_median_err_deg": round(float(np.degrees(np.median(np.abs(held_vfov - median)))), 3),
+    }
 
 
 def centre(image: np.ndarray, scale: float) -> tuple[np.ndarray, float]:
@@ -61,19 +67,25 @@ def centre(image: np.ndarray, scale: float) -> tuple[np.ndarray, float]:
 def predicted_vfov(loaded, images: list[np.ndarray]) -> np.ndarray:
     """vFoV (expectation) of each image, ``loaded`` as :func:`load_checkpoint` returns it."""
     model, bins, pre, _ = loaded
-    x = torch.from_numpy(np.stack([to_tensor_layout(letterbox(im, pre.input_size), pre.mean,
-                                                    pre.std) for im in images]))
+    x = torch.from_numpy(
+        np.stack(
+            [to_tensor_layout(letterbox(im, pre.input_size), pre.mean, pre.std) for im in images]
+        )
+    )
     with torch.no_grad():
-        probs = [torch.softmax(model(x[i:i + 64])["vfov"], -1).numpy()
-                 for i in range(0, len(x), 64)]
+        probs = [
+            torch.softmax(model(x[i : i + 64])["vfov"], -1).numpy() for i in range(0, len(x), 64)
+        ]
     return bins["vfov"].expectation(np.concatenate(probs))
 
 
 def zoom_response(ckpt: Path, images: list[np.ndarray], truth: np.ndarray) -> dict:
     loaded = load_checkpoint(ckpt)
     whole = predicted_vfov(loaded, images)
-    out = {"vfov_median_err_deg": round(float(np.degrees(np.median(np.abs(whole - truth)))), 3),
-           "vfov_rank_correlation": round(float(spearmanr(whole, truth).statistic), 3)}
+    out = {
+        "vfov_median_err_deg": round(float(np.degrees(np.median(np.abs(whole - truth)))), 3),
+        "vfov_rank_correlation": round(float(spearmanr(whole, truth).statistic), 3),
+    }
     for s in SCALES:
         crops, kept = zip(*(centre(im, s) for im in images), strict=True)
         zoomed = predicted_vfov(loaded, list(crops))
@@ -88,14 +100,19 @@ def main(argv=None) -> int:
     runs = [parse_run(ap, item) for item in args.run]
     images, truth = held_out_crops(args.data)
     results = {"constant": constant_floor(args.data, truth)}
-    print(f"  constant {results['constant']['train_median_vfov_deg']:.1f} deg: vfov "
-          f"{results['constant']['vfov_median_err_deg']:.2f} ({len(images)} held-out crops)",
-          flush=True)
+    print(
+        f"  constant {results['constant']['train_median_vfov_deg']:.1f} deg: vfov "
+        f"{results['constant']['vfov_median_err_deg']:.2f} ({len(images)} held-out crops)",
+        flush=True,
+    )
     for name, path in runs:
         r = results[name] = zoom_response(checkpoint_of(path), images, truth)
-        print(f"{name:>10}: vfov {r['vfov_median_err_deg']:.2f}, rank correlation "
-              f"{r['vfov_rank_correlation']:.2f}, zoom response "
-              + ", ".join(f"{r[f'response_at_{s}']:.2f} at {s}" for s in SCALES), flush=True)
+        print(
+            f"{name:>10}: vfov {r['vfov_median_err_deg']:.2f}, rank correlation "
+            f"{r['vfov_rank_correlation']:.2f}, zoom response "
+            + ", ".join(f"{r[f'response_at_{s}']:.2f} at {s}" for s in SCALES),
+            flush=True,
+        )
     write_results(args.out, results)
     return 0
 

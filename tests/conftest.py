@@ -21,7 +21,7 @@ def _pano(seed: int, w: int = 512) -> np.ndarray:
     rng = np.random.default_rng(seed)
     img = np.zeros((w // 2, w, 3), np.float32)
     img[: w // 4] = rng.uniform(0.5, 4.0, 3)  # HDR sky
-    img[w // 4:] = rng.uniform(0.05, 0.5, 3)  # ground
+    img[w // 4 :] = rng.uniform(0.05, 0.5, 3)  # ground
     img += rng.uniform(0, 0.2, img.shape).astype(np.float32)
     return img
 
@@ -35,10 +35,18 @@ def pano_folder(tmp_path_factory):
     for i in range(6):
         name = f"synth-{i}.exr"
         write_image(folder / name, _pano(i, 512 if i % 2 else 1024))
-        records.append({"file": name, "scene": f"synth-{i}", "source": "test", "version": "0",
-                        "licence": "CC0-1.0", "width": 0, "height": 0, "sha256": "",
-                        "original": name})
+        records.append(
+            {
+                "file": name,
+                "scene": f"synth-{i}",
+                "source": "test",
+                "version": "0",
+                "licence": "CC0-1.0",
+                "width": 0,
+                "height": 0,
+                "sha256": "",
+                "original": name,
+            }
+        )
     (folder / "manifest.json").write_text(json.dumps({"panoramas": records}))
     return folder
-
-

@@ -8,9 +8,14 @@ import numpy as np
 from photocal.camera import Camera
 
 
-def manhattan_image(cam: Camera, seed: int = 0, n: int = 120, yaw_deg: float = 35.0,
-                    directions: tuple[int, ...] = (0, 1, 2),
-                    between_deg: float = 90.0) -> np.ndarray:
+def manhattan_image(
+    cam: Camera,
+    seed: int = 0,
+    n: int = 120,
+    yaw_deg: float = 35.0,
+    directions: tuple[int, ...] = (0, 1, 2),
+    between_deg: float = 90.0,
+) -> np.ndarray:
     """Dark segments along three directions (0 and 2 horizontal, turned ``yaw_deg`` about the
     world's up and ``between_deg`` apart, orthogonal by default; 1 up; ``directions`` picks
     which) on a light background, as ``cam`` sees them."""
@@ -24,8 +29,9 @@ def manhattan_image(cam: Camera, seed: int = 0, n: int = 120, yaw_deg: float = 3
         centre = forward * rng.uniform(4, 12) + rng.normal(0, 3, 3)
         yaw = np.radians(yaw_deg)
         other = yaw + np.radians(between_deg)
-        axes = np.array([[np.cos(yaw), 0, np.sin(yaw)], [0, 1, 0],
-                         [np.cos(other), 0, np.sin(other)]])
+        axes = np.array(
+            [[np.cos(yaw), 0, np.sin(yaw)], [0, 1, 0], [np.cos(other), 0, np.sin(other)]]
+        )
         axis = axes[directions[rng.integers(len(directions))]]
         ends = np.stack([centre - axis * rng.uniform(0.5, 2), centre + axis * rng.uniform(0.5, 2)])
         cam_dirs = ends @ cam.R.T

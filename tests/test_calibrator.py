@@ -32,8 +32,12 @@ def crops():
     pano = load_panorama(FIXTURE)
     rng = np.random.default_rng(2024)
     draws = sample_cameras(400, rng)
-    keep = ((draws["vfov"] > math.radians(25)) & (draws["vfov"] < math.radians(85))
-            & (np.abs(draws["roll"]) < math.radians(30)) & (np.abs(draws["rho"]) < 1.5))
+    keep = (
+        (draws["vfov"] > math.radians(25))
+        & (draws["vfov"] < math.radians(85))
+        & (np.abs(draws["roll"]) < math.radians(30))
+        & (np.abs(draws["rho"]) < 1.5)
+    )
     out = []
     for i in np.flatnonzero(keep)[:48]:
         a = draws["aspect"][i]
@@ -77,11 +81,14 @@ def test_field_of_view_does_not_follow_sharpness(calib, crops):
         small = cv2.resize(img, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
         sharp.append(small)
         blurred.append(cv2.GaussianBlur(small, (0, 0), 1.5))
-        tiny = cv2.resize(small, (small.shape[1] // 4, small.shape[0] // 4),
-                          interpolation=cv2.INTER_AREA)
+        tiny = cv2.resize(
+            small, (small.shape[1] // 4, small.shape[0] // 4), interpolation=cv2.INTER_AREA
+        )
         downup.append(cv2.resize(tiny, (small.shape[1], small.shape[0])))
-    v = {name: np.array([e.vfov_deg for e in calib.calibrate_batch(imgs)])
-         for name, imgs in (("sharp", sharp), ("blur", blurred), ("downup", downup))}
+    v = {
+        name: np.array([e.vfov_deg for e in calib.calibrate_batch(imgs)])
+        for name, imgs in (("sharp", sharp), ("blur", blurred), ("downup", downup))
+    }
     assert np.median(np.abs(v["blur"] - v["sharp"])) < 5.0
     assert np.median(np.abs(v["downup"] - v["sharp"])) < 5.0
 
@@ -100,12 +107,14 @@ def test_any_size_maps_back_to_the_original(calib, crops):
     # size and free azimuths in the other, 24 deg apart, 2.5 sigma).
     within = []
     for small, _ in crops[:6]:
-        large = cv2.resize(small, (small.shape[1] * 3, small.shape[0] * 3),
-                           interpolation=cv2.INTER_CUBIC)
+        large = cv2.resize(
+            small, (small.shape[1] * 3, small.shape[0] * 3), interpolation=cv2.INTER_CUBIC
+        )
         ra, rb = calib.calibrate(small), calib.calibrate(large)
         for k in ("vfov", "pitch"):
-            z = abs(getattr(ra, k) - getattr(rb, k)) / math.hypot(getattr(ra, f"{k}_std"),
-                                                                  getattr(rb, f"{k}_std"))
+            z = abs(getattr(ra, k) - getattr(rb, k)) / math.hypot(
+                getattr(ra, f"{k}_std"), getattr(rb, f"{k}_std")
+            )
             assert z < 3
             within.append(z < 1.1)
     assert sum(within) >= 9
@@ -127,8 +136,11 @@ def test_known_field_of_view_constrains_pitch(calib, crops):
 def test_saturated_horizon_is_low_confidence_not_a_wrong_pitch(calib):
     bins = default_bins()
     n = bins["rho"].n
-    probs = {"psi": bins["psi"].encode([0.0]), "vfov": bins["vfov"].encode([0.5]),
-             "rho": np.zeros((1, n))}
+    probs = {
+        "psi": bins["psi"].encode([0.0]),
+        "vfov": bins["vfov"].encode([0.5]),
+        "rho": np.zeros((1, n)),
+    }
     probs["rho"][0, -1] = 1.0  # all mass in the last offset bin: horizon far above the image
     est = calib._estimate(probs, 400, 300, None, "network", None, [])
     assert est.pitch is None and est.horizon_offset is None
@@ -171,8 +183,10 @@ def test_steep_cameras_get_a_low_confidence_warning(calib):
     flagged = 0
     for yaw in range(0, 360, 60):
         cam = Camera.from_vfov(320, 240, math.radians(40), math.radians(-70), 0.0)
-        img = (np.clip(display_encode(crop_from_panorama(pano, cam, math.radians(yaw)) * 0.6),
-                       0, 1) * 255).astype(np.uint8)
+        img = (
+            np.clip(display_encode(crop_from_panorama(pano, cam, math.radians(yaw)) * 0.6), 0, 1)
+            * 255
+        ).astype(np.uint8)
         est = calib.calibrate(img, refine=False)
         flagged += is_flagged(est)
     assert flagged >= 4  # measured: 5 of 6

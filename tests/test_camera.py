@@ -85,12 +85,12 @@ def test_horizon_endpoints_lie_on_projected_horizon(vfov, pitch, roll, w, h):
     (x0, y0), (x1, y1) = horizon_endpoints(pitch, roll, cam.focal_px, w, h)
     # Distance of each projected point to the line through the endpoints (relative to size).
     d = np.abs((x1 - x0) * (y0 - pix[:, 1]) - (x0 - pix[:, 0]) * (y1 - y0)) / math.hypot(
-        x1 - x0, y1 - y0)
+        x1 - x0, y1 - y0
+    )
     assert np.all(d < 1e-6 * max(w, h, cam.focal_px) * (1 + np.abs(pix).max() / max(w, h)))
 
 
-@given(vfovs, st.integers(16, 4000), st.integers(16, 4000),
-       st.floats(0, 1), st.floats(0, 1))
+@given(vfovs, st.integers(16, 4000), st.integers(16, 4000), st.floats(0, 1), st.floats(0, 1))
 def test_project_unproject_round_trip(vfov, w, h, fu, fv):
     f = float(vfov_to_focal(vfov, h))
     px = np.array([fu * w, fv * h])
@@ -136,8 +136,9 @@ def test_perspective_field_follows_the_camera(vfov, pitch, roll):
     rays = cam.pixels_to_world(px)
     assert np.allclose(lat, np.arcsin(rays[:, 1] / np.linalg.norm(rays, axis=1)), atol=1e-9)
     # Up: a point a little above each pixel's ray point moves that way in the image.
-    moved = cam.world_to_pixels(rays / np.linalg.norm(rays, axis=1, keepdims=True)
-                                + [0.0, 1e-6, 0.0])
+    moved = cam.world_to_pixels(
+        rays / np.linalg.norm(rays, axis=1, keepdims=True) + [0.0, 1e-6, 0.0]
+    )
     step = (moved - px) / np.linalg.norm(moved - px, axis=1, keepdims=True)
     assert np.allclose(up, step, atol=1e-4)
 

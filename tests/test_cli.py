@@ -9,16 +9,30 @@ from PIL import Image
 
 from photocal.cli import main
 
-KEYS = {"path", "width", "height", "vfov_deg", "pitch_deg", "roll_deg", "focal_px",
-        "horizon_offset", "horizon_left_px", "horizon_right_px", "K", "R", "vfov_std_deg",
-        "pitch_std_deg", "roll_std_deg"}
+KEYS = {
+    "path",
+    "width",
+    "height",
+    "vfov_deg",
+    "pitch_deg",
+    "roll_deg",
+    "focal_px",
+    "horizon_offset",
+    "horizon_left_px",
+    "horizon_right_px",
+    "K",
+    "R",
+    "vfov_std_deg",
+    "pitch_std_deg",
+    "roll_std_deg",
+}
 
 
 def _photo(path, w=320, h=240, seed=0, exif=None):
     rng = np.random.default_rng(seed)
     img = np.zeros((h, w, 3), np.uint8)
     img[: h // 2] = (120, 160, 230)
-    img[h // 2:] = (90, 80, 60)
+    img[h // 2 :] = (90, 80, 60)
     img = np.clip(img + rng.integers(0, 30, img.shape), 0, 255).astype(np.uint8)
     pil = Image.fromarray(img)
     pil.save(path, exif=exif) if exif is not None else pil.save(path)
@@ -34,8 +48,9 @@ def _run(args, capsys):
 def test_json_lines_and_overlay(tmp_path, capsys):
     a = _photo(tmp_path / "a.jpg")
     b = _photo(tmp_path / "b.png", 200, 300, seed=1)
-    code, out, err = _run(["calibrate", str(a), str(b), "--json", "--overlay",
-                           str(tmp_path / "ov"), "-q"], capsys)
+    code, out, err = _run(
+        ["calibrate", str(a), str(b), "--json", "--overlay", str(tmp_path / "ov"), "-q"], capsys
+    )
     assert code == 0
     rows = [json.loads(line) for line in out.strip().splitlines()]
     assert len(rows) == 2
@@ -43,10 +58,14 @@ def test_json_lines_and_overlay(tmp_path, capsys):
         assert KEYS <= set(row)
         assert 0 < row["vfov_deg"] < 180
         f = row["focal_px"]
-        assert math.isclose(row["vfov_deg"], math.degrees(2 * math.atan(row["height"] / (2 * f))),
-                            rel_tol=1e-3)
-        assert np.allclose(np.array(row["K"]), [[f, 0, row["width"] / 2],
-                                                [0, f, row["height"] / 2], [0, 0, 1]], atol=1e-2)
+        assert math.isclose(
+            row["vfov_deg"], math.degrees(2 * math.atan(row["height"] / (2 * f))), rel_tol=1e-3
+        )
+        assert np.allclose(
+            np.array(row["K"]),
+            [[f, 0, row["width"] / 2], [0, f, row["height"] / 2], [0, 0, 1]],
+            atol=1e-2,
+        )
         r = np.array(row["R"])
         assert np.allclose(r @ r.T, np.eye(3), atol=1e-5)
     assert (rows[1]["width"], rows[1]["height"]) == (200, 300)
@@ -108,8 +127,9 @@ def test_exif_focal_length_prior_by_default(tmp_path, capsys):
         row = json.loads(out)
         assert code == 0 and row["vfov_source"] == "exif"
         assert row["vfov_deg"] == pytest.approx(truth, abs=0.05)
-        assert row["vfov_std_deg"] == pytest.approx(0.02 * math.sin(math.radians(truth))
-                                                    * 180 / math.pi, rel=0.01)
+        assert row["vfov_std_deg"] == pytest.approx(
+            0.02 * math.sin(math.radians(truth)) * 180 / math.pi, rel=0.01
+        )
     code, out, _ = _run(["calibrate", str(path), "--json", "--no-exif", "-q"], capsys)
     assert json.loads(out)["vfov_source"] != "exif"
     code, out, _ = _run(["calibrate", str(path), "--json", "--vfov-deg", "30", "-q"], capsys)
@@ -130,12 +150,15 @@ def test_usage_errors(tmp_path, capsys):
     assert _run(["calibrate"], capsys)[0] == 2
     assert _run(["calibrate", "x.jpg", "--vfov-deg", "200"], capsys)[0] == 2
     # Training: a bad override or backbone is refused before any data is read.
-    for bad, says in ((["--set", "zoom=abc"], "'zoom=abc': expected a number"),
-                      (["--set", "nonsense=1"], "unknown config key 'nonsense'"),
-                      (["--backbone", "resnet"], "unknown backbone 'resnet'"),
-                      (["--set", "head=attention"], "unknown head 'attention'")):
-        code, _, err = _run(["train", "--data", str(tmp_path), "--out", str(tmp_path / "r"),
-                             *bad], capsys)
+    for bad, says in (
+        (["--set", "zoom=abc"], "'zoom=abc': expected a number"),
+        (["--set", "nonsense=1"], "unknown config key 'nonsense'"),
+        (["--backbone", "resnet"], "unknown backbone 'resnet'"),
+        (["--set", "head=attention"], "unknown head 'attention'"),
+    ):
+        code, _, err = _run(
+            ["train", "--data", str(tmp_path), "--out", str(tmp_path / "r"), *bad], capsys
+        )
         assert code == 2 and says in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "r").exists()
 
@@ -146,9 +169,26 @@ def test_data_crop_cli(tmp_path, capsys):
     img = np.zeros((256, 512, 3), np.float32)
     img[:128] = 1.0
     write_image(tmp_path / "pano.png", img)
-    code, _, err = _run(["data", "crop", str(tmp_path / "pano.png"), "--vfov-deg", "60",
-                         "--pitch-deg", "10", "--roll-deg", "0", "--yaw-deg", "0", "--size",
-                         "160x120", "-o", str(tmp_path / "crop.png")], capsys)
+    code, _, err = _run(
+        [
+            "data",
+            "crop",
+            str(tmp_path / "pano.png"),
+            "--vfov-deg",
+            "60",
+            "--pitch-deg",
+            "10",
+            "--roll-deg",
+            "0",
+            "--yaw-deg",
+            "0",
+            "--size",
+            "160x120",
+            "-o",
+            str(tmp_path / "crop.png"),
+        ],
+        capsys,
+    )
     assert code == 0, err
     crop = np.asarray(Image.open(tmp_path / "crop.png"))
     assert crop.shape == (120, 160, 3)
@@ -156,21 +196,56 @@ def test_data_crop_cli(tmp_path, capsys):
     row = 60 + 60 / math.tan(math.radians(30)) * math.tan(math.radians(10))
     col = crop[:, 80, 0].astype(float)
     assert col[int(row) - 2] > 200 and col[int(row) + 2] < 50
-    code, _, err = _run(["data", "crop", str(tmp_path / "pano.png"), "--vfov-deg", "0",
-                         "-o", str(tmp_path / "x.png")], capsys)
+    code, _, err = _run(
+        [
+            "data",
+            "crop",
+            str(tmp_path / "pano.png"),
+            "--vfov-deg",
+            "0",
+            "-o",
+            str(tmp_path / "x.png"),
+        ],
+        capsys,
+    )
     assert code == 1 and "field of view" in err
-    code, _, err = _run(["data", "crop", str(tmp_path / "missing.exr"), "--vfov-deg", "50",
-                         "-o", str(tmp_path / "x.png")], capsys)
+    code, _, err = _run(
+        [
+            "data",
+            "crop",
+            str(tmp_path / "missing.exr"),
+            "--vfov-deg",
+            "50",
+            "-o",
+            str(tmp_path / "x.png"),
+        ],
+        capsys,
+    )
     assert code == 1 and "no such file" in err
     with pytest.raises(SystemExit) as exc:
-        main(["data", "crop", str(tmp_path / "pano.png"), "--vfov-deg", "50", "--size", "big",
-              "-o", str(tmp_path / "x.png")])
+        main(
+            [
+                "data",
+                "crop",
+                str(tmp_path / "pano.png"),
+                "--vfov-deg",
+                "50",
+                "--size",
+                "big",
+                "-o",
+                str(tmp_path / "x.png"),
+            ]
+        )
     assert exc.value.code == 2
 
 
 def test_console_script_runs():
-    out = subprocess.run([sys.executable, "-m", "photocal.cli", "--version"], capture_output=True,
-                         text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "photocal.cli", "--version"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     assert out.stdout.startswith("photocal ")
 
 

@@ -10,8 +10,11 @@ from photocal.decode import decode_distributions
 
 def test_decoding_known_distributions():
     bins = default_bins()
-    truth = {"psi": np.array([0.1, -0.5]), "rho": np.array([0.3, -1.0]),
-             "vfov": np.array([1.0, 0.6])}
+    truth = {
+        "psi": np.array([0.1, -0.5]),
+        "rho": np.array([0.3, -1.0]),
+        "vfov": np.array([1.0, 0.6]),
+    }
     probs = {k: bins[k].encode(v) for k, v in truth.items()}
     d = decode_distributions(probs, bins)
     # roll is the median of the piecewise-uniform density over the bins: within 0.06 deg
@@ -39,7 +42,8 @@ def test_wide_distributions_give_wide_spreads_and_saturation_is_flagged():
 def test_roll_is_the_median_so_a_far_tail_does_not_pull_it():
     bins = default_bins()
     psi = 0.8 * bins["psi"].encode([math.radians(2.0)]) + 0.2 * bins["psi"].encode(
-        [math.radians(60.0)])
+        [math.radians(60.0)]
+    )
     probs = {"psi": psi, "rho": bins["rho"].encode([0.0]), "vfov": bins["vfov"].encode([1.0])}
     d = decode_distributions(probs, bins)
     assert abs(math.degrees(d["roll"][0]) - 2.0) < 0.5

@@ -58,10 +58,13 @@ def test_the_prior_is_used_only_where_the_file_is_consistent_with_it():
 FIXTURES = Path(__file__).parent / "fixtures"
 
 
-@pytest.mark.parametrize("name,vfov_deg", [
-    ("olympus-sp720uz.jpg", 53.0),  # FocalLengthIn35mmFilm 26 mm, 4:3
-    ("canon-6d.jpg", 37.8),  # FocalLength 35 mm at 1140 px/cm on the focal plane, 3:2
-])
+@pytest.mark.parametrize(
+    "name,vfov_deg",
+    [
+        ("olympus-sp720uz.jpg", 53.0),  # FocalLengthIn35mmFilm 26 mm, 4:3
+        ("canon-6d.jpg", 37.8),  # FocalLength 35 mm at 1140 px/cm on the focal plane, 3:2
+    ],
+)
 def test_real_camera_photos_get_their_exif_field_of_view_with_no_flag(name, vfov_deg):
     from photocal import Calibrator
 
@@ -97,5 +100,7 @@ def test_an_exif_value_far_from_what_the_photo_shows_is_flagged(tmp_path):
     est = Calibrator.load().calibrate(path)
     assert est.vfov_source == "exif"
     assert any("beyond 3σ" in w and "may be cropped" in w for w in est.warnings)
-    assert not any("beyond 3σ" in w for w in
-                   Calibrator.load().calibrate(FIXTURES / "olympus-sp720uz.jpg").warnings)
+    assert not any(
+        "beyond 3σ" in w
+        for w in Calibrator.load().calibrate(FIXTURES / "olympus-sp720uz.jpg").warnings
+    )

@@ -8,9 +8,10 @@ from photocal.camera import Camera
 from photocal.lines import calibrate_from_lines, detect_segments
 
 
-@pytest.mark.parametrize("vfov,pitch,roll,yaw", [(50, 5, -3, 35), (70, -15, 10, 20),
-                                                 (40, 20, 2, 45), (90, -30, -20, 30),
-                                                 (30, 2, 5, 40)])
+@pytest.mark.parametrize(
+    "vfov,pitch,roll,yaw",
+    [(50, 5, -3, 35), (70, -15, 10, 20), (40, 20, 2, 45), (90, -30, -20, 30), (30, 2, 5, 40)],
+)
 def test_recovers_a_manhattan_camera(vfov, pitch, roll, yaw):
     cam = Camera.from_vfov(640, 480, *(math.radians(a) for a in (vfov, pitch, roll)))
     res = calibrate_from_lines(manhattan_image(cam, seed=1, yaw_deg=yaw))

@@ -14,16 +14,25 @@ def bins():
 
 def _targets(bins, n, seed=0):
     rng = np.random.default_rng(seed)
-    values = {"psi": rng.uniform(-0.3, 0.3, n), "rho": rng.uniform(-1, 1, n),
-              "vfov": rng.uniform(0.5, 1.3, n)}
-    return {k: torch.from_numpy(bins[k].encode(v, 1.0).astype(np.float32))
-            for k, v in values.items()}
+    values = {
+        "psi": rng.uniform(-0.3, 0.3, n),
+        "rho": rng.uniform(-1, 1, n),
+        "vfov": rng.uniform(0.5, 1.3, n),
+    }
+    return {
+        k: torch.from_numpy(bins[k].encode(v, 1.0).astype(np.float32)) for k, v in values.items()
+    }
 
 
-@pytest.mark.parametrize("backbone, head", [("efficientnet-lite0", "pool"),
-                                            ("efficientnet-lite0", "spatial"),
-                                            ("efficientnet-lite2", "spatial"),
-                                            ("densenet121", "pool")])
+@pytest.mark.parametrize(
+    "backbone, head",
+    [
+        ("efficientnet-lite0", "pool"),
+        ("efficientnet-lite0", "spatial"),
+        ("efficientnet-lite2", "spatial"),
+        ("densenet121", "pool"),
+    ],
+)
 def test_forward_backward_and_loss_decreases(bins, backbone, head):
     torch.manual_seed(0)
     model = CalibrationNet(backbone, pretrained=False, dropout=0.0, head=head)

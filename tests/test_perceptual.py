@@ -30,13 +30,21 @@ def test_knn_reproduces_hand_built_study_records():
     """Clusters of records with known shares: the measure returns each cluster's sensitivity."""
     rng = np.random.default_rng(1)
     records = []
-    clusters = [((50, 0, 0), (50, 0, 10), 1.0), ((50, 0, 0), (50, 0, 1), 0.5),
-                ((70, 10, 5), (40, 10, 5), 0.75)]
+    clusters = [
+        ((50, 0, 0), (50, 0, 10), 1.0),
+        ((50, 0, 0), (50, 0, 1), 0.5),
+        ((70, 10, 5), (40, 10, 5), 0.75),
+    ]
     for truth, est, share in clusters:
         for _ in range(20):
             jitter = rng.normal(0, 0.05, 3)
-            records.append({"truth": list(np.add(truth, jitter)),
-                            "estimate": list(np.add(est, jitter)), "share": share})
+            records.append(
+                {
+                    "truth": list(np.add(truth, jitter)),
+                    "estimate": list(np.add(est, jitter)),
+                    "share": share,
+                }
+            )
     m = fit_measure(records)
     for truth, est, share in clusters:
         assert perceptual_sensitivity(truth, est, m) == pytest.approx((share - 0.5) * 200)

@@ -29,8 +29,14 @@ def test_readme_main_job_runs(tmp_path):
     args = shlex.split(_commands()[1])
     exe = Path(sys.executable).with_name("photocal")
     cmd = [str(exe) if exe.exists() else "photocal"] + args[1:]
-    out = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300,
-                         env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    out = subprocess.run(
+        cmd,
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "PYTHONWARNINGS": "ignore"},
+    )
     assert out.returncode == 0, out.stderr
     assert "example.jpg" in out.stdout and "vfov" in out.stdout
     overlay = tmp_path / "overlays" / "example.jpg"

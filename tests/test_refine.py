@@ -116,8 +116,10 @@ def test_fixed_parameters_stay_and_improve_the_rest():
 def test_without_lines_the_network_stands():
     rng = np.random.default_rng(0)
     belief, start = coarse(2, 3, 50, sd=(1, 2, 5))
-    for img in (np.full((480, 640, 3), 128, np.uint8),
-                rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)):
+    for img in (
+        np.full((480, 640, 3), 128, np.uint8),
+        rng.integers(0, 255, (480, 640, 3), dtype=np.uint8),
+    ):
         r = refine_camera(img, belief, *start)
         assert not r.refined and r.model == "network" and r.inliers == 0 and r.reason
         assert (r.roll, r.pitch, r.vfov) == pytest.approx(tuple(start))

@@ -99,8 +99,7 @@ def test_camera_presets_for_todays_photos():
     # half of 30/80 of the wide part, and the few percent Table 1 has there
     assert 0.17 < (np.degrees(mix["vfov"]) > 70).mean() < 0.23
     # A wide field of view with Table 1's horizon (the wide validation crops).
-    flat = sample_cameras(N, np.random.default_rng(10),
-                          replace(CAMERAS["wide"], wide_angles=False))
+    flat = sample_cameras(N, np.random.default_rng(10), replace(CAMERAS["wide"], wide_angles=False))
     assert np.quantile(np.abs(np.degrees(flat["roll"])), 0.5) < 5
     level = sample_cameras(N, np.random.default_rng(11), CAMERAS["mix-level"])
     assert 0.17 < (np.degrees(level["vfov"]) > 70).mean() < 0.23

@@ -10,16 +10,27 @@ from photocal.train import resolve_config, train
 @pytest.fixture(scope="module")
 def tiny_dataset(pano_folder, tmp_path_factory):
     out = tmp_path_factory.mktemp("ds")
-    cfg = BuildConfig(seed=1, crops_per_panorama={"train": 6, "val": 4, "test": 2},
-                      val_scenes=1, test_scenes=1, shard_size=10)
+    cfg = BuildConfig(
+        seed=1,
+        crops_per_panorama={"train": 6, "val": 4, "test": 2},
+        val_scenes=1,
+        test_scenes=1,
+        shard_size=10,
+    )
     build_dataset(pano_folder, out, cfg, progress=False)
     return out
 
 
 def test_train_writes_a_run_and_resumes(tiny_dataset, tmp_path):
     run = tmp_path / "run"
-    overrides = ["pretrained=false", "input_size=64", "batch_size=4", "val_every=3",
-                 "checkpoint_every=2", "workers=0"]
+    overrides = [
+        "pretrained=false",
+        "input_size=64",
+        "batch_size=4",
+        "val_every=3",
+        "checkpoint_every=2",
+        "workers=0",
+    ]
     cfg = resolve_config(overrides + ["epochs=1"], data=str(tiny_dataset), out=str(run))
     best = train(cfg, progress=False)
     assert {"roll_median_deg", "pitch_median_deg", "vfov_median_deg"} <= set(best)
@@ -41,15 +52,18 @@ def test_train_writes_a_run_and_resumes(tiny_dataset, tmp_path):
     assert calib.preprocess.input_size == 64
 
 
-@pytest.mark.parametrize("override, message", [
-    ("nonsense=1", "unknown config key"),
-    ("batch_size", "key=value"),
-    ("zoom=abc", "'zoom=abc': expected a number"),
-    ("epochs=1.5", "'epochs=1.5': expected an integer"),
-    ("pretrained=1", "'pretrained=1': expected true or false"),
-    ("zoom=2", "zoom is a share of the training crops"),
-    ("field_weight=1", "needs head=spatial"),
-])
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("nonsense=1", "unknown config key"),
+        ("batch_size", "key=value"),
+        ("zoom=abc", "'zoom=abc': expected a number"),
+        ("epochs=1.5", "'epochs=1.5': expected an integer"),
+        ("pretrained=1", "'pretrained=1': expected true or false"),
+        ("zoom=2", "zoom is a share of the training crops"),
+        ("field_weight=1", "needs head=spatial"),
+    ],
+)
 def test_a_bad_override_is_named(override, message):
     with pytest.raises(ValueError, match=message):
         resolve_config([override])
@@ -62,9 +76,20 @@ def test_config_errors(tmp_path):
 
 
 def test_train_with_weight_averaging_gentler_backbone_and_zoom(tiny_dataset, tmp_path):
-    cfg = resolve_config(["pretrained=false", "input_size=64", "batch_size=4", "workers=0",
-                          "epochs=1", "ema_decay=0.9", "backbone_lr_scale=0.1", "zoom=0.5"],
-                         data=str(tiny_dataset), out=str(tmp_path / "run"))
+    cfg = resolve_config(
+        [
+            "pretrained=false",
+            "input_size=64",
+            "batch_size=4",
+            "workers=0",
+            "epochs=1",
+            "ema_decay=0.9",
+            "backbone_lr_scale=0.1",
+            "zoom=0.5",
+        ],
+        data=str(tiny_dataset),
+        out=str(tmp_path / "run"),
+    )
     best = train(cfg, progress=False)
     assert best["step"] == 6
     import torch
@@ -88,8 +113,11 @@ def test_perceptual_weights_favour_noticeable_errors():
     truth = {"vfov": math.radians(60), "pitch": 0.0, "roll": 0.0}
     # Two samples: the network is right about the first and 15 deg off in roll on the second.
     logits = {}
-    for head, values in (("psi", [0.0, math.radians(15)]), ("rho", [0.0, 0.0]),
-                         ("vfov", [math.radians(60)] * 2)):
+    for head, values in (
+        ("psi", [0.0, math.radians(15)]),
+        ("rho", [0.0, 0.0]),
+        ("vfov", [math.radians(60)] * 2),
+    ):
         logits[head] = torch.log(torch.as_tensor(bins[head].encode(np.array(values))) + 1e-9)
     w = perceptual_weights(logits, [truth, truth], bins, strength=3.0)
     assert w[0] < 1.2 and w[1] > 3.0
@@ -99,26 +127,43 @@ def test_fine_tune_from_a_checkpoint_with_perceptual_weights(tiny_dataset, tmp_p
     first = tmp_path / "a"
     base = ["pretrained=false", "input_size=64", "batch_size=4", "workers=0", "epochs=1"]
     train(resolve_config(base, data=str(tiny_dataset), out=str(first)), progress=False)
-    cfg = resolve_config(base + [f"init={first / 'best.safetensors'}", "perceptual_weight=2"],
-                         data=str(tiny_dataset), out=str(tmp_path / "b"))
+    cfg = resolve_config(
+        base + [f"init={first / 'best.safetensors'}", "perceptual_weight=2"],
+        data=str(tiny_dataset),
+        out=str(tmp_path / "b"),
+    )
     best = train(cfg, progress=False)
     assert best["step"] == 6
     with pytest.raises(ValueError, match="cannot start"):
-        train(resolve_config(base + [f"init={first / 'best.safetensors'}", "head=spatial"],
-                             data=str(tiny_dataset), out=str(tmp_path / "c")), progress=False)
+        train(
+            resolve_config(
+                base + [f"init={first / 'best.safetensors'}", "head=spatial"],
+                data=str(tiny_dataset),
+                out=str(tmp_path / "c"),
+            ),
+            progress=False,
+        )
 
 
 def test_max_steps_stops_an_equal_step_comparison(tiny_dataset, tmp_path):
-    base = ["pretrained=false", "input_size=64", "batch_size=4", "workers=0", "epochs=3",
-            "val_every=2"]
+    base = [
+        "pretrained=false",
+        "input_size=64",
+        "batch_size=4",
+        "workers=0",
+        "epochs=3",
+        "val_every=2",
+    ]
     run = tmp_path / "run"
-    train(resolve_config(base + ["max_steps=4"], data=str(tiny_dataset), out=str(run)),
-          progress=False)
+    train(
+        resolve_config(base + ["max_steps=4"], data=str(tiny_dataset), out=str(run)), progress=False
+    )
     steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert steps == [2, 4]  # validated at the last step, then stopped mid-epoch
     # Rerunning with the same limit does nothing more.
-    train(resolve_config(base + ["max_steps=4"], data=str(tiny_dataset), out=str(run)),
-          progress=False)
+    train(
+        resolve_config(base + ["max_steps=4"], data=str(tiny_dataset), out=str(run)), progress=False
+    )
     assert len((run / "metrics.jsonl").read_text().splitlines()) == 2
 
 
@@ -127,8 +172,9 @@ def test_zoom_narrows_the_labelled_view_of_some_training_crops(tiny_dataset):
     from photocal.preprocess import Preprocess
 
     def labels(zoom):
-        stream = ShardStream(tiny_dataset, "train", Preprocess(input_size=64), augment=True,
-                             shuffle=False, zoom=zoom)
+        stream = ShardStream(
+            tiny_dataset, "train", Preprocess(input_size=64), augment=True, shuffle=False, zoom=zoom
+        )
         return [label for _, label in stream]
 
     plain, zoomed = labels(0.0), labels(1.0)
@@ -145,8 +191,15 @@ def test_field_targets_follow_each_crop_through_flips_and_zoom(tiny_dataset):
     from photocal.data.dataset import ShardStream, field_targets
     from photocal.preprocess import Preprocess
 
-    stream = ShardStream(tiny_dataset, "train", Preprocess(input_size=64), augment=True,
-                         shuffle=False, zoom=0.5, field=True)
+    stream = ShardStream(
+        tiny_dataset,
+        "train",
+        Preprocess(input_size=64),
+        augment=True,
+        shuffle=False,
+        zoom=0.5,
+        field=True,
+    )
     samples = [label for _, label in stream]
     assert len(samples) >= 12 and any(x["roll"] < 0 for x in samples)
     for x in samples:
@@ -155,8 +208,7 @@ def test_field_targets_follow_each_crop_through_flips_and_zoom(tiny_dataset):
         # The middle cell is the image centre (to letterbox rounding): latitude = pitch, and
         # up is perpendicular to the horizon of the (possibly mirrored) roll.
         assert lat[1, 1] == pytest.approx(x["pitch"], abs=0.02)
-        assert up[:, 1, 1] == pytest.approx([-math.sin(x["roll"]), -math.cos(x["roll"])],
-                                            abs=0.02)
+        assert up[:, 1, 1] == pytest.approx([-math.sin(x["roll"]), -math.cos(x["roll"])], abs=0.02)
         if abs(x["roll"]) < 0.5:
             assert lat[0, 1] > lat[1, 1] > lat[2, 1]  # rows go down the image
     x = samples[0]
@@ -167,9 +219,19 @@ def test_field_targets_follow_each_crop_through_flips_and_zoom(tiny_dataset):
 
 def test_train_with_the_perspective_field_as_an_auxiliary_loss(tiny_dataset, tmp_path):
     run = tmp_path / "run"
-    cfg = resolve_config(["pretrained=false", "input_size=64", "batch_size=4", "workers=0",
-                          "epochs=1", "head=spatial", "field_weight=2"],
-                         data=str(tiny_dataset), out=str(run))
+    cfg = resolve_config(
+        [
+            "pretrained=false",
+            "input_size=64",
+            "batch_size=4",
+            "workers=0",
+            "epochs=1",
+            "head=spatial",
+            "field_weight=2",
+        ],
+        data=str(tiny_dataset),
+        out=str(run),
+    )
     train(cfg, progress=False)
     import torch
 

@@ -8,8 +8,14 @@
 
 from .camera import Camera, focal_to_vfov, vfov_to_focal
 
-__all__ = ["Calibrator", "CameraEstimate", "Camera", "focal_to_vfov", "vfov_to_focal",
-           "__version__"]
+__all__ = [
+    "Calibrator",
+    "CameraEstimate",
+    "Camera",
+    "focal_to_vfov",
+    "vfov_to_focal",
+    "__version__",
+]
 __version__ = "0.1.0"
 
 

@@ -25,8 +25,11 @@ def expand_inputs(paths: list[str]) -> tuple[list[Path], list[tuple[str, str]]]:
     for raw in paths:
         p = Path(raw)
         if p.is_dir():
-            found = sorted(q for q in p.rglob("*") if q.is_file()
-                           and q.suffix.lower() in IMAGE_SUFFIXES and not q.name.startswith("."))
+            found = sorted(
+                q
+                for q in p.rglob("*")
+                if q.is_file() and q.suffix.lower() in IMAGE_SUFFIXES and not q.name.startswith(".")
+            )
             if not found:
                 errors.append((raw, f"{raw}: no images found in this folder"))
             files += found
@@ -47,11 +50,13 @@ def _fmt(v, digits=1) -> str:
 
 
 def _table_row(d: dict) -> str:
-    return (f"{d['path']}  {d['width']}x{d['height']}  vfov {_fmt(d['vfov_deg'])}"
-            f"±{_fmt(d['vfov_std_deg'])}°  pitch {_fmt(d['pitch_deg'])}"
-            f"±{_fmt(d['pitch_std_deg'])}°  roll {_fmt(d['roll_deg'])}±{_fmt(d['roll_std_deg'])}°"
-            f"  focal {_fmt(d['focal_px'], 0)} px  horizon {_fmt(d['horizon_offset'], 3)} h"
-            + "".join(f"  ({w})" for w in d["warnings"] if w.startswith("field of view uncertain")))
+    return (
+        f"{d['path']}  {d['width']}x{d['height']}  vfov {_fmt(d['vfov_deg'])}"
+        f"±{_fmt(d['vfov_std_deg'])}°  pitch {_fmt(d['pitch_deg'])}"
+        f"±{_fmt(d['pitch_std_deg'])}°  roll {_fmt(d['roll_deg'])}±{_fmt(d['roll_std_deg'])}°"
+        f"  focal {_fmt(d['focal_px'], 0)} px  horizon {_fmt(d['horizon_offset'], 3)} h"
+        + "".join(f"  ({w})" for w in d["warnings"] if w.startswith("field of view uncertain"))
+    )
 
 
 def _cmd_calibrate(args) -> int:
@@ -65,15 +70,21 @@ def _cmd_calibrate(args) -> int:
         torch.set_num_threads(args.threads)
     for name in ("vfov_deg", "focal_px"):
         v = getattr(args, name)
-        if v is not None and not (v > 0 and math.isfinite(v)) or (
-                name == "vfov_deg" and v is not None and v >= 180):
+        if (
+            v is not None
+            and not (v > 0 and math.isfinite(v))
+            or (name == "vfov_deg" and v is not None and v >= 180)
+        ):
             print(f"photocal: error: --{name.replace('_', '-')} {v} is impossible", file=sys.stderr)
             return 2
     for name in ("roll_deg", "pitch_deg"):
         v = getattr(args, name)
         if v is not None and not (math.isfinite(v) and abs(v) < 90):
-            print(f"photocal: error: --{name.replace('_', '-')} {v} is impossible (it must lie "
-                  "strictly between -90 and 90)", file=sys.stderr)
+            print(
+                f"photocal: error: --{name.replace('_', '-')} {v} is impossible (it must lie "
+                "strictly between -90 and 90)",
+                file=sys.stderr,
+            )
             return 2
     paths = list(args.paths)
     if args.example:
@@ -81,8 +92,10 @@ def _cmd_calibrate(args) -> int:
 
         paths.insert(0, str(example_photo_path()))
     if not paths:
-        print("photocal calibrate: error: give images, folders or globs (or --example)",
-              file=sys.stderr)
+        print(
+            "photocal calibrate: error: give images, folders or globs (or --example)",
+            file=sys.stderr,
+        )
         return 2
     files, errors = expand_inputs(paths)
     failed = 0
@@ -98,8 +111,10 @@ def _cmd_calibrate(args) -> int:
         if done:
             before = len(files)
             files = [f for f in files if str(f) not in done]
-            print(f"photocal: {before - len(files)} inputs already in {args.output}, skipped",
-                  file=sys.stderr)
+            print(
+                f"photocal: {before - len(files)} inputs already in {args.output}, skipped",
+                file=sys.stderr,
+            )
         Path(args.output).parent.mkdir(parents=True, exist_ok=True)
         record = open(args.output, "a")  # noqa: SIM115 - closed below
     if not files:
@@ -112,16 +127,27 @@ def _cmd_calibrate(args) -> int:
 
     def run(path: Path):
         try:
-            est = calib.calibrate(path, use_exif=not args.no_exif, vfov=vfov,
-                                  focal_px=args.focal_px, roll=roll, pitch=pitch)
+            est = calib.calibrate(
+                path,
+                use_exif=not args.no_exif,
+                vfov=vfov,
+                focal_px=args.focal_px,
+                roll=roll,
+                pitch=pitch,
+            )
             if overlay_dir is not None:
                 write_overlay(path, est, overlay_dir / (path.stem + ".jpg"))
             return est.to_json(), None
         except (ValueError, OSError) as exc:
             return None, str(exc)
 
-    bar = tqdm(total=len(files), desc="calibrating", unit="img", file=sys.stderr,
-               disable=args.quiet or len(files) < 2)
+    bar = tqdm(
+        total=len(files),
+        desc="calibrating",
+        unit="img",
+        file=sys.stderr,
+        disable=args.quiet or len(files) < 2,
+    )
     # Decoding runs in threads (PIL releases the GIL); the network batches one image at a time.
     with ThreadPoolExecutor(max_workers=max(1, args.threads or 2)) as pool:
         for path, (result, error) in zip(files, pool.map(run, files)):
@@ -164,28 +190,42 @@ def _finished_paths(path: Path) -> set[str]:
 
 
 def add_calibrate_parser(sub) -> None:
-    c = sub.add_parser("calibrate", help="estimate field of view, pitch, roll and horizon",
-                       description="Estimate each photo's vertical field of view, pitch, roll "
-                                   "and horizon line.")
+    c = sub.add_parser(
+        "calibrate",
+        help="estimate field of view, pitch, roll and horizon",
+        description="Estimate each photo's vertical field of view, pitch, roll and horizon line.",
+    )
     c.add_argument("paths", nargs="*", metavar="PATH", help="images, folders or glob patterns")
-    c.add_argument("--example", action="store_true",
-                   help="also calibrate the bundled example photo")
+    c.add_argument(
+        "--example", action="store_true", help="also calibrate the bundled example photo"
+    )
     c.add_argument("--json", action="store_true", help="JSON Lines on stdout")
     c.add_argument("--overlay", metavar="DIR", help="write each image with its horizon drawn")
-    c.add_argument("-o", "--output", metavar="FILE.jsonl",
-                   help="also append JSON Lines to FILE; a rerun skips inputs already done")
+    c.add_argument(
+        "-o",
+        "--output",
+        metavar="FILE.jsonl",
+        help="also append JSON Lines to FILE; a rerun skips inputs already done",
+    )
     c.add_argument("--model", help="a .safetensors checkpoint (default: the shipped model)")
-    c.add_argument("--no-exif", action="store_true",
-                   help="ignore the EXIF focal length (by default it is the field of view's "
-                        "prior, sigma 2 %%, where the file's dimensions are consistent with it)")
-    c.add_argument("--use-exif", action="store_true",
-                   help="the default, kept for old scripts (no effect)")
+    c.add_argument(
+        "--no-exif",
+        action="store_true",
+        help="ignore the EXIF focal length (by default it is the field of view's "
+        "prior, sigma 2 %%, where the file's dimensions are consistent with it)",
+    )
+    c.add_argument(
+        "--use-exif", action="store_true", help="the default, kept for old scripts (no effect)"
+    )
     c.add_argument("--vfov-deg", type=float, help="known vertical field of view (degrees)")
     c.add_argument("--focal-px", type=float, help="known focal length in pixels")
     c.add_argument("--roll-deg", type=float, help="known roll (e.g. from the phone's gravity)")
     c.add_argument("--pitch-deg", type=float, help="known pitch (e.g. from the phone's gravity)")
-    c.add_argument("--no-refine", action="store_true",
-                   help="the network alone (no fitting to the image's lines)")
+    c.add_argument(
+        "--no-refine",
+        action="store_true",
+        help="the network alone (no fitting to the image's lines)",
+    )
     c.add_argument("--threads", type=int, default=0, help="CPU threads (default: all)")
     c.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=_cmd_calibrate)

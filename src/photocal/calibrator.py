@@ -108,8 +108,9 @@ class CameraEstimate:
         """``((0, v_left), (width, v_right))`` in pixels, or None."""
         if self.pitch is None or abs(math.cos(self.roll)) < 1e-6:
             return None
-        (x0, y0), (x1, y1) = horizon_endpoints(self.pitch, self.roll, self.focal_px, self.width,
-                                               self.height)
+        (x0, y0), (x1, y1) = horizon_endpoints(
+            self.pitch, self.roll, self.focal_px, self.width, self.height
+        )
         return (float(x0), float(y0)), (float(x1), float(y1))
 
     def to_json(self) -> dict:
@@ -132,7 +133,8 @@ class CameraEstimate:
             "K": k,
             "R": None if cam is None else np.round(cam.R, 6).tolist(),
             "vfov_std_deg": round(math.degrees(self.vfov_std), 4),
-            "pitch_std_deg": None if self.pitch_std is None
+            "pitch_std_deg": None
+            if self.pitch_std is None
             else round(math.degrees(self.pitch_std), 4),
             "roll_std_deg": round(math.degrees(self.roll_std), 4),
             "vfov_source": self.vfov_source,
@@ -153,8 +155,16 @@ def _gaussian_on_bins(bins: Bins, mean: float, sigma: float) -> np.ndarray:
 class Calibrator:
     """Loads a checkpoint and estimates cameras from images."""
 
-    def __init__(self, model, bins: dict[str, Bins], preprocess, info: dict | None = None,
-                 device: str | torch.device = "cpu", flip_tta: bool = True, refine: bool = True):
+    def __init__(
+        self,
+        model,
+        bins: dict[str, Bins],
+        preprocess,
+        info: dict | None = None,
+        device: str | torch.device = "cpu",
+        flip_tta: bool = True,
+        refine: bool = True,
+    ):
         self.model, self.bins, self.preprocess = model, bins, preprocess
         self.info, self.device, self.flip_tta = info or {}, torch.device(device), flip_tta
         self.refine = refine
@@ -165,15 +175,21 @@ class Calibrator:
         # refinement (same benchmark; a checkpoint with one kind uses it for both).
         self.std_floor = (info or {}).get("uncertainty_floor_deg", {})
         # A calibrated pitch sigma above this (radians) earns the "low confidence" warning.
-        self.low_confidence_pitch_std = math.radians(float((info or {}).get(
-            "low_confidence_pitch_std_deg", LOW_CONFIDENCE_PITCH_STD_DEG)))
+        self.low_confidence_pitch_std = math.radians(
+            float((info or {}).get("low_confidence_pitch_std_deg", LOW_CONFIDENCE_PITCH_STD_DEG))
+        )
         psi = bins["psi"].edges
         if flip_tta and not np.allclose(psi, -psi[::-1]):
             raise ValueError("mirror averaging needs slope bins symmetric about zero")
 
     @classmethod
-    def load(cls, path: str | Path | None = None, device: str = "cpu",
-             flip_tta: bool = True, refine: bool = True) -> Calibrator:
+    def load(
+        cls,
+        path: str | Path | None = None,
+        device: str = "cpu",
+        flip_tta: bool = True,
+        refine: bool = True,
+    ) -> Calibrator:
         """The shipped default model, or a ``.safetensors`` checkpoint from ``photocal train``.
 
         ``refine`` (default) fits the estimate to the image's lines where it has enough of them
@@ -188,8 +204,9 @@ class Calibrator:
         """-> (uint8 image, original width, height, EXIF vfov or None, path or None, warnings)."""
         if isinstance(image, np.ndarray):
             if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-                raise ValueError(f"expected an (H, W, 3) uint8 RGB array, got {image.shape} "
-                                 f"{image.dtype}")
+                raise ValueError(
+                    f"expected an (H, W, 3) uint8 RGB array, got {image.shape} {image.dtype}"
+                )
             return image, image.shape[1], image.shape[0], None, None, []
         if hasattr(image, "convert") and hasattr(image, "size"):  # a PIL image
             arr = np.asarray(image.convert("RGB"))
@@ -219,13 +236,21 @@ class Calibrator:
         probs = {k: torch.softmax(logits[k].float(), -1).cpu().numpy() for k in HEADS}
         if self.flip_tta:
             n = len(images)
-            probs = {k: 0.5 * (p[:n] + (p[n:, ::-1] if k == "psi" else p[n:]))
-                     for k, p in probs.items()}
+            probs = {
+                k: 0.5 * (p[:n] + (p[n:, ::-1] if k == "psi" else p[n:])) for k, p in probs.items()
+            }
         return probs
 
-    def calibrate(self, image, use_exif: bool = True, vfov: float | None = None,
-                  focal_px: float | None = None, roll: float | None = None,
-                  pitch: float | None = None, refine: bool | None = None) -> CameraEstimate:
+    def calibrate(
+        self,
+        image,
+        use_exif: bool = True,
+        vfov: float | None = None,
+        focal_px: float | None = None,
+        roll: float | None = None,
+        pitch: float | None = None,
+        refine: bool | None = None,
+    ) -> CameraEstimate:
         """One image (path, PIL image or uint8 RGB array) -> :class:`CameraEstimate`.
 
         ``use_exif`` (default) takes the focal length from the photo's EXIF as a prior (sigma
@@ -236,13 +261,26 @@ class Calibrator:
         e.g. gravity from a phone's IMU) fix those. What is fixed constrains the rest through
         the line refinement. ``refine`` overrides the calibrator's setting for this call.
         """
-        return self.calibrate_batch([image], use_exif=use_exif, vfov=vfov, focal_px=focal_px,
-                                    roll=roll, pitch=pitch, refine=refine)[0]
+        return self.calibrate_batch(
+            [image],
+            use_exif=use_exif,
+            vfov=vfov,
+            focal_px=focal_px,
+            roll=roll,
+            pitch=pitch,
+            refine=refine,
+        )[0]
 
-    def calibrate_batch(self, images: Iterable, use_exif: bool = True,
-                        vfov: float | None = None, focal_px: float | None = None,
-                        roll: float | None = None, pitch: float | None = None,
-                        refine: bool | None = None) -> list[CameraEstimate]:
+    def calibrate_batch(
+        self,
+        images: Iterable,
+        use_exif: bool = True,
+        vfov: float | None = None,
+        focal_px: float | None = None,
+        roll: float | None = None,
+        pitch: float | None = None,
+        refine: bool | None = None,
+    ) -> list[CameraEstimate]:
         refine = self.refine if refine is None else refine
         for name, value in (("roll", roll), ("pitch", pitch)):
             if value is not None and not (math.isfinite(value) and abs(value) < math.pi / 2):
@@ -253,7 +291,7 @@ class Calibrator:
         probs = self.predict_distributions([x[0] for x in loaded])
         out = []
         for i, (arr, w, h, exif_v, path, notes) in enumerate(loaded):
-            p = {k: v[i:i + 1] for k, v in probs.items()}
+            p = {k: v[i : i + 1] for k, v in probs.items()}
             prior, prior_std, source = None, 0.0, "network"
             if focal_px is not None:
                 prior, source = 2 * math.atan(h / (2 * focal_px)), "given"
@@ -264,17 +302,25 @@ class Calibrator:
                 prior, prior_std, source = exif_v, EXIF_FOCAL_REL_STD * math.sin(exif_v), "exif"
                 net = self._estimate(p, w, h, None, "network", path, [])
                 if abs(net.vfov - exif_v) > 3 * net.vfov_std:
-                    notes = [*notes, f"the EXIF field of view ({math.degrees(exif_v):.1f}°) is "
-                             f"beyond 3σ of what the photo shows ({net.vfov_deg:.0f}° ± "
-                             f"{math.degrees(net.vfov_std):.0f}°): the photo may be cropped"]
+                    notes = [
+                        *notes,
+                        f"the EXIF field of view ({math.degrees(exif_v):.1f}°) is "
+                        f"beyond 3σ of what the photo shows ({net.vfov_deg:.0f}° ± "
+                        f"{math.degrees(net.vfov_std):.0f}°): the photo may be cropped",
+                    ]
             est = self._estimate(p, w, h, prior, source, path, notes, prior_std)
             if roll is not None:
                 est.roll, est.roll_std = float(roll), 0.0
             if pitch is not None:
                 est.pitch, est.pitch_std = float(pitch), 0.0
             if refine and est.pitch is not None:
-                self._refine(est, arr, fixed_vfov=source == "given",
-                             fixed_roll=roll is not None, fixed_pitch=pitch is not None)
+                self._refine(
+                    est,
+                    arr,
+                    fixed_vfov=source == "given",
+                    fixed_roll=roll is not None,
+                    fixed_pitch=pitch is not None,
+                )
             if math.degrees(est.vfov_std) > UNCERTAIN_VFOV_DEG:
                 est.warnings.append(f"field of view uncertain: ±{math.degrees(est.vfov_std):.0f}°")
             out.append(est)
@@ -287,15 +333,29 @@ class Calibrator:
             if sd is not None:
                 setattr(est, f"{k}_std", sd * scale.get(k, 1.0))
 
-    def _refine(self, est: CameraEstimate, image: np.ndarray, fixed_vfov: bool,
-                fixed_roll: bool, fixed_pitch: bool) -> None:
+    def _refine(
+        self,
+        est: CameraEstimate,
+        image: np.ndarray,
+        fixed_vfov: bool,
+        fixed_roll: bool,
+        fixed_pitch: bool,
+    ) -> None:
         from .refine import Belief, refine_camera
 
         belief = Belief.from_distributions(est.distributions, self.bins)
         if est.vfov_source == "exif":
             belief = belief.with_vfov(est.vfov, est.vfov_std)
-        r = refine_camera(image, belief, est.roll, est.pitch, est.vfov, fix_vfov=fixed_vfov,
-                          fix_roll=fixed_roll, fix_pitch=fixed_pitch)
+        r = refine_camera(
+            image,
+            belief,
+            est.roll,
+            est.pitch,
+            est.vfov,
+            fix_vfov=fixed_vfov,
+            fix_roll=fixed_roll,
+            fix_pitch=fixed_pitch,
+        )
         est.fusion = {"model": r.model, "inliers": r.inliers}
         if not r.refined:
             return
@@ -313,8 +373,9 @@ class Calibrator:
         if r.focal_from_lines and est.vfov_source == "network":
             est.vfov_source = "lines"
 
-    def _estimate(self, probs, w, h, prior, source, path, notes,
-                  prior_std: float = 0.0) -> CameraEstimate:
+    def _estimate(
+        self, probs, w, h, prior, source, path, notes, prior_std: float = 0.0
+    ) -> CameraEstimate:
         warnings = list(notes)
         if prior is not None:
             if not 0 < prior < math.pi:
@@ -327,28 +388,44 @@ class Calibrator:
         pitch = float(rho_to_pitch(d["rho"][0], vfov))
         if bool(d["rho_saturated"][0]):
             side = "up" if d["rho"][0] < 0 else "down"
-            warnings.append(f"the horizon lies far outside the image (camera pointing far {side}):"
-                            " pitch cannot be estimated from the horizon")
+            warnings.append(
+                f"the horizon lies far outside the image (camera pointing far {side}):"
+                " pitch cannot be estimated from the horizon"
+            )
             pitch, pitch_std = None, None
         if vfov > WIDE_VFOV:
-            warnings.append("very wide field of view: the lens may be strongly distorted "
-                            "(fisheye), where the pinhole model does not hold")
+            warnings.append(
+                "very wide field of view: the lens may be strongly distorted "
+                "(fisheye), where the pinhole model does not hold"
+            )
         aspect = w / h
         if not 1 / 2.4 <= aspect <= 2.4:
-            warnings.append(f"unusual aspect ratio {aspect:.2f}: the photo looks cropped or "
-                            "stitched, so its principal point may not be at the centre")
+            warnings.append(
+                f"unusual aspect ratio {aspect:.2f}: the photo looks cropped or "
+                "stitched, so its principal point may not be at the centre"
+            )
         est = CameraEstimate(
-            width=w, height=h, vfov=vfov, pitch=pitch, roll=float(d["roll"][0]),
+            width=w,
+            height=h,
+            vfov=vfov,
+            pitch=pitch,
+            roll=float(d["roll"][0]),
             vfov_std=prior_std if prior is not None else float(d["vfov_std"][0]),
-            pitch_std=pitch_std, roll_std=float(d["roll_std"][0]), rho=float(d["rho"][0]),
-            warnings=warnings, distributions={k: v[0] for k, v in probs.items()}, path=path,
-            vfov_source=source)
+            pitch_std=pitch_std,
+            roll_std=float(d["roll_std"][0]),
+            rho=float(d["rho"][0]),
+            warnings=warnings,
+            distributions={k: v[0] for k, v in probs.items()},
+            path=path,
+            vfov_source=source,
+        )
         self._scale_std(est, "network")
         if prior is not None:  # given or EXIF: its own sigma, not the network's
             est.vfov_std = prior_std
         if est.pitch_std is not None and est.pitch_std > self.low_confidence_pitch_std:
-            warnings.append(f"low confidence in pitch (±{math.degrees(est.pitch_std):.0f}°): the "
-                            "camera may point far up or down, beyond what the horizon model can "
-                            "express")
+            warnings.append(
+                f"low confidence in pitch (±{math.degrees(est.pitch_std):.0f}°): the "
+                "camera may point far up or down, beyond what the horizon model can "
+                "express"
+            )
         return est
-

@@ -269,8 +269,9 @@ class Camera:
 
     def world_to_pixels(self, directions: np.ndarray) -> np.ndarray:
         """World directions ``(*, 3)`` to pixels ``(*, 2)``."""
-        return project(np.asarray(directions, float) @ self.R.T, self.focal_px, self.width,
-                       self.height)
+        return project(
+            np.asarray(directions, float) @ self.R.T, self.focal_px, self.width, self.height
+        )
 
     def pixels_to_world(self, pixels: np.ndarray) -> np.ndarray:
         """Pixels ``(*, 2)`` to unit world directions ``(*, 3)``."""

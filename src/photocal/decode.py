@@ -24,15 +24,19 @@ from .camera import rho_to_pitch
 __all__ = ["decode_distributions"]
 
 
-def decode_distributions(probs: dict[str, np.ndarray], bins: dict[str, Bins],
-                         samples: int = 256, seed: int = 0) -> dict[str, np.ndarray]:
+def decode_distributions(
+    probs: dict[str, np.ndarray], bins: dict[str, Bins], samples: int = 256, seed: int = 0
+) -> dict[str, np.ndarray]:
     """``probs[head]`` ``(B, n)`` -> arrays ``(B,)``: ``roll``, ``pitch``, ``vfov``, ``rho``,
     their ``*_std``, and ``rho_saturated`` (most mass in an outermost rho bin)."""
     psi, rho, vfov = (np.asarray(probs[k], dtype=np.float64) for k in ("psi", "rho", "vfov"))
     out = {
-        "roll": bins["psi"].quantile(psi, 0.5), "roll_std": bins["psi"].std(psi),
-        "rho": bins["rho"].expectation(rho), "rho_std": bins["rho"].std(rho),
-        "vfov": bins["vfov"].expectation(vfov), "vfov_std": bins["vfov"].std(vfov),
+        "roll": bins["psi"].quantile(psi, 0.5),
+        "roll_std": bins["psi"].std(psi),
+        "rho": bins["rho"].expectation(rho),
+        "rho_std": bins["rho"].std(rho),
+        "vfov": bins["vfov"].expectation(vfov),
+        "vfov_std": bins["vfov"].std(vfov),
     }
     out["pitch"] = rho_to_pitch(out["rho"], out["vfov"])
     # Pitch spread: sample rho and vfov bin centres from their distributions.

@@ -18,8 +18,7 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["exif_vfov", "exif_crop_warning", "exif_prior", "EXIF_FOCAL_REL_STD",
-           "ASPECT_TOLERANCE"]
+__all__ = ["exif_vfov", "exif_crop_warning", "exif_prior", "EXIF_FOCAL_REL_STD", "ASPECT_TOLERANCE"]
 
 EXIF_FOCAL_REL_STD = 0.02  # the EXIF focal length as a prior: sigma 2 % of it
 ASPECT_TOLERANCE = 0.01  # EXIF and file dimensions agree if their aspects differ by at most this
@@ -78,9 +77,11 @@ def exif_crop_warning(exif: dict | None, width: int, height: int) -> str | None:
         return None
     dims = _orig_dims(exif, width, height)
     if dims and abs(dims[0] / dims[1] - width / height) > ASPECT_TOLERANCE * (width / height):
-        return (f"the photo ({width}x{height}) has another shape than the original recorded in "
-                f"its EXIF ({int(dims[0])}x{int(dims[1])}): it looks cropped, so its principal "
-                "point may be off-centre")
+        return (
+            f"the photo ({width}x{height}) has another shape than the original recorded in "
+            f"its EXIF ({int(dims[0])}x{int(dims[1])}): it looks cropped, so its principal "
+            "point may be off-centre"
+        )
     return None
 
 
@@ -95,6 +96,8 @@ def exif_prior(exif: dict | None, width: int, height: int) -> tuple[float | None
     if crop:
         return None, crop + "; its EXIF focal length is not used"
     if _orig_dims(exif, width, height) is None:
-        return None, ("EXIF focal length not used: the file records no pixel dimensions to check "
-                      "it against (it may be cropped or resized)")
+        return None, (
+            "EXIF focal length not used: the file records no pixel dimensions to check "
+            "it against (it may be cropped or resized)"
+        )
     return vfov, None

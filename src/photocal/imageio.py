@@ -8,12 +8,27 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageOps
 
-__all__ = ["read_rgb", "open_photo", "write_image", "check_image_file", "image_size", "MAX_PIXELS",
-           "IMAGE_SUFFIXES"]
+__all__ = [
+    "read_rgb",
+    "open_photo",
+    "write_image",
+    "check_image_file",
+    "image_size",
+    "MAX_PIXELS",
+    "IMAGE_SUFFIXES",
+]
 
 MAX_PIXELS = 400_000_000
 IMAGE_SUFFIXES = {
-    ".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp", ".heic", ".heif",
+    ".jpg",
+    ".jpeg",
+    ".png",
+    ".tif",
+    ".tiff",
+    ".bmp",
+    ".webp",
+    ".heic",
+    ".heif",
 }
 
 _heif_registered = False
@@ -76,7 +91,8 @@ def open_photo(path: str | Path, draft_height: int | None = None, with_exif: boo
         raise
     except (Image.DecompressionBombError, Image.DecompressionBombWarning):
         raise ValueError(
-            f"{path}: image too large (over {MAX_PIXELS // 1_000_000} megapixels)") from None
+            f"{path}: image too large (over {MAX_PIXELS // 1_000_000} megapixels)"
+        ) from None
     except OSError as exc:
         msg = str(exc)
         if "truncated" in msg.lower():

@@ -26,8 +26,9 @@ __all__ = ["detect_segments", "LineCalibration", "calibrate_from_lines", "fit_va
 MAX_SIDE = 1024  # LSD runs on at most this long side; angles do not change with the scale
 
 
-def detect_segments(image: np.ndarray, min_length: float = 0.03, max_segments: int = 500,
-                    max_side: int = MAX_SIDE) -> tuple[np.ndarray, float]:
+def detect_segments(
+    image: np.ndarray, min_length: float = 0.03, max_segments: int = 500, max_side: int = MAX_SIDE
+) -> tuple[np.ndarray, float]:
     """LSD segments ``(N, 4)`` as ``x1, y1, x2, y2`` in pixels of ``image``, longest first.
 
     Keeps segments at least ``min_length`` of the image diagonal long. Returns the segments and
@@ -37,8 +38,7 @@ def detect_segments(image: np.ndarray, min_length: float = 0.03, max_segments: i
     h, w = gray.shape
     scale = min(1.0, max_side / max(h, w))
     if scale < 1.0:
-        gray = cv2.resize(gray, (round(w * scale), round(h * scale)),
-                          interpolation=cv2.INTER_AREA)
+        gray = cv2.resize(gray, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA)
     found = cv2.createLineSegmentDetector(cv2.LSD_REFINE_STD).detect(gray)[0]
     if found is None:
         return np.zeros((0, 4)), scale
@@ -98,7 +98,7 @@ def _ransac_vp(seg, lines, weights, candidates, rng, iters, thresh):
     vps = vps[n > 1e-12] / n[n > 1e-12, None]
     if not len(vps):
         return None, np.zeros(len(seg), bool)
-    inl = (_residuals(vps, seg[idx]) < thresh)
+    inl = _residuals(vps, seg[idx]) < thresh
     best = int(np.argmax(inl.astype(float) @ weights[idx]))
     mask = np.zeros(len(seg), bool)
     mask[idx[inl[best]]] = True
@@ -141,10 +141,15 @@ class LineCalibration:
         return self.roll is not None and self.pitch is not None and self.vfov is not None
 
 
-def calibrate_from_lines(image: np.ndarray, seed: int = 0, min_inliers: int = 5,
-                         thresh_deg: float = 1.5, iters: int = 600,
-                         vertical_deg: float = 35.0,
-                         vfov_range_deg: tuple[float, float] = (10.0, 140.0)) -> LineCalibration:
+def calibrate_from_lines(
+    image: np.ndarray,
+    seed: int = 0,
+    min_inliers: int = 5,
+    thresh_deg: float = 1.5,
+    iters: int = 600,
+    vertical_deg: float = 35.0,
+    vfov_range_deg: tuple[float, float] = (10.0, 140.0),
+) -> LineCalibration:
     """Roll, pitch and vertical field of view of an RGB (or grey) uint8 image from its lines."""
     h, w = image.shape[:2]
     s = max(w, h) / 2.0
@@ -158,13 +163,16 @@ def calibrate_from_lines(image: np.ndarray, seed: int = 0, min_inliers: int = 5,
     rng = np.random.default_rng(seed)
     thresh = math.sin(math.radians(thresh_deg))
 
-    angle_from_vertical = np.degrees(np.arctan2(np.abs(seg[:, 2] - seg[:, 0]),
-                                                np.abs(seg[:, 3] - seg[:, 1])))
-    vz, vmask = _ransac_vp(seg, lines, length, angle_from_vertical < vertical_deg, rng, iters,
-                           thresh)
+    angle_from_vertical = np.degrees(
+        np.arctan2(np.abs(seg[:, 2] - seg[:, 0]), np.abs(seg[:, 3] - seg[:, 1]))
+    )
+    vz, vmask = _ransac_vp(
+        seg, lines, length, angle_from_vertical < vertical_deg, rng, iters, thresh
+    )
     if vz is None or vmask.sum() < min_inliers:
-        return LineCalibration(None, None, None, None, n, int(vmask.sum()),
-                               reason="no vertical vanishing point")
+        return LineCalibration(
+            None, None, None, None, n, int(vmask.sum()), reason="no vertical vanishing point"
+        )
     # Roll does not depend on the focal length: the up ray c (x, -y, f w) has c = sign(-y).
     c = 1.0 if vz[1] <= 0 else -1.0
     roll = math.atan2(-c * vz[0], -c * vz[1])
@@ -185,7 +193,7 @@ def calibrate_from_lines(image: np.ndarray, seed: int = 0, min_inliers: int = 5,
     for i in range(len(horiz)):
         for j in range(i + 1, len(horiz)):
             f2 = _focal_sq(horiz[i], horiz[j])
-            if not f_lo ** 2 <= f2 <= f_hi ** 2:
+            if not f_lo**2 <= f2 <= f_hi**2:
                 continue
             f = math.sqrt(f2)
             # Ill-conditioned when one point is near the image centre and the other near
@@ -196,7 +204,8 @@ def calibrate_from_lines(image: np.ndarray, seed: int = 0, min_inliers: int = 5,
             # Both must also be (nearly) orthogonal to the vertical direction.
             dz = _ray(vz, f)
             if max(abs(dz @ _ray(horiz[i], f)), abs(dz @ _ray(horiz[j], f))) > math.sin(
-                    math.radians(6)):
+                math.radians(6)
+            ):
                 continue
             score = supports[i] + supports[j]
             if best is None or score > best[0]:
@@ -204,13 +213,20 @@ def calibrate_from_lines(image: np.ndarray, seed: int = 0, min_inliers: int = 5,
     if best is None and abs(vz[2]) > 0.05:  # a finite vertical vp pairs with one horizontal
         for i in range(len(horiz)):
             f2 = _focal_sq(horiz[i], vz)
-            if f_lo ** 2 <= f2 <= f_hi ** 2 and (best is None or supports[i] > best[0]):
+            if f_lo**2 <= f2 <= f_hi**2 and (best is None or supports[i] > best[0]):
                 best = (supports[i], math.sqrt(f2))
     n_h = [int(x) for x in np.round(np.array(supports) / max(length.mean(), 1e-12))]
     if best is None:
-        return LineCalibration(roll, None, None, None, n, int(vmask.sum()), n_h,
-                               reason="no pair of orthogonal vanishing points for the focal "
-                                      "length")
+        return LineCalibration(
+            roll,
+            None,
+            None,
+            None,
+            n,
+            int(vmask.sum()),
+            n_h,
+            reason="no pair of orthogonal vanishing points for the focal length",
+        )
     f = best[1]
     up = _ray(vz, f)
     if up[1] < 0:

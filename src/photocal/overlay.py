@@ -26,8 +26,10 @@ def draw_estimate(image, est):
         draw.line(pts, fill=(0, 0, 0), width=2 * line)
         draw.line(pts, fill=(255, 220, 0), width=line)
     pitch = "n/a" if est.pitch is None else f"{est.pitch_deg:+.1f}"
-    text = (f"vfov {est.vfov_deg:.1f}  pitch {pitch}  roll {est.roll_deg:+.1f} deg"
-            f"  f {est.focal_px:.0f} px")
+    text = (
+        f"vfov {est.vfov_deg:.1f}  pitch {pitch}  roll {est.roll_deg:+.1f} deg"
+        f"  f {est.focal_px:.0f} px"
+    )
     try:
         font = ImageFont.load_default(size=14 * scale)
     except TypeError:  # Pillow < 10.1

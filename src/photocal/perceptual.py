@@ -30,8 +30,16 @@ import numpy as np
 
 from .camera import pitch_to_rho
 
-__all__ = ["PerceptualMeasure", "fit_measure", "reconstructed_records", "default_measure",
-           "perceptual_sensitivity", "features", "add_perceptual", "pitch_deg_for_rho_error"]
+__all__ = [
+    "PerceptualMeasure",
+    "fit_measure",
+    "reconstructed_records",
+    "default_measure",
+    "perceptual_sensitivity",
+    "features",
+    "add_perceptual",
+    "pitch_deg_for_rho_error",
+]
 
 K = 15
 SCALES = np.array([0.2, 12.0, 15.0, 0.2, 12.0, 15.0])  # pitch (image units), roll, vfov (deg)
@@ -60,8 +68,9 @@ class PerceptualMeasure:
         from scipy.spatial import cKDTree
 
         if len(self.points) < self.k:
-            raise ValueError(f"a perceptual measure needs at least {self.k} records, got "
-                             f"{len(self.points)}")
+            raise ValueError(
+                f"a perceptual measure needs at least {self.k} records, got {len(self.points)}"
+            )
         self._tree = cKDTree(self.points / SCALES)
 
     def sensitivity(self, feats: np.ndarray) -> np.ndarray:
@@ -120,20 +129,26 @@ def reconstructed_records(n: int = 40000, seed: int = 0) -> list[dict]:
     combine; a record's share choosing the truth is the expected ``0.5 + 0.5 * detection``.
     """
     t, e, share = _reconstructed_arrays(n, seed)
-    return [{"truth": a.tolist(), "estimate": b.tolist(), "share": float(s)}
-            for a, b, s in zip(t.T, e.T, share, strict=True)]
+    return [
+        {"truth": a.tolist(), "estimate": b.tolist(), "share": float(s)}
+        for a, b, s in zip(t.T, e.T, share, strict=True)
+    ]
 
 
 @lru_cache(maxsize=1)
 def default_measure() -> PerceptualMeasure:
     """The shipped measure: fitted to :func:`reconstructed_records` (not to real study data)."""
     t, e, share = _reconstructed_arrays(40000, 0)
-    return PerceptualMeasure(features(t, e), share,
-                             source="reconstructed from the paper's reported tolerances")
+    return PerceptualMeasure(
+        features(t, e), share, source="reconstructed from the paper's reported tolerances"
+    )
 
 
-def perceptual_sensitivity(ground_truth: Sequence[float], estimate: Sequence[float],
-                           measure: PerceptualMeasure | None = None):
+def perceptual_sensitivity(
+    ground_truth: Sequence[float],
+    estimate: Sequence[float],
+    measure: PerceptualMeasure | None = None,
+):
     """Sensitivity in percent for ``(vfov_deg, pitch_deg, roll_deg)`` of the truth and the
     estimate (scalars, or arrays of shape ``(3, ...)``)."""
     for name, cam in (("ground truth", ground_truth), ("estimate", estimate)):
@@ -146,24 +161,31 @@ def perceptual_sensitivity(ground_truth: Sequence[float], estimate: Sequence[flo
     return float(s) if np.ndim(s) == 0 else s
 
 
-def add_perceptual(summary: dict, records: list[dict], predictions: dict[str, list[dict]],
-                   measure: PerceptualMeasure | None = None) -> None:
+def add_perceptual(
+    summary: dict,
+    records: list[dict],
+    predictions: dict[str, list[dict]],
+    measure: PerceptualMeasure | None = None,
+) -> None:
     """Add each method's perceptual sensitivity (median, mean, share above 50 %) to an
     evaluation summary; a failed estimate counts as 100 % (it is surely noticed)."""
     truth = np.array([[r["vfov_deg"], r["pitch_deg"], r["roll_deg"]] for r in records], float)
     for name, preds in predictions.items():
-        est = np.array([[p.get("vfov_deg"), p.get("pitch_deg"), p.get("roll_deg")] for p in preds],
-                       dtype=float)
+        est = np.array(
+            [[p.get("vfov_deg"), p.get("pitch_deg"), p.get("roll_deg")] for p in preds], dtype=float
+        )
         ok = np.all(np.isfinite(est), 1)
         s = np.full(len(truth), 100.0)
         if ok.any():
-            s[ok] = (measure or default_measure()).sensitivity(
-                features(truth[ok].T, est[ok].T))
+            s[ok] = (measure or default_measure()).sensitivity(features(truth[ok].T, est[ok].T))
         summary["methods"][name]["perceptual"] = {
-            "median": float(np.median(s)), "mean": float(np.mean(s)),
+            "median": float(np.median(s)),
+            "mean": float(np.mean(s)),
             "q75": float(np.quantile(s, 0.75)),
-            "share_above_50": float((s > 50).mean() * 100), "failures": int((~ok).sum()),
-            "values": [round(float(x), 2) for x in s]}
+            "share_above_50": float((s > 50).mean() * 100),
+            "failures": int((~ok).sum()),
+            "values": [round(float(x), 2) for x in s],
+        }
     summary["perceptual_measure"] = (measure or default_measure()).source
 
 

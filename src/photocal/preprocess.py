@@ -15,8 +15,13 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
-__all__ = ["Preprocess", "to_effective_resolution", "letterbox", "letterbox_box",
-           "to_tensor_layout"]
+__all__ = [
+    "Preprocess",
+    "to_effective_resolution",
+    "letterbox",
+    "letterbox_box",
+    "to_tensor_layout",
+]
 
 
 @dataclass(frozen=True)
@@ -57,7 +62,7 @@ def letterbox(image: np.ndarray, size: int, interpolation: int = cv2.INTER_LINEA
     x0, y0, nw, nh = letterbox_box(image.shape[1], image.shape[0], size)
     resized = cv2.resize(image, (nw, nh), interpolation=interpolation)
     out = np.full((size, size, 3), 128, dtype=np.uint8)
-    out[y0:y0 + nh, x0:x0 + nw] = resized.reshape(nh, nw, -1)[..., :3]
+    out[y0 : y0 + nh, x0 : x0 + nw] = resized.reshape(nh, nw, -1)[..., :3]
     return out
 
 

@@ -130,22 +130,37 @@ class Belief:
     vfov: _Density
 
     @classmethod
-    def from_distributions(cls, probs: dict[str, np.ndarray], bins: dict[str, Bins],
-                           floor: float = PRIOR_FLOOR) -> Belief:
+    def from_distributions(
+        cls, probs: dict[str, np.ndarray], bins: dict[str, Bins], floor: float = PRIOR_FLOOR
+    ) -> Belief:
         """From the softmax distributions ``{"psi", "rho", "vfov"}`` of one image."""
         # Beyond its range: roll cannot be, and rho and the field of view fade within a few bins
         # (a horizon beyond the range is flagged before the fusion and not refined).
-        return cls(*(_density_from_bins(np.ravel(probs[k]), bins[k], floor, tail)
-                     for k, tail in (("psi", 0.02), ("rho", 0.1), ("vfov", 0.01))))
+        return cls(
+            *(
+                _density_from_bins(np.ravel(probs[k]), bins[k], floor, tail)
+                for k, tail in (("psi", 0.02), ("rho", 0.1), ("vfov", 0.01))
+            )
+        )
 
     @classmethod
-    def gaussian(cls, roll: float, pitch: float, vfov: float, roll_std: float,
-                 pitch_std: float, vfov_std: float) -> Belief:
+    def gaussian(
+        cls,
+        roll: float,
+        pitch: float,
+        vfov: float,
+        roll_std: float,
+        pitch_std: float,
+        vfov_std: float,
+    ) -> Belief:
         """A Gaussian belief (radians): a prior from elsewhere than the network."""
         rho = float(pitch_to_rho(pitch, vfov))
         rho_std = pitch_std / (math.cos(pitch) ** 2 * math.tan(vfov / 2))
-        return cls(_gaussian_density(roll, roll_std), _gaussian_density(rho, rho_std),
-                   _gaussian_density(vfov, vfov_std))
+        return cls(
+            _gaussian_density(roll, roll_std),
+            _gaussian_density(rho, rho_std),
+            _gaussian_density(vfov, vfov_std),
+        )
 
     def with_vfov(self, vfov: float, sigma: float) -> Belief:
         """The same belief with a Gaussian field of view (EXIF, or a value the user gives)."""
@@ -248,16 +263,23 @@ class _Problem:
     """One model's posterior over ``theta``: the free ones of (roll, pitch, log f), then the
     azimuths."""
 
-    def __init__(self, lines: _Lines, belief: Belief, structure: _Structure, h_norm: float,
-                 base: np.ndarray, free: np.ndarray):
+    def __init__(
+        self,
+        lines: _Lines,
+        belief: Belief,
+        structure: _Structure,
+        h_norm: float,
+        base: np.ndarray,
+        free: np.ndarray,
+    ):
         self.lines, self.belief, self.s, self.h_norm = lines, belief, structure, h_norm
         self.base, self.free = base, free  # (roll, pitch, log f) with the fixed ones' values
         self.n_cam = int(free.sum())
 
     def camera(self, theta) -> tuple[float, float, float, np.ndarray]:
         cam = self.base.copy()
-        cam[self.free] = theta[:self.n_cam]
-        return cam[0], cam[1], cam[2], theta[self.n_cam:]
+        cam[self.free] = theta[: self.n_cam]
+        return cam[0], cam[1], cam[2], theta[self.n_cam :]
 
     def residuals(self, theta) -> np.ndarray:
         roll, pitch, logf, az = self.camera(theta)
@@ -351,9 +373,14 @@ class _Problem:
         h = h + np.diag(ridge)  # a proper, if wide, bound on what nothing constrains
         sign, logdet = np.linalg.slogdet(h)
         d = len(theta)
-        evidence = (loglik + self.log_prior(theta) + self.s.n_azimuths * _LOG_UNIFORM
-                    + 0.5 * d * math.log(2 * math.pi) - 0.5 * logdet
-                    - 0.5 * k * math.log(max(self.lines.n, 2)))
+        evidence = (
+            loglik
+            + self.log_prior(theta)
+            + self.s.n_azimuths * _LOG_UNIFORM
+            + 0.5 * d * math.log(2 * math.pi)
+            - 0.5 * logdet
+            - 0.5 * k * math.log(max(self.lines.n, 2))
+        )
         self.weights, self.resp = weights, resp
         return theta, h, float(evidence)
 
@@ -367,8 +394,9 @@ def _focal_marginal(prob: _Problem, theta: np.ndarray, cov: np.ndarray):
     lo, hi = max(prob.belief.vfov.lo, 0.05), min(prob.belief.vfov.hi, 3.0)
     logf_of = lambda v: math.log(float(vfov_to_focal(v, prob.h_norm)))  # noqa: E731
     sd = math.sqrt(cov[k, k])
-    grid = np.unique(np.r_[[logf_of(v) for v in np.linspace(lo, hi, 41)],
-                           theta[k] + sd * np.linspace(-3, 3, 13)])
+    grid = np.unique(
+        np.r_[[logf_of(v) for v in np.linspace(lo, hi, 41)], theta[k] + sd * np.linspace(-3, 3, 13)]
+    )
     along = cov[:, k] / cov[k, k]  # the other parameters' conditional optimum moves so
     logpost = np.empty(len(grid))
     cams = np.empty((len(grid), 3))
@@ -405,9 +433,17 @@ def _up_from_vertical(vp: np.ndarray, f: float) -> tuple[float, float]:
     return math.atan2(-up[0], up[1]), math.asin(float(np.clip(up[2], -1, 1)))
 
 
-def refine_camera(image: np.ndarray, belief: Belief, roll: float, pitch: float, vfov: float,
-                  fix_vfov: bool = False, fix_roll: bool = False, fix_pitch: bool = False,
-                  seed: int = 0) -> Refinement:
+def refine_camera(
+    image: np.ndarray,
+    belief: Belief,
+    roll: float,
+    pitch: float,
+    vfov: float,
+    fix_vfov: bool = False,
+    fix_roll: bool = False,
+    fix_pitch: bool = False,
+    seed: int = 0,
+) -> Refinement:
     """Fuse the network's ``belief`` with the lines of an RGB uint8 ``image``.
 
     ``roll``, ``pitch``, ``vfov`` (radians) are the network's answer, returned unchanged when no
@@ -419,8 +455,11 @@ def refine_camera(image: np.ndarray, belief: Belief, roll: float, pitch: float, 
     h0, w0 = image.shape[:2]
     k = WORK_SIDE / max(h0, w0)
     if k != 1.0:
-        image = cv2.resize(image, (max(1, round(w0 * k)), max(1, round(h0 * k))),
-                           interpolation=cv2.INTER_AREA if k < 1 else cv2.INTER_LINEAR)
+        image = cv2.resize(
+            image,
+            (max(1, round(w0 * k)), max(1, round(h0 * k))),
+            interpolation=cv2.INTER_AREA if k < 1 else cv2.INTER_LINEAR,
+        )
     h, w = image.shape[:2]
     s = max(w, h) / 2.0
     h_norm = h / s
@@ -430,8 +469,19 @@ def refine_camera(image: np.ndarray, belief: Belief, roll: float, pitch: float, 
 
     def unchanged(reason, evidence=None):
         roll_sd, pitch_sd, vfov_sd = _belief_spread(belief, pitch, vfov)
-        return Refinement(roll, pitch, vfov, roll_sd, pitch_sd, vfov_sd, "network", 0, n,
-                          reason=reason, evidence=evidence or {"network": network_evidence})
+        return Refinement(
+            roll,
+            pitch,
+            vfov,
+            roll_sd,
+            pitch_sd,
+            vfov_sd,
+            "network",
+            0,
+            n,
+            reason=reason,
+            evidence=evidence or {"network": network_evidence},
+        )
 
     if n < 4:
         return unchanged(f"only {n} line segments")
@@ -448,8 +498,7 @@ def refine_camera(image: np.ndarray, belief: Belief, roll: float, pitch: float, 
     # Proposals: the vertical vanishing point near the network's, then horizontal ones.
     up_vp = _Structure(True, False, 0).vanishing_points(roll, pitch, f0, [])
     to_up = np.abs(_signed_residuals(up_vp, lines.mid, lines.d)[0])
-    vz, vmask = _ransac_vp(seg, hom, length, to_up < math.sin(math.radians(15)), rng, 150,
-                           thresh)
+    vz, vmask = _ransac_vp(seg, hom, length, to_up < math.sin(math.radians(15)), rng, 150, thresh)
     cam_v = (roll, pitch)
     if vz is not None and vmask.sum() >= 2:
         r_v, p_v = _up_from_vertical(vz, f0)
@@ -485,8 +534,12 @@ def refine_camera(image: np.ndarray, belief: Belief, roll: float, pitch: float, 
 
     hv = [v for v, _ in horizontals]
     if vmask.any() or hv:
-        candidates.append((_Structure(bool(vmask.any()) or not hv, False, len(hv)),
-                           start(cam_v if vmask.any() else start_h, base[2], hv)))
+        candidates.append(
+            (
+                _Structure(bool(vmask.any()) or not hv, False, len(hv)),
+                start(cam_v if vmask.any() else start_h, base[2], hv),
+            )
+        )
     if hv and vmask.any():
         candidates.append((_Structure(False, False, len(hv)), start(start_h, base[2], hv)))
     for i in range(len(hv)):
@@ -494,12 +547,19 @@ def refine_camera(image: np.ndarray, belief: Belief, roll: float, pitch: float, 
             others = [v for m, v in enumerate(hv) if m not in (i, j)]
             logf = base[2]
             f2 = _focal_sq(hv[i], hv[j])
-            if free[2] and math.isfinite(f2) and belief.vfov.lo <= _vfov_of(
-                    0.5 * math.log(f2), h_norm) <= belief.vfov.hi:
+            if (
+                free[2]
+                and math.isfinite(f2)
+                and belief.vfov.lo <= _vfov_of(0.5 * math.log(f2), h_norm) <= belief.vfov.hi
+            ):
                 logf = 0.5 * math.log(f2)
             cam = cam_v if vmask.any() else start_h
-            candidates.append((_Structure(bool(vmask.any()), True, len(others)),
-                               start(cam, logf, [hv[i], *others])))
+            candidates.append(
+                (
+                    _Structure(bool(vmask.any()), True, len(others)),
+                    start(cam, logf, [hv[i], *others]),
+                )
+            )
 
     evidence = {"network": network_evidence}
     fits = []
@@ -515,10 +575,18 @@ def refine_camera(image: np.ndarray, belief: Belief, roll: float, pitch: float, 
     # one model usually holds nearly all of it; where two are close, neither is trusted alone
     # and their disagreement widens the spread.
     top = max(f[0] for f in fits)
-    answers = [(network_evidence, np.array([roll, pitch, vfov]),
-                np.array(_belief_spread(belief, pitch, vfov)))]
-    answers += [(ev, *_posterior_camera(prob, theta, hess, vfov))
-                for ev, prob, theta, hess in fits if ev > top - 7.0]  # the rest weigh < 1e-3
+    answers = [
+        (
+            network_evidence,
+            np.array([roll, pitch, vfov]),
+            np.array(_belief_spread(belief, pitch, vfov)),
+        )
+    ]
+    answers += [
+        (ev, *_posterior_camera(prob, theta, hess, vfov))
+        for ev, prob, theta, hess in fits
+        if ev > top - 7.0
+    ]  # the rest weigh < 1e-3
     ev = np.array([a[0] for a in answers])
     w = np.exp(ev - ev.max())
     w /= w.sum()
@@ -531,10 +599,20 @@ def refine_camera(image: np.ndarray, belief: Belief, roll: float, pitch: float, 
     best = max(fits, key=lambda f: f[0])[1]
     inliers = int((best.resp[:-1].max(0) > best.resp[-1]).sum())
     _, prior_sd = belief.vfov.moments()
-    focal_from_lines = bool(free[2] and sd[2] ** 2 <= 0.5 * prior_sd ** 2)
-    return Refinement(float(mean[0]), float(mean[1]), float(mean[2]), float(sd[0]),
-                      float(sd[1]), float(sd[2]), best.s.name, inliers, n,
-                      focal_from_lines=focal_from_lines, evidence=evidence)
+    focal_from_lines = bool(free[2] and sd[2] ** 2 <= 0.5 * prior_sd**2)
+    return Refinement(
+        float(mean[0]),
+        float(mean[1]),
+        float(mean[2]),
+        float(sd[0]),
+        float(sd[1]),
+        float(sd[2]),
+        best.s.name,
+        inliers,
+        n,
+        focal_from_lines=focal_from_lines,
+        evidence=evidence,
+    )
 
 
 def _posterior_camera(prob: _Problem, theta: np.ndarray, hess: np.ndarray, vfov: float):
@@ -542,7 +620,7 @@ def _posterior_camera(prob: _Problem, theta: np.ndarray, hess: np.ndarray, vfov:
     r, p, logf, _ = prob.camera(theta)
     full_cov = np.linalg.inv(hess)
     sd = np.zeros(3)
-    sd[prob.free] = np.sqrt(np.clip(np.diag(full_cov)[:prob.n_cam], 0, None))
+    sd[prob.free] = np.sqrt(np.clip(np.diag(full_cov)[: prob.n_cam], 0, None))
     cam = np.array([r, p, vfov])
     if prob.free[2]:
         cam, sd[2] = _focal_marginal(prob, theta, full_cov)

@@ -29,8 +29,16 @@ import numpy as np
 
 from .camera import pitch_to_rho, rho_to_pitch
 
-__all__ = ["CameraSample", "SamplerConfig", "sample_cameras", "iter_cameras", "focal_mm_to_vfov",
-           "vfov_to_focal_mm", "CAMERAS", "camera_preset"]
+__all__ = [
+    "CameraSample",
+    "SamplerConfig",
+    "sample_cameras",
+    "iter_cameras",
+    "focal_mm_to_vfov",
+    "vfov_to_focal_mm",
+    "CAMERAS",
+    "camera_preset",
+]
 
 SENSOR_HALF_HEIGHT_MM = 12.0
 
@@ -101,8 +109,9 @@ def sample_cameras(n: int, rng: np.random.Generator, config: SamplerConfig | Non
         vfov = np.where(wide, rng.uniform(lo, hi, n), vfov)
         focal_mm = vfov_to_focal_mm(vfov)
         base = np.where(aspect < 1, 1.0 / aspect, aspect)
-        aspect = np.where(wide, np.where(rng.random(n) < c.wide_portrait_prob, 1 / base, base),
-                          aspect)
+        aspect = np.where(
+            wide, np.where(rng.random(n) < c.wide_portrait_prob, 1 / base, base), aspect
+        )
         portrait = aspect < 1
         if c.wide_angles:
             a = math.radians(c.wide_angle_deg)
@@ -142,8 +151,7 @@ def camera_preset(name: str, **changes) -> SamplerConfig:
     from dataclasses import replace
 
     if name not in CAMERAS:
-        raise ValueError(f"unknown camera distribution '{name}' (choose from "
-                         f"{', '.join(CAMERAS)})")
+        raise ValueError(f"unknown camera distribution '{name}' (choose from {', '.join(CAMERAS)})")
     return replace(CAMERAS[name], **changes)
 
 

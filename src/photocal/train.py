@@ -76,8 +76,10 @@ class TrainConfig:
         if not 0.0 <= self.zoom <= 1.0:
             raise ValueError(f"zoom is a share of the training crops, 0 to 1; got {self.zoom}")
         if self.field_weight < 0 or (self.field_weight > 0 and self.head != "spatial"):
-            raise ValueError("field_weight must be >= 0, and > 0 needs head=spatial (its cells "
-                             f"are the field's); got {self.field_weight} with head={self.head}")
+            raise ValueError(
+                "field_weight must be >= 0, and > 0 needs head=spatial (its cells "
+                f"are the field's); got {self.field_weight} with head={self.head}"
+            )
 
 
 def _parse_value(item: str, raw: str, kind: str):
@@ -86,8 +88,11 @@ def _parse_value(item: str, raw: str, kind: str):
         value = json.loads(raw)
     except json.JSONDecodeError:
         value = None
-    ok, wanted = {"bool": ((bool,), "true or false"), "int": ((int,), "an integer"),
-                  "float": ((int, float), "a number")}[kind]
+    ok, wanted = {
+        "bool": ((bool,), "true or false"),
+        "int": ((int,), "an integer"),
+        "float": ((int, float), "a number"),
+    }[kind]
     if value is None or not isinstance(value, ok) or (kind != "bool" and isinstance(value, bool)):
         raise ValueError(f"override '{item}': expected {wanted}")
     return float(value) if kind == "float" else value
@@ -122,9 +127,16 @@ def perceptual_weights(logits, labels, bins, strength: float) -> torch.Tensor:
 
     # Expectations only, in torch: the full decoding's Monte Carlo spread is too slow per step,
     # and numpy's BLAS threads would spin against torch's (measured: 1.5 -> 7 s a step).
-    est = {k: (torch.softmax(logits[k].float(), -1)
-               * torch.as_tensor(bins[k].centers, dtype=torch.float32)).sum(-1).numpy()
-           .astype(float) for k in HEADS}
+    est = {
+        k: (
+            torch.softmax(logits[k].float(), -1)
+            * torch.as_tensor(bins[k].centers, dtype=torch.float32)
+        )
+        .sum(-1)
+        .numpy()
+        .astype(float)
+        for k in HEADS
+    }
     est_pitch = rho_to_pitch(est["rho"], est["vfov"])
     truth = np.degrees([[x[k] for x in labels] for k in ("vfov", "pitch", "roll")])
     guess = np.degrees([est["vfov"], est_pitch, est["psi"]])
@@ -188,17 +200,21 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         raise ValueError("training needs a dataset folder (--data) and a run folder (--out)")
     data, out = Path(cfg.data), Path(cfg.out)
     if not (data / "config.json").exists():
-        raise ValueError(f"{data}: not a photocal dataset (no config.json; run 'photocal data "
-                         "build' first)")
+        raise ValueError(
+            f"{data}: not a photocal dataset (no config.json; run 'photocal data build' first)"
+        )
     out.mkdir(parents=True, exist_ok=True)
     cfg_path = out / "config.json"
     if cfg_path.exists():
         saved = json.loads(cfg_path.read_text())
-        changed = {k for k in ("backbone", "head", "input_size", "data")
-                   if saved.get(k) != getattr(cfg, k)}
+        changed = {
+            k for k in ("backbone", "head", "input_size", "data") if saved.get(k) != getattr(cfg, k)
+        }
         if changed:
-            raise ValueError(f"{out}: holds a run with other {', '.join(sorted(changed))}; "
-                             "choose a new --out folder")
+            raise ValueError(
+                f"{out}: holds a run with other {', '.join(sorted(changed))}; "
+                "choose a new --out folder"
+            )
     cfg_path.write_text(json.dumps(asdict(cfg), indent=1) + "\n")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -206,30 +222,44 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
 
     bins = default_bins()
     pre = Preprocess(input_size=cfg.input_size, effective_height=cfg.effective_height)
-    model = CalibrationNet(cfg.backbone, pretrained=cfg.pretrained and not cfg.init,
-                           head=cfg.head)
+    model = CalibrationNet(cfg.backbone, pretrained=cfg.pretrained and not cfg.init, head=cfg.head)
     # the field's 1x1 convolution is a training aid: kept in last.pt, not in best.safetensors
     field_head = make_field_head() if cfg.field_weight > 0 else None
     if cfg.init:
         start, start_bins, _, _ = load_checkpoint(cfg.init)
         if start.head_type != cfg.head or start.backbone_name != cfg.backbone:
-            raise ValueError(f"{cfg.init}: a {start.backbone_name}/{start.head_type} checkpoint "
-                             f"cannot start a {cfg.backbone}/{cfg.head} run")
+            raise ValueError(
+                f"{cfg.init}: a {start.backbone_name}/{start.head_type} checkpoint "
+                f"cannot start a {cfg.backbone}/{cfg.head} run"
+            )
         model.load_state_dict(start.state_dict())
-    opt = torch.optim.Adam([
-        {"params": model.backbone.parameters(), "lr": cfg.lr * cfg.backbone_lr_scale},
-        {"params": [p for n, p in model.named_parameters() if not n.startswith("backbone.")]
-         + (list(field_head.parameters()) if field_head is not None else []), "lr": cfg.lr},
-    ])
+    opt = torch.optim.Adam(
+        [
+            {"params": model.backbone.parameters(), "lr": cfg.lr * cfg.backbone_lr_scale},
+            {
+                "params": [p for n, p in model.named_parameters() if not n.startswith("backbone.")]
+                + (list(field_head.parameters()) if field_head is not None else []),
+                "lr": cfg.lr,
+            },
+        ]
+    )
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(cfg.lr_decay))
     ema = None
     if cfg.ema_decay > 0:
         from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
-        ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(cfg.ema_decay),
-                            use_buffers=True)
-    state = {"step": 0, "epoch": 0, "seen_in_epoch": 0, "best": math.inf, "best_metrics": None,
-             "bad_validations": 0, "seconds": 0.0}
+        ema = AveragedModel(
+            model, multi_avg_fn=get_ema_multi_avg_fn(cfg.ema_decay), use_buffers=True
+        )
+    state = {
+        "step": 0,
+        "epoch": 0,
+        "seen_in_epoch": 0,
+        "best": math.inf,
+        "best_metrics": None,
+        "bad_validations": 0,
+        "seconds": 0.0,
+    }
     last = out / "last.pt"
     if last.exists():
         ck = torch.load(last, map_location="cpu", weights_only=False)
@@ -243,8 +273,16 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         state = ck["state"]
         print(f"resuming {out} at step {state['step']} (epoch {state['epoch']})", file=sys.stderr)
 
-    train_ds = ShardStream(data, "train", pre, augment=True, shuffle=True, seed=cfg.seed,
-                           zoom=cfg.zoom, field=field_head is not None)
+    train_ds = ShardStream(
+        data,
+        "train",
+        pre,
+        augment=True,
+        shuffle=True,
+        seed=cfg.seed,
+        zoom=cfg.zoom,
+        field=field_head is not None,
+    )
     val_ds = ShardStream(data, "val", pre, augment=False, shuffle=False)
     val_loader = DataLoader(val_ds, batch_size=64, collate_fn=collate, num_workers=0)
     summary = json.loads((data / "summary.json").read_text())
@@ -256,32 +294,57 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         extra = {"ema": ema.state_dict()} if ema is not None else {}
         if field_head is not None:
             extra["field_head"] = field_head.state_dict()
-        torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(),
-                    "scheduler": sched.state_dict(), "state": state, **extra}, out / "last.tmp")
+        torch.save(
+            {
+                "model": model.state_dict(),
+                "optimizer": opt.state_dict(),
+                "scheduler": sched.state_dict(),
+                "state": state,
+                **extra,
+            },
+            out / "last.tmp",
+        )
         (out / "last.tmp").replace(last)
 
     def validate():
         judged = ema.module if ema is not None else model  # the weights that get saved
         metrics = evaluate_split(judged, val_loader, bins)
-        metrics.update(step=state["step"], epoch=state["epoch"], lr=sched.get_last_lr()[-1],
-                       train_minutes=round(state["seconds"] / 60, 2))
+        metrics.update(
+            step=state["step"],
+            epoch=state["epoch"],
+            lr=sched.get_last_lr()[-1],
+            train_minutes=round(state["seconds"] / 60, 2),
+        )
         if "field_loss" in state:  # running mean over recent training steps (radians)
             metrics["train_field_l1"] = state["field_loss"]
         improved = metrics["score"] < state["best"]
         if improved:
             state["best"], state["best_metrics"], state["bad_validations"] = (
-                metrics["score"], metrics, 0)
-            save_checkpoint(out / "best.safetensors", judged, bins, pre,
-                            info={"train_config": asdict(cfg), "validation": metrics,
-                                  "train_mean_camera": summary.get("train_mean_camera")})
+                metrics["score"],
+                metrics,
+                0,
+            )
+            save_checkpoint(
+                out / "best.safetensors",
+                judged,
+                bins,
+                pre,
+                info={
+                    "train_config": asdict(cfg),
+                    "validation": metrics,
+                    "train_mean_camera": summary.get("train_mean_camera"),
+                },
+            )
         else:
             state["bad_validations"] += 1
         with open(out / "metrics.jsonl", "a") as f:
             f.write(json.dumps(metrics) + "\n")
-        print(f"step {state['step']} epoch {state['epoch']}: val roll "
-              f"{metrics['roll_median_deg']:.2f} pitch {metrics['pitch_median_deg']:.2f} vfov "
-              f"{metrics['vfov_median_deg']:.2f} deg (median){' *' if improved else ''}",
-              file=sys.stderr)
+        print(
+            f"step {state['step']} epoch {state['epoch']}: val roll "
+            f"{metrics['roll_median_deg']:.2f} pitch {metrics['pitch_median_deg']:.2f} vfov "
+            f"{metrics['vfov_median_deg']:.2f} deg (median){' *' if improved else ''}",
+            file=sys.stderr,
+        )
         model.train()
 
     t_start = time.perf_counter()
@@ -294,19 +357,33 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             print(f"early stop: {cfg.patience} validations without improvement", file=sys.stderr)
             break
         train_ds.epoch, train_ds.skip = state["epoch"], state["seen_in_epoch"]
-        loader = DataLoader(train_ds, batch_size=cfg.batch_size, collate_fn=collate,
-                            num_workers=cfg.workers, persistent_workers=False)
+        loader = DataLoader(
+            train_ds,
+            batch_size=cfg.batch_size,
+            collate_fn=collate,
+            num_workers=cfg.workers,
+            persistent_workers=False,
+        )
         model.train()
-        bar = tqdm(total=steps_per_epoch, initial=state["seen_in_epoch"] // cfg.batch_size,
-                   desc=f"epoch {state['epoch'] + 1}/{cfg.epochs}", unit="step",
-                   disable=not progress, file=sys.stderr)
+        bar = tqdm(
+            total=steps_per_epoch,
+            initial=state["seen_in_epoch"] // cfg.batch_size,
+            desc=f"epoch {state['epoch'] + 1}/{cfg.epochs}",
+            unit="step",
+            disable=not progress,
+            file=sys.stderr,
+        )
         for images, labels in loader:
             features = model.feature_map(images)
             logits = model.heads_from(features)
-            weights = (perceptual_weights(logits, labels, bins, cfg.perceptual_weight)
-                       if cfg.perceptual_weight > 0 else None)
-            loss, parts = kl_loss(logits, encode_targets(labels, bins, cfg.label_smoothing),
-                                  weights)
+            weights = (
+                perceptual_weights(logits, labels, bins, cfg.perceptual_weight)
+                if cfg.perceptual_weight > 0
+                else None
+            )
+            loss, parts = kl_loss(
+                logits, encode_targets(labels, bins, cfg.label_smoothing), weights
+            )
             if field_head is not None:
                 f_loss = field_loss(field_head(features), labels)
                 loss = loss + cfg.field_weight * f_loss
@@ -322,8 +399,10 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             state["seen_in_epoch"] += len(labels)
             state["seconds"] = seconds_at_start + time.perf_counter() - t_start
             bar.update(1)
-            bar.set_postfix(loss=f"{loss.item():.3f}", **(
-                {"field": f"{state['field_loss']:.3f}"} if "field_loss" in state else {}))
+            bar.set_postfix(
+                loss=f"{loss.item():.3f}",
+                **({"field": f"{state['field_loss']:.3f}"} if "field_loss" in state else {}),
+            )
             if state["step"] % val_every == 0:
                 validate()
                 if state["bad_validations"] >= cfg.patience:
@@ -333,8 +412,10 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             if state["step"] % cfg.checkpoint_every == 0 or stop:
                 save_last()
             if cfg.max_minutes and (time.perf_counter() - t_start) / 60 > cfg.max_minutes:
-                print(f"time budget of {cfg.max_minutes} min reached; rerun to resume",
-                      file=sys.stderr)
+                print(
+                    f"time budget of {cfg.max_minutes} min reached; rerun to resume",
+                    file=sys.stderr,
+                )
                 save_last()
                 bar.close()
                 return state["best_metrics"] or {}

@@ -49,10 +49,14 @@ def test_envmap_resampling_matches_photocal_crops():
     yaw = math.radians(70)
     ref = crop_from_panorama(pano, cam, yaw, antialias=False)[..., :3]
     mi = _mitsuba()
-    scene = {"type": "scene", "integrator": {"type": "path"},
-             "sensor": _sensor(mi, cam, 1.6, 16),
-             "env": {"type": "envmap", "bitmap": mi.Bitmap(to_mitsuba_envmap(pano.image, yaw))}}
+    scene = {
+        "type": "scene",
+        "integrator": {"type": "path"},
+        "sensor": _sensor(mi, cam, 1.6, 16),
+        "env": {"type": "envmap", "bitmap": mi.Bitmap(to_mitsuba_envmap(pano.image, yaw))},
+    }
     img = _render(mi, scene, 0)
+
     def err(a):
         return float(np.median(np.abs(a - ref) / (ref + 0.05 * ref.mean())))
 
@@ -92,15 +96,19 @@ def test_away_from_object_and_shadow_the_photo_is_unchanged(tmp_path):
     assert changed[res.mask > 0.5].mean() > 0.9  # the object is there
     # The sky, and the ground across the image from the object, are bit for bit the photo.
     assert not changed[: H // 3].any()
-    far = np.abs(res.image[:, W // 2:].astype(int) - photo[:, W // 2:]).max(-1)
+    far = np.abs(res.image[:, W // 2 :].astype(int) - photo[:, W // 2 :]).max(-1)
     assert (far == 0).mean() > 0.995 and far.max() <= 3  # at most the sky it hides, faintly
 
 
 def test_y_up_and_z_up_meshes_stand_the_same_way(tmp_path):
     cam = _camera()
-    masks = [insert_object(_photo(), cam, (100.0, 120.0),
-                           load_mesh(str(_pole_file(tmp_path, up)), up=up), spp=8).mask > 0.5
-             for up in ("y", "z")]
+    masks = [
+        insert_object(
+            _photo(), cam, (100.0, 120.0), load_mesh(str(_pole_file(tmp_path, up)), up=up), spp=8
+        ).mask
+        > 0.5
+        for up in ("y", "z")
+    ]
     iou = (masks[0] & masks[1]).sum() / (masks[0] | masks[1]).sum()
     assert iou > 0.95
 
@@ -127,8 +135,29 @@ def test_cli_insert_and_its_errors(tmp_path, capsys):
     src = tmp_path / "photo.png"
     write_image(src, _photo())
     out = tmp_path / "out.png"
-    assert main(["insert", str(src), "--at", "100,120", "--mesh", "cone", "-o", str(out),
-                 "--vfov-deg", "55", "--pitch-deg", "-12", "--roll-deg", "6", "--spp", "4"]) == 0
+    assert (
+        main(
+            [
+                "insert",
+                str(src),
+                "--at",
+                "100,120",
+                "--mesh",
+                "cone",
+                "-o",
+                str(out),
+                "--vfov-deg",
+                "55",
+                "--pitch-deg",
+                "-12",
+                "--roll-deg",
+                "6",
+                "--spp",
+                "4",
+            ]
+        )
+        == 0
+    )
     assert read_rgb(out).shape == (H, W, 3)
     capsys.readouterr()
     cases = [
@@ -137,8 +166,21 @@ def test_cli_insert_and_its_errors(tmp_path, capsys):
         (["--at", "100,120", "--vfov-deg", "50"], "all three"),
     ]
     for extra, message in cases:
-        args = ["insert", str(src), "--mesh", "cone", "-o", str(out), "--vfov-deg", "55",
-                "--pitch-deg", "-12", "--roll-deg", "6", *extra]
+        args = [
+            "insert",
+            str(src),
+            "--mesh",
+            "cone",
+            "-o",
+            str(out),
+            "--vfov-deg",
+            "55",
+            "--pitch-deg",
+            "-12",
+            "--roll-deg",
+            "6",
+            *extra,
+        ]
         if "--vfov-deg" in extra:
             args = ["insert", str(src), "--mesh", "cone", "-o", str(out), *extra]
         assert main(args) == 1

@@ -12,8 +12,15 @@ FIXTURE = __import__("pathlib").Path(__file__).parents[1] / "fixtures" / "courty
 
 def _label(cam: Camera, pitch: float, roll: float) -> dict:
     rho = float(pitch_to_rho(pitch, cam.vfov))
-    return {"vfov": cam.vfov, "pitch": pitch, "roll": roll, "rho": rho, "rho_clipped": rho,
-            "width": cam.width, "height": cam.height}
+    return {
+        "vfov": cam.vfov,
+        "pitch": pitch,
+        "roll": roll,
+        "rho": rho,
+        "rho_clipped": rho,
+        "width": cam.width,
+        "height": cam.height,
+    }
 
 
 @pytest.mark.parametrize("w, h, scale", [(80, 60, 0.7), (45, 36, 0.6), (40, 53, 0.85)])
@@ -27,7 +34,8 @@ def test_a_zoomed_crop_is_the_panorama_seen_by_its_new_camera(w, h, scale):
     assert zoomed.shape[:2] == (label["height"], label["width"])
     assert abs(label["height"] / h - scale) < 2 / h and label["vfov"] < vfov
     fresh = crop_from_panorama(
-        pano, Camera.from_vfov(label["width"], label["height"], label["vfov"], pitch, roll), yaw)
+        pano, Camera.from_vfov(label["width"], label["height"], label["vfov"], pitch, roll), yaw
+    )
     np.testing.assert_allclose(zoomed, fresh, rtol=1e-4, atol=1e-5)
     # Pitch and roll stay; the offset follows the narrower view.
     assert label["pitch"] == pitch and label["roll"] == roll

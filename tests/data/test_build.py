@@ -17,8 +17,13 @@ from photocal.data.sources import read_manifest
 
 
 def _cfg():
-    return BuildConfig(seed=3, crops_per_panorama={"train": 30, "val": 10, "test": 10},
-                       val_scenes=1, test_scenes=1, shard_size=40)
+    return BuildConfig(
+        seed=3,
+        crops_per_panorama={"train": 30, "val": 10, "test": 10},
+        val_scenes=1,
+        test_scenes=1,
+        shard_size=40,
+    )
 
 
 def _digest(folder):
@@ -68,8 +73,7 @@ def test_build_refuses_other_config_in_same_folder(pano_folder, tmp_path):
 def test_export_labelled_folder(pano_folder, tmp_path):
     out = tmp_path / "ds"
     build_dataset(pano_folder, out, _cfg(), progress=False)
-    n = export_labelled_folder(pano_folder, out, tmp_path / "test", long_side=200,
-                               progress=False)
+    n = export_labelled_folder(pano_folder, out, tmp_path / "test", long_side=200, progress=False)
     labels = json.loads((tmp_path / "test" / "labels.json").read_text())
     assert n == len(labels) == 10
     from PIL import Image
@@ -99,9 +103,13 @@ def test_extras_lit_by_a_held_out_sky_stay_out(pano_folder, tmp_path):
     leak that scene into training: each fold's build leaves such extras out."""
     from photocal.imageio import write_image
 
-    cfg = BuildConfig(val_scenes=1, test_scenes=1, effective_heights=(8, 12),
-                      crops_per_panorama={"train": 2, "val": 2, "test": 2},
-                      extra_crops_per_panorama=3)
+    cfg = BuildConfig(
+        val_scenes=1,
+        test_scenes=1,
+        effective_heights=(8, 12),
+        crops_per_panorama={"train": 2, "val": 2, "test": 2},
+        extra_crops_per_panorama=3,
+    )
     splits = assign_splits(read_manifest(pano_folder), 1, 1, cfg.seed)
     held = sorted(s for s, v in splits.items() if v != "train")
     train = sorted(s for s, v in splits.items() if v == "train")
@@ -111,35 +119,85 @@ def test_extras_lit_by_a_held_out_sky_stay_out(pano_folder, tmp_path):
     for k, sky in enumerate([held[0], train[0], held[1], None]):
         name = f"render-test-{k}.exr"
         write_image(extra / name, np.full((128, 256, 3), 0.2 + 0.1 * k, np.float32))
-        recs.append({"file": name, "scene": f"render-test-{k}", "source": "test", "version": "0",
-                     "licence": "CC0-1.0", "width": 256, "height": 128, "sha256": "",
-                     "original": name, **({"sky": f"{sky}.exr"} if sky else {})})
+        recs.append(
+            {
+                "file": name,
+                "scene": f"render-test-{k}",
+                "source": "test",
+                "version": "0",
+                "licence": "CC0-1.0",
+                "width": 256,
+                "height": 128,
+                "sha256": "",
+                "original": name,
+                **({"sky": f"{sky}.exr"} if sky else {}),
+            }
+        )
     (extra / "manifest.json").write_text(json.dumps({"panoramas": recs}))
     summary = build_dataset(pano_folder, tmp_path / "ds", cfg, progress=False, extra=[extra])
     assert summary["extra_left_out_held_out_sky"] == ["render-test-0.exr", "render-test-2.exr"]
     got = set(summary["splits"]["train"]["scenes"])
-    assert {"render-test-1", "render-test-3"} <= got and not {"render-test-0",
-                                                              "render-test-2"} & got
+    assert {"render-test-1", "render-test-3"} <= got and not {
+        "render-test-0",
+        "render-test-2",
+    } & got
     assert summary["splits"]["train"]["crops"] == 4 * 2 + 2 * 3
 
 
-def test_build_cameras_option_cuts_wide_crops_that_the_source_resolves(pano_folder, tmp_path,
-                                                                       capsys):
+def test_build_cameras_option_cuts_wide_crops_that_the_source_resolves(
+    pano_folder, tmp_path, capsys
+):
     from photocal.cli import main
 
     out = tmp_path / "wide"
-    assert main(["data", "build", "--panoramas", str(pano_folder), "--out", str(out),
-                 "--cameras", "wide", "--crops-per-panorama", "30",
-                 "--eval-crops-per-panorama", "10", "--val-scenes", "1", "--test-scenes", "1",
-                 "--seed", "3", "-q"]) == 0
-    labels = [lab for split in ("train", "val") for shard in list_shards(out, split)
-              for _, lab in iter_shard(shard)]
+    assert (
+        main(
+            [
+                "data",
+                "build",
+                "--panoramas",
+                str(pano_folder),
+                "--out",
+                str(out),
+                "--cameras",
+                "wide",
+                "--crops-per-panorama",
+                "30",
+                "--eval-crops-per-panorama",
+                "10",
+                "--val-scenes",
+                "1",
+                "--test-scenes",
+                "1",
+                "--seed",
+                "3",
+                "-q",
+            ]
+        )
+        == 0
+    )
+    labels = [
+        lab
+        for split in ("train", "val")
+        for shard in list_shards(out, split)
+        for _, lab in iter_shard(shard)
+    ]
     v = np.degrees([lab["vfov"] for lab in labels])
     assert v.max() > 70 and v.min() >= 20
     # The sharpness trap stays closed: every accepted crop is resolved by its source.
     hi = BuildConfig().effective_heights[1]
     assert all(lab["source_density"] * hi / lab["height"] >= 1.0 - 1e-9 for lab in labels)
     with pytest.raises(SystemExit) as exc:  # argparse: a usage error
-        main(["data", "build", "--panoramas", str(pano_folder), "--out", str(out),
-              "--cameras", "fisheye"])
+        main(
+            [
+                "data",
+                "build",
+                "--panoramas",
+                str(pano_folder),
+                "--out",
+                str(out),
+                "--cameras",
+                "fisheye",
+            ]
+        )
     assert exc.value.code == 2

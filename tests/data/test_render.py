@@ -22,8 +22,11 @@ def test_cube_faces_stitch_back_into_the_environment():
     rng = np.random.default_rng(0)
     pano = cv2.GaussianBlur(rng.uniform(0.1, 1.0, (64, 128, 3)).astype(np.float32), (0, 0), 2)
     pano[:32, 96:] += 2.0  # a bright patch in the upper right: breaks every symmetry
-    scene = {"type": "scene", "integrator": {"type": "path"},
-             "env": {"type": "envmap", "bitmap": mi.Bitmap(to_mitsuba_envmap(pano))}}
+    scene = {
+        "type": "scene",
+        "integrator": {"type": "path"},
+        "env": {"type": "envmap", "bitmap": mi.Bitmap(to_mitsuba_envmap(pano))},
+    }
     out = render_panorama(scene, (0.0, 1.6, 0.0), width=128, spp=4)
 
     def err(a):
@@ -45,9 +48,13 @@ def test_render_scenes_is_resumable_and_train_only(pano_folder, tmp_path):
     assert len(recs) == 4  # one more; the first three untouched
     assert all(stamps[n] == (out / n).stat().st_mtime_ns for n in stamps)
     # Lit only by training-split skies: the manifest's split of the real scenes is respected.
-    cfg = BuildConfig(val_scenes=1, test_scenes=1, crops_per_panorama={"train": 2, "val": 2,
-                                                                       "test": 2},
-                      extra_crops_per_panorama=3, effective_heights=(8, 12))
+    cfg = BuildConfig(
+        val_scenes=1,
+        test_scenes=1,
+        crops_per_panorama={"train": 2, "val": 2, "test": 2},
+        extra_crops_per_panorama=3,
+        effective_heights=(8, 12),
+    )
     ds = tmp_path / "ds"
     build_dataset(pano_folder, ds, cfg, progress=False, extra=[out])
     splits = json.loads((ds / "splits.json").read_text())
@@ -68,10 +75,13 @@ def _skies(pano_folder):
 MODEL_DOCS = Path(__file__).parents[2] / "docs" / "model"
 
 
-@pytest.mark.parametrize("manifest, generator", [
-    (MODEL_DOCS / "experiments" / "run10_rendered_manifest.json", 1),  # run 10's scenes
-    (MODEL_DOCS / "rendered_manifest.json", 2),  # the shipped model's (run 16's) scenes
-])
+@pytest.mark.parametrize(
+    "manifest, generator",
+    [
+        (MODEL_DOCS / "experiments" / "run10_rendered_manifest.json", 1),  # run 10's scenes
+        (MODEL_DOCS / "rendered_manifest.json", 2),  # the shipped model's (run 16's) scenes
+    ],
+)
 def test_the_generators_still_draw_the_scenes_trained_on(pano_folder, manifest, generator):
     """A change to the renderer must not change a generator's scenes: seed for seed, the kinds
     that the manifests of the trained models record."""
@@ -80,8 +90,9 @@ def test_the_generators_still_draw_the_scenes_trained_on(pano_folder, manifest, 
     draw = {1: random_scene, 2: random_scene_2}[generator]
     recorded = json.loads(manifest.read_text())["panoramas"][:12]
     assert {r["version"] for r in recorded} == {f"photocal-render-{generator}"}
-    assert [draw(r["seed"], _skies(pano_folder))[2] for r in recorded] == \
-        [r["kind"] for r in recorded]
+    assert [draw(r["seed"], _skies(pano_folder))[2] for r in recorded] == [
+        r["kind"] for r in recorded
+    ]
 
 
 @pytest.mark.parametrize("kind", ["square", "slope", "hills"])
@@ -90,8 +101,11 @@ def test_second_generator_kinds_stand_the_camera_on_lit_ground(pano_folder, kind
     behind renders black), sky above, and the eye height within the generator's range."""
     from photocal.data.render import KINDS_2, random_scene_2
 
-    seed = next(s for s in range(500)
-                if KINDS_2[int(np.random.default_rng([s, 8]).integers(len(KINDS_2)))] == kind)
+    seed = next(
+        s
+        for s in range(500)
+        if KINDS_2[int(np.random.default_rng([s, 8]).integers(len(KINDS_2)))] == kind
+    )
     scene, eye, got, sky = random_scene_2(seed, _skies(pano_folder))
     assert got == kind and 0.5 <= eye[1] <= 8.0 and sky.startswith("synth-")
     pano = render_panorama(scene, eye, width=64, spp=4)
@@ -102,8 +116,9 @@ def test_second_generator_kinds_stand_the_camera_on_lit_ground(pano_folder, kind
 def test_second_generator_is_named_and_versioned_apart(pano_folder, tmp_path):
     from photocal.data.render import KINDS_2
 
-    recs = render_scenes(tmp_path / "r", pano_folder, n=2, width=32, spp=1, progress=False,
-                         generator=2, **SPLIT)
+    recs = render_scenes(
+        tmp_path / "r", pano_folder, n=2, width=32, spp=1, progress=False, generator=2, **SPLIT
+    )
     assert [r["scene"] for r in recs] == ["render2-000-00000", "render2-000-00001"]
     assert all(r["version"] == "photocal-render-2" and r["kind"] in KINDS_2 for r in recs)
     with pytest.raises(ValueError, match="no scene generator 3"):

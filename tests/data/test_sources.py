@@ -20,8 +20,9 @@ def _r11g11b10(exponent_r: int, exponent_g: int, exponent_b: int) -> int:
 
 
 def _ktx(faces_bits: list[int], size: int = 8) -> bytes:
-    header = struct.pack("<13I", 0x04030201, 35898, 1, 35898, 35898, 35898, size, size, 0, 0,
-                         6, 1, 0)
+    header = struct.pack(
+        "<13I", 0x04030201, 35898, 1, 35898, 35898, 35898, size, size, 0, 0, 6, 1, 0
+    )
     body = struct.pack("<I", size * size * 4)
     for bits in faces_bits:
         body += np.full(size * size, bits, "<u4").tobytes()
@@ -85,14 +86,17 @@ def test_a_debian_package_unpacks_into_a_relative_cache(tmp_path, monkeypatch):
     pkg = tmp_path / "src"
     (pkg / "DEBIAN").mkdir(parents=True)
     (pkg / "DEBIAN" / "control").write_text(
-        "Package: tiny\nVersion: 1.2-3\nArchitecture: all\nMaintainer: x <x@y.z>\n"
-        "Description: t\n")
+        "Package: tiny\nVersion: 1.2-3\nArchitecture: all\nMaintainer: x <x@y.z>\nDescription: t\n"
+    )
     (pkg / "usr" / "share").mkdir(parents=True)
     (pkg / "usr" / "share" / "f.txt").write_text("hello")
     cache = tmp_path / "panos" / ".downloads"
     cache.mkdir(parents=True)
-    subprocess.run(["dpkg-deb", "-b", str(pkg), str(cache / "tiny_1.2-3_all.deb")], check=True,
-                   capture_output=True)
+    subprocess.run(
+        ["dpkg-deb", "-b", str(pkg), str(cache / "tiny_1.2-3_all.deb")],
+        check=True,
+        capture_output=True,
+    )
     monkeypatch.chdir(tmp_path)
     root, version = debian_package("panos/.downloads", "tiny")
     assert version == "1.2-3" and (root / "usr" / "share" / "f.txt").read_text() == "hello"

@@ -59,9 +59,18 @@ def test_old_style_sides_follow_stellarium_heights(tmp_path, mode):
         _texture(tmp_path / f"s{i}.png", 90, 80, opaque_from=frac, colour=(60 * i, 80, 40))
     ground = np.full((64, 64, 3), 90, np.uint8)
     Image.fromarray(ground).save(tmp_path / "g.png")
-    keys = {"type": "old_style", "nbsidetex": 4, "nbside": 4, "groundtex": "g.png",
-            "ground": "groundtex:0:0:1:1", "decor_alt_angle": alt, "decor_angle_shift": shift,
-            "ground_angle_shift": shift, "decor_angle_rotatez": 30, "ground_angle_rotatez": 10}
+    keys = {
+        "type": "old_style",
+        "nbsidetex": 4,
+        "nbside": 4,
+        "groundtex": "g.png",
+        "ground": "groundtex:0:0:1:1",
+        "decor_alt_angle": alt,
+        "decor_angle_shift": shift,
+        "ground_angle_shift": shift,
+        "decor_angle_rotatez": 30,
+        "ground_angle_rotatez": 10,
+    }
     keys.update({f"tex{i}": f"s{i}.png" for i in range(4)})
     keys.update({f"side{i}": f"tex{i}:0:0:1:1" for i in range(4)})
     if mode == "tan":
@@ -111,13 +120,27 @@ def test_an_extra_scene_may_come_in_several_files(pano_folder, tmp_path):
     for k in range(2):
         name = f"stellarium-test-sky{k}.exr"
         write_image(extra / name, np.full((128, 256, 3), 0.3 + k, np.float32))
-        recs.append({"file": name, "scene": "stellarium-test", "source": "test", "version": "0",
-                     "licence": "CC0-1.0", "width": 256, "height": 128, "sha256": "",
-                     "original": name})
+        recs.append(
+            {
+                "file": name,
+                "scene": "stellarium-test",
+                "source": "test",
+                "version": "0",
+                "licence": "CC0-1.0",
+                "width": 256,
+                "height": 128,
+                "sha256": "",
+                "original": name,
+            }
+        )
     (extra / "manifest.json").write_text(json.dumps({"panoramas": recs}))
-    cfg = BuildConfig(val_scenes=1, test_scenes=1, effective_heights=(8, 12),
-                      crops_per_panorama={"train": 2, "val": 2, "test": 2},
-                      extra_crops_per_panorama=[5])
+    cfg = BuildConfig(
+        val_scenes=1,
+        test_scenes=1,
+        effective_heights=(8, 12),
+        crops_per_panorama={"train": 2, "val": 2, "test": 2},
+        extra_crops_per_panorama=[5],
+    )
     summary = build_dataset(pano_folder, tmp_path / "ds", cfg, progress=False, extra=[extra])
     assert "stellarium-test" in summary["splits"]["train"]["scenes"]
     assert summary["splits"]["train"]["crops"] == 4 * 2 + 2 * 5

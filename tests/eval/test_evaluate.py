@@ -22,8 +22,15 @@ def folder(tmp_path_factory):
         cam = Camera.from_vfov(480, 360, math.radians(v), math.radians(p), math.radians(r))
         name = f"img{i}.png"
         write_image(d / name, manhattan_image(cam, seed=i, yaw_deg=30 + 3 * i))
-        labels.append({"file": name, "vfov_deg": v, "pitch_deg": p, "roll_deg": r,
-                       "scene": "a" if i < 3 else "b"})
+        labels.append(
+            {
+                "file": name,
+                "vfov_deg": v,
+                "pitch_deg": p,
+                "roll_deg": r,
+                "scene": "a" if i < 3 else "b",
+            }
+        )
     (d / "labels.json").write_text(json.dumps(labels))
     return d
 
@@ -66,8 +73,12 @@ def test_constant_method_scores_match_an_independent_computation(folder, tmp_pat
 
 def test_report_plots_cache_and_methods_side_by_side(folder, tmp_path):
     out = tmp_path / "rep"
-    assert main(["evaluate", str(folder), "--methods", "photocal,constant,vp", "--out", str(out),
-                 "-q"]) == 0
+    assert (
+        main(
+            ["evaluate", str(folder), "--methods", "photocal,constant,vp", "--out", str(out), "-q"]
+        )
+        == 0
+    )
     summary = json.loads((out / "summary.json").read_text())
     assert list(summary["methods"]) == ["photocal", "constant", "vp"]
     vp = summary["methods"]["vp"]
@@ -75,19 +86,37 @@ def test_report_plots_cache_and_methods_side_by_side(folder, tmp_path):
     assert vp["horizon"]["auc"][0] > 90
     report = (out / "report.md").read_text()
     assert "| vp | pitch | 6 | 0 |" in report and "## Per scene" in report
-    for name in ("pitch_error_by_value", "roll_error_by_value", "vfov_error_by_value",
-                 "vfov_error_cdf"):
+    for name in (
+        "pitch_error_by_value",
+        "roll_error_by_value",
+        "vfov_error_by_value",
+        "vfov_error_cdf",
+    ):
         for ext in ("png", "svg"):
             assert (out / "plots" / f"{name}.{ext}").stat().st_size > 1000
     # A rerun only scores: cached predictions are kept as they are.
     cache = out / "predictions" / "vp.jsonl"
     before = cache.read_text()
-    assert main(["evaluate", str(folder), "--methods", "vp", "--out", str(out), "-q",
-                 "--no-plots"]) == 0
+    assert (
+        main(["evaluate", str(folder), "--methods", "vp", "--out", str(out), "-q", "--no-plots"])
+        == 0
+    )
     assert cache.read_text() == before
     # A changed method (another constant camera) is predicted again.
-    main(["evaluate", str(folder), "--methods", "constant", "--constant", "40,0,0", "--out",
-          str(out), "-q", "--no-plots"])
+    main(
+        [
+            "evaluate",
+            str(folder),
+            "--methods",
+            "constant",
+            "--constant",
+            "40,0,0",
+            "--out",
+            str(out),
+            "-q",
+            "--no-plots",
+        ]
+    )
     cached = (out / "predictions" / "constant.jsonl").read_text().splitlines()
     lines = [json.loads(x) for x in cached]
     assert len(lines) == 6 and all(x["vfov_deg"] == 40.0 for x in lines)
@@ -97,8 +126,9 @@ def test_vp_failures_are_counted(tmp_path):
     d = tmp_path / "flat"
     d.mkdir()
     write_image(d / "grey.png", np.full((240, 320, 3), 128, np.uint8))
-    (d / "labels.json").write_text(json.dumps(
-        [{"file": "grey.png", "vfov_deg": 50, "pitch_deg": 0, "roll_deg": 0}]))
+    (d / "labels.json").write_text(
+        json.dumps([{"file": "grey.png", "vfov_deg": 50, "pitch_deg": 0, "roll_deg": 0}])
+    )
     s = evaluate(d, [make_method("vp")], tmp_path / "rep", plots=False, progress=False)
     vp = s["methods"]["vp"]
     assert vp["failures"] == 1 and vp["pitch"]["median"] is None and vp["pitch"]["auc"] == [0, 0, 0]
@@ -127,14 +157,17 @@ def _labelled(tmp_path, labels, images=("a.png",)):
     return d
 
 
-@pytest.mark.parametrize("labels,message", [
-    (None, "no labels.json"),
-    ("[{\"file\": ", "not valid JSON"),
-    ({"file": "a.png"}, "JSON list"),
-    ([{"file": "a.png", "vfov_deg": 50, "pitch_deg": 0}], "missing 'roll_deg'"),
-    ([{"file": "a.png", "vfov_deg": "wide", "pitch_deg": 0, "roll_deg": 0}], "finite number"),
-    ([{"file": "b.png", "vfov_deg": 50, "pitch_deg": 0, "roll_deg": 0}], "not found"),
-])
+@pytest.mark.parametrize(
+    "labels,message",
+    [
+        (None, "no labels.json"),
+        ('[{"file": ', "not valid JSON"),
+        ({"file": "a.png"}, "JSON list"),
+        ([{"file": "a.png", "vfov_deg": 50, "pitch_deg": 0}], "missing 'roll_deg'"),
+        ([{"file": "a.png", "vfov_deg": "wide", "pitch_deg": 0, "roll_deg": 0}], "finite number"),
+        ([{"file": "b.png", "vfov_deg": 50, "pitch_deg": 0, "roll_deg": 0}], "not found"),
+    ],
+)
 def test_bad_labelled_folders_give_one_line_errors(tmp_path, capsys, labels, message):
     d = _labelled(tmp_path, labels)
     assert main(["evaluate", str(d), "--methods", "constant", "--out", str(tmp_path / "r")]) == 1
@@ -152,8 +185,10 @@ def test_images_without_labels_and_unreadable_images(tmp_path, capsys):
     lab.append({"file": "broken.png", "vfov_deg": 50, "pitch_deg": 0, "roll_deg": 0})
     (d / "labels.json").write_text(json.dumps(lab))
     out = tmp_path / "r2"
-    assert main(["evaluate", str(d), "--methods", "constant", "--out", str(out), "-q",
-                 "--no-plots"]) == 1
+    assert (
+        main(["evaluate", str(d), "--methods", "constant", "--out", str(out), "-q", "--no-plots"])
+        == 1
+    )
     assert "broken.png" in capsys.readouterr().err
     assert json.loads((out / "summary.json").read_text())["methods"]["constant"]["n"] == 1
 

@@ -131,8 +131,11 @@ def test_admin_needs_its_token_and_exports_csv(client):
     assert c.get("/admin?token=wrong-token").status_code == 401
     assert c.get("/admin/export.csv").status_code == 401
     assert "votes" in c.get("/admin?token=s3cret-token").text
-    rows = list(csv.DictReader(io.StringIO(c.get("/admin/export.csv",
-                                                 headers={"x-admin-token": "s3cret-token"}).text)))
+    rows = list(
+        csv.DictReader(
+            io.StringIO(c.get("/admin/export.csv", headers={"x-admin-token": "s3cret-token"}).text)
+        )
+    )
     assert len(rows) == 20 and all(r["chose_truth"] == "1" for r in rows)
     assert {"truth_vfov_deg", "distorted_roll_deg", "distorted_params"} <= set(rows[0])
 
@@ -168,8 +171,9 @@ def test_end_to_end_in_headless_chromium(pairs_dir, tmp_path):
     if not (chromium and driver_path):
         if os.environ.get("CI") == "true":
             pytest.fail("CI must install chromium and chromium-driver (see .ci/run)")
-        pytest.skip("chromium / chromedriver not installed (apt-get install chromium "
-                    "chromium-driver)")
+        pytest.skip(
+            "chromium / chromedriver not installed (apt-get install chromium chromium-driver)"
+        )
     import uvicorn
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
@@ -201,8 +205,9 @@ def test_end_to_end_in_headless_chromium(pairs_dir, tmp_path):
         wait.until(ec.url_contains("/batch/"))
         imgs = browser.find_elements(By.TAG_NAME, "img")
         assert len(imgs) == 40
-        assert all(browser.execute_script("return arguments[0].naturalWidth", i) == W
-                   for i in imgs[:4])  # the pair images really load
+        assert all(
+            browser.execute_script("return arguments[0].naturalWidth", i) == W for i in imgs[:4]
+        )  # the pair images really load
         store = app.state.store
         batch = browser.current_url.rsplit("/", 1)[1]
         for k, choice in _answers(store, batch).items():  # an attentive participant
@@ -212,8 +217,9 @@ def test_end_to_end_in_headless_chromium(pairs_dir, tmp_path):
         s = store.stats()
         assert s["votes"] == 20 and s["accepted_votes"] == 20 and s["blocked"] == 0
         browser.find_element(By.ID, "next").click()  # the next batch comes up
-        wait.until(lambda b: "/batch/" in b.current_url and b.current_url.rsplit("/", 1)[1]
-                   != batch)
+        wait.until(
+            lambda b: "/batch/" in b.current_url and b.current_url.rsplit("/", 1)[1] != batch
+        )
     finally:
         browser.quit()
         server.should_exit = True

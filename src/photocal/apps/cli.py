@@ -25,8 +25,10 @@ def _cmd_insert(args) -> int:
 
     angles = (args.vfov_deg, args.pitch_deg, args.roll_deg)
     if any(a is not None for a in angles) and any(a is None for a in angles):
-        raise ValueError("give all three of --vfov-deg, --pitch-deg and --roll-deg, or none "
-                         "(then the calibrator estimates them)")
+        raise ValueError(
+            "give all three of --vfov-deg, --pitch-deg and --roll-deg, or none "
+            "(then the calibrator estimates them)"
+        )
     mesh = load_mesh(args.mesh, up=args.up, height=args.object_height)
     image = read_rgb(args.image)
     h, w = image.shape[:2]
@@ -35,12 +37,17 @@ def _cmd_insert(args) -> int:
 
         est = Calibrator.load(args.model).calibrate(args.image)
         if est.pitch is None:
-            raise ValueError(f"{args.image}: the calibrator cannot tell the pitch "
-                             f"({'; '.join(est.warnings)}); give the camera with --vfov-deg, "
-                             "--pitch-deg and --roll-deg")
+            raise ValueError(
+                f"{args.image}: the calibrator cannot tell the pitch "
+                f"({'; '.join(est.warnings)}); give the camera with --vfov-deg, "
+                "--pitch-deg and --roll-deg"
+            )
         angles = (est.vfov_deg, est.pitch_deg, est.roll_deg)
-        print(f"estimated camera: vfov {angles[0]:.1f}, pitch {angles[1]:.1f}, roll "
-              f"{angles[2]:.1f} deg", file=sys.stderr)
+        print(
+            f"estimated camera: vfov {angles[0]:.1f}, pitch {angles[1]:.1f}, roll "
+            f"{angles[2]:.1f} deg",
+            file=sys.stderr,
+        )
     cam = Camera.from_vfov(w, h, *(math.radians(a) for a in angles))
     envmap = None
     if args.envmap:
@@ -51,13 +58,23 @@ def _cmd_insert(args) -> int:
             from ..data.augment import display_decode
 
             envmap = display_decode(envmap)
-    res = insert_object(image, cam, args.at, mesh, camera_height=args.camera_height,
-                        yaw_deg=args.yaw_deg, envmap=envmap,
-                        envmap_yaw=math.radians(args.envmap_yaw_deg), spp=args.spp)
+    res = insert_object(
+        image,
+        cam,
+        args.at,
+        mesh,
+        camera_height=args.camera_height,
+        yaw_deg=args.yaw_deg,
+        envmap=envmap,
+        envmap_yaw=math.radians(args.envmap_yaw_deg),
+        spp=args.spp,
+    )
     write_image(args.output, res.image)
-    print(f"{args.output}: {args.mesh} at ({args.at[0]:g}, {args.at[1]:g}), "
-          f"{float(abs(res.ground_point[2])):.1f} m away; rendered in {res.seconds:.1f} s",
-          file=sys.stderr)
+    print(
+        f"{args.output}: {args.mesh} at ({args.at[0]:g}, {args.at[1]:g}), "
+        f"{float(abs(res.ground_point[2])):.1f} m away; rendered in {res.seconds:.1f} s",
+        file=sys.stderr,
+    )
     return 0
 
 
@@ -83,10 +100,18 @@ def _cmd_meshes_list(args) -> int:
 def add_app_parsers(sub, parser_class) -> None:
     i = sub.add_parser("insert", help="insert a 3D object into a photo (physically based)")
     i.add_argument("image")
-    i.add_argument("--at", type=_point, required=True, metavar="X,Y",
-                   help="where the object stands: pixels from the top-left corner, y down")
-    i.add_argument("--mesh", required=True, help="a mesh name (photocal meshes list) or an "
-                   "OBJ/PLY/GLB/OFF file in metres")
+    i.add_argument(
+        "--at",
+        type=_point,
+        required=True,
+        metavar="X,Y",
+        help="where the object stands: pixels from the top-left corner, y down",
+    )
+    i.add_argument(
+        "--mesh",
+        required=True,
+        help="a mesh name (photocal meshes list) or an OBJ/PLY/GLB/OFF file in metres",
+    )
     i.add_argument("-o", "--output", required=True, help="output image (same size as IMAGE)")
     i.add_argument("--camera-height", type=float, default=1.6, help="metres above ground (1.6)")
     i.add_argument("--object-height", type=float, help="scale the object to this height (m)")
@@ -96,8 +121,12 @@ def add_app_parsers(sub, parser_class) -> None:
     i.add_argument("--pitch-deg", type=float)
     i.add_argument("--roll-deg", type=float)
     i.add_argument("--envmap", help="equirectangular panorama to light with (default: a sky)")
-    i.add_argument("--envmap-yaw-deg", type=float, default=0.0,
-                   help="the panorama longitude the photo faces (for crops of it)")
+    i.add_argument(
+        "--envmap-yaw-deg",
+        type=float,
+        default=0.0,
+        help="the panorama longitude the photo faces (for crops of it)",
+    )
     i.add_argument("--spp", type=int, default=64, help="samples per pixel (64)")
     i.add_argument("--model", help="checkpoint for estimating the camera")
     i.set_defaults(func=_cmd_insert)
@@ -105,8 +134,12 @@ def add_app_parsers(sub, parser_class) -> None:
     m = sub.add_parser("meshes", help="the objects photocal insert knows")
     msub = m.add_subparsers(dest="meshes_command", required=True, parser_class=parser_class)
     f = msub.add_parser("fetch", help="fetch the scanned meshes from Debian's libcgal-demo")
-    f.add_argument("dir", nargs="?", help="destination (default $PHOTOCAL_MESHES, else "
-                   "~/.cache/photocal/meshes, which is where insert looks)")
+    f.add_argument(
+        "dir",
+        nargs="?",
+        help="destination (default $PHOTOCAL_MESHES, else "
+        "~/.cache/photocal/meshes, which is where insert looks)",
+    )
     f.add_argument("--cache", help="folder for the downloaded package")
     f.add_argument("-q", "--quiet", action="store_true")
     f.set_defaults(func=_cmd_meshes_fetch)

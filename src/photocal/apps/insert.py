@@ -27,8 +27,14 @@ import numpy as np
 from ..camera import Camera
 from ..data.augment import display_decode, display_encode
 
-__all__ = ["insert_object", "object_mask", "InsertResult", "ground_point", "default_sky",
-           "to_mitsuba_envmap"]
+__all__ = [
+    "insert_object",
+    "object_mask",
+    "InsertResult",
+    "ground_point",
+    "default_sky",
+    "to_mitsuba_envmap",
+]
 
 MAX_DISTANCE = 500.0  # metres: a point further away is too close to the horizon to place
 
@@ -37,8 +43,9 @@ def _mitsuba():
     try:
         import mitsuba as mi
     except ImportError:
-        raise RuntimeError("object insertion renders with Mitsuba 3: pip install "
-                           "'photocal[render]'") from None
+        raise RuntimeError(
+            "object insertion renders with Mitsuba 3: pip install 'photocal[render]'"
+        ) from None
     if mi.variant() is None:
         mi.set_variant("scalar_rgb")
         mi.set_log_level(mi.LogLevel.Error)
@@ -49,18 +56,23 @@ def ground_point(camera: Camera, x: float, y: float, camera_height: float) -> np
     """The world point on the ground (y = 0) seen at pixel ``(x, y)``; ``ValueError`` above the
     horizon."""
     if not (0 <= x <= camera.width and 0 <= y <= camera.height):
-        raise ValueError(f"point ({x:g}, {y:g}) lies outside the {camera.width}x{camera.height} "
-                         "image")
+        raise ValueError(
+            f"point ({x:g}, {y:g}) lies outside the {camera.width}x{camera.height} image"
+        )
     if not camera_height > 0:
         raise ValueError(f"camera height must be positive, got {camera_height}")
     ray = camera.pixels_to_world(np.array([[x, y]], float))[0]
     if ray[1] >= 0:
-        raise ValueError(f"point ({x:g}, {y:g}) lies at or above the horizon: there is no ground "
-                         "there to stand an object on")
+        raise ValueError(
+            f"point ({x:g}, {y:g}) lies at or above the horizon: there is no ground "
+            "there to stand an object on"
+        )
     t = camera_height / -ray[1]
     if t > MAX_DISTANCE:
-        raise ValueError(f"point ({x:g}, {y:g}) lies too close to the horizon (the ground there "
-                         f"is {t:.0f} m away)")
+        raise ValueError(
+            f"point ({x:g}, {y:g}) lies too close to the horizon (the ground there "
+            f"is {t:.0f} m away)"
+        )
     return np.array([0.0, camera_height, 0.0]) + t * ray
 
 
@@ -82,8 +94,9 @@ def to_mitsuba_envmap(pano: np.ndarray, yaw: float = 0.0) -> np.ndarray:
     return cv2.remap(wrapped, col + 1, row, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
-def default_sky(width: int = 1024, sun_elevation_deg: float = 40.0,
-                sun_azimuth_deg: float = 135.0) -> np.ndarray:
+def default_sky(
+    width: int = 1024, sun_elevation_deg: float = 40.0, sun_azimuth_deg: float = 135.0
+) -> np.ndarray:
     """A clear-sky environment in photocal's panorama convention: a blue gradient, a sun (its
     azimuth measured like yaw, 135 = behind the camera on the right, so shadows fall towards the
     viewer and to the left), a grey ground below the horizon."""
@@ -93,7 +106,7 @@ def default_sky(width: int = 1024, sun_elevation_deg: float = 40.0,
     lon, lat = np.meshgrid(lon, lat)
     up = np.clip(np.sin(lat), 0, 1)[..., None]
     zenith, horizon = np.array([0.25, 0.45, 0.95]), np.array([0.85, 0.9, 1.0])
-    sky = horizon + (zenith - horizon) * up ** 0.5
+    sky = horizon + (zenith - horizon) * up**0.5
     img = np.where(lat[..., None] > 0, sky, np.array([0.18, 0.17, 0.16])).astype(np.float32)
     e, a = math.radians(sun_elevation_deg), math.radians(sun_azimuth_deg)
     sun = np.array([math.cos(e) * math.sin(a), math.sin(e), math.cos(e) * math.cos(a)])
@@ -117,12 +130,20 @@ def _sensor(mi, camera: Camera, camera_height: float, spp: int, box: bool = True
     c = np.array([0.0, camera_height, 0.0])
     fwd = camera.R.T @ np.array([0.0, 0.0, 1.0])
     up = camera.R.T @ np.array([0.0, 1.0, 0.0])
-    return {"type": "perspective", "fov_axis": "y", "fov": math.degrees(camera.vfov),
-            "to_world": t().look_at(origin=c.tolist(), target=(c + fwd).tolist(),
-                                    up=up.tolist()),
-            "film": {"type": "hdrfilm", "width": camera.width, "height": camera.height,
-                     "rfilter": {"type": "box" if box else "gaussian"}, "pixel_format": "rgb"},
-            "sampler": {"type": "independent", "sample_count": spp}}
+    return {
+        "type": "perspective",
+        "fov_axis": "y",
+        "fov": math.degrees(camera.vfov),
+        "to_world": t().look_at(origin=c.tolist(), target=(c + fwd).tolist(), up=up.tolist()),
+        "film": {
+            "type": "hdrfilm",
+            "width": camera.width,
+            "height": camera.height,
+            "rfilter": {"type": "box" if box else "gaussian"},
+            "pixel_format": "rgb",
+        },
+        "sampler": {"type": "independent", "sample_count": spp},
+    }
 
 
 def _render(mi, scene: dict, seed: int) -> np.ndarray:
@@ -134,22 +155,40 @@ def _render(mi, scene: dict, seed: int) -> np.ndarray:
 def _object_dict(mi, mesh, ply: Path, p: np.ndarray, yaw_deg: float, albedo, roughness) -> dict:
     tr = mi.ScalarTransform4f
     mesh.export(ply)
-    return {"type": "ply", "filename": str(ply),
-            "to_world": tr().translate(p.tolist()) @ tr().rotate([0, 1, 0], yaw_deg),
-            "bsdf": {"type": "principled", "base_color": {"type": "rgb", "value": albedo},
-                     "roughness": roughness}}
+    return {
+        "type": "ply",
+        "filename": str(ply),
+        "to_world": tr().translate(p.tolist()) @ tr().rotate([0, 1, 0], yaw_deg),
+        "bsdf": {
+            "type": "principled",
+            "base_color": {"type": "rgb", "value": albedo},
+            "roughness": roughness,
+        },
+    }
 
 
 def _mask(mi, obj: dict, camera: Camera, camera_height: float, spp: int, seed: int):
-    scene = {"type": "scene", "integrator": {"type": "path", "max_depth": 1},
-             "sensor": _sensor(mi, camera, camera_height, spp),
-             "object": {**obj, "emitter": {"type": "area",
-                                           "radiance": {"type": "rgb", "value": [1, 1, 1]}}}}
+    scene = {
+        "type": "scene",
+        "integrator": {"type": "path", "max_depth": 1},
+        "sensor": _sensor(mi, camera, camera_height, spp),
+        "object": {
+            **obj,
+            "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [1, 1, 1]}},
+        },
+    }
     return np.clip(_render(mi, scene, seed)[..., 0], 0.0, 1.0)
 
 
-def object_mask(camera: Camera, at: tuple[float, float], mesh, camera_height: float = 1.6,
-                yaw_deg: float = 0.0, spp: int = 16, seed: int = 0) -> np.ndarray:
+def object_mask(
+    camera: Camera,
+    at: tuple[float, float],
+    mesh,
+    camera_height: float = 1.6,
+    yaw_deg: float = 0.0,
+    spp: int = 16,
+    seed: int = 0,
+) -> np.ndarray:
     """The antialiased image coverage ``(H, W)`` of ``mesh`` standing at pixel ``at``."""
     mi = _mitsuba()
     p = ground_point(camera, float(at[0]), float(at[1]), camera_height)
@@ -158,11 +197,20 @@ def object_mask(camera: Camera, at: tuple[float, float], mesh, camera_height: fl
         return _mask(mi, obj, camera, camera_height, spp, seed)
 
 
-def insert_object(image: np.ndarray, camera: Camera, at: tuple[float, float], mesh,
-                  camera_height: float = 1.6, yaw_deg: float = 0.0,
-                  envmap: np.ndarray | None = None, envmap_yaw: float = 0.0, spp: int = 64,
-                  albedo: tuple[float, float, float] = (0.75, 0.75, 0.75),
-                  roughness: float = 0.35, seed: int = 0) -> InsertResult:
+def insert_object(
+    image: np.ndarray,
+    camera: Camera,
+    at: tuple[float, float],
+    mesh,
+    camera_height: float = 1.6,
+    yaw_deg: float = 0.0,
+    envmap: np.ndarray | None = None,
+    envmap_yaw: float = 0.0,
+    spp: int = 64,
+    albedo: tuple[float, float, float] = (0.75, 0.75, 0.75),
+    roughness: float = 0.35,
+    seed: int = 0,
+) -> InsertResult:
     """Render ``mesh`` (a ``trimesh.Trimesh`` standing on y = 0, see ``load_mesh``) into
     ``image`` (uint8 RGB) at pixel ``at``; ``envmap`` is an equirectangular float image in
     photocal's convention (linear light), ``envmap_yaw`` the longitude the photo faces."""
@@ -179,21 +227,30 @@ def insert_object(image: np.ndarray, camera: Camera, at: tuple[float, float], me
     # Ground colour for the light the plane bounces onto the object: the photo around the point.
     r = max(2, int(0.02 * h))
     xi, yi = int(np.clip(at[0], 0, w - 1)), int(np.clip(at[1], 0, h - 1))
-    patch = photo[max(0, yi - r):yi + r + 1, max(0, xi - r):xi + r + 1].reshape(-1, 3)
+    patch = photo[max(0, yi - r) : yi + r + 1, max(0, xi - r) : xi + r + 1].reshape(-1, 3)
     ground_rgb = np.clip(patch.mean(0) * 1.0, 0.03, 0.9)
 
     tr = mi.ScalarTransform4f
     with tempfile.TemporaryDirectory() as tmp:
         obj = _object_dict(mi, mesh, Path(tmp) / "object.ply", p, yaw_deg, albedo, roughness)
-        plane = {"type": "rectangle",
-                 "to_world": tr().translate(p.tolist()) @ tr().rotate([1, 0, 0], -90)
-                 @ tr().scale(max(60.0 * size, 2.0 * float(np.hypot(p[0], p[2])))),
-                 "bsdf": {"type": "diffuse",
-                          "reflectance": {"type": "rgb", "value": ground_rgb.tolist()}}}
+        plane = {
+            "type": "rectangle",
+            "to_world": tr().translate(p.tolist())
+            @ tr().rotate([1, 0, 0], -90)
+            @ tr().scale(max(60.0 * size, 2.0 * float(np.hypot(p[0], p[2])))),
+            "bsdf": {
+                "type": "diffuse",
+                "reflectance": {"type": "rgb", "value": ground_rgb.tolist()},
+            },
+        }
         emitter = {"type": "envmap", "bitmap": mi.Bitmap(env)}
-        base = {"type": "scene", "integrator": {"type": "path", "max_depth": 6},
-                "sensor": _sensor(mi, camera, camera_height, spp), "env": emitter,
-                "ground": plane}
+        base = {
+            "type": "scene",
+            "integrator": {"type": "path", "max_depth": 6},
+            "sensor": _sensor(mi, camera, camera_height, spp),
+            "env": emitter,
+            "ground": plane,
+        }
         mask = _mask(mi, obj, camera, camera_height, max(16, spp // 2), seed)
         if not (mask > 0).any():
             raise ValueError(f"the object at ({at[0]:g}, {at[1]:g}) is not visible in the image")
@@ -201,8 +258,10 @@ def insert_object(image: np.ndarray, camera: Camera, at: tuple[float, float], me
         # same random numbers. A black occluder only takes light away, so the light the object
         # would reflect onto the ground (faint, and the source of fireflies at low sample
         # counts) is left out.
-        black = {**obj, "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb",
-                                                                    "value": [0, 0, 0]}}}
+        black = {
+            **obj,
+            "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0, 0, 0]}},
+        }
         shadowed = _render(mi, {**base, "object": black}, seed)
         plane_only = _render(mi, base, seed)
         # The object itself, rendered only inside its bounding box.
@@ -211,8 +270,9 @@ def insert_object(image: np.ndarray, camera: Camera, at: tuple[float, float], me
         y0, y1 = int(rows[0]), int(rows[-1]) + 1
         crop_sensor = _sensor(mi, camera, camera_height, spp)
         # Mitsuba's film is mirrored in x relative to photocal's image (see _render).
-        crop_sensor["film"].update(crop_offset_x=w - x1, crop_offset_y=y0, crop_width=x1 - x0,
-                                   crop_height=y1 - y0)
+        crop_sensor["film"].update(
+            crop_offset_x=w - x1, crop_offset_y=y0, crop_width=x1 - x0, crop_height=y1 - y0
+        )
         appearance = _render(mi, {**base, "sensor": crop_sensor, "object": obj}, seed)
 
     lum = np.array([0.2126, 0.7152, 0.0722], np.float32)
@@ -238,5 +298,6 @@ def insert_object(image: np.ndarray, camera: Camera, at: tuple[float, float], me
     out[untouched] = image[untouched]  # bit-exact where nothing changed
 
     base_px = camera.world_to_pixels((p - np.array([0.0, camera_height, 0.0]))[None])[0]
-    return InsertResult(out, mask, (float(base_px[0]), float(base_px[1])), p,
-                        time.perf_counter() - t0)
+    return InsertResult(
+        out, mask, (float(base_px[0]), float(base_px[1])), p, time.perf_counter() - t0
+    )

@@ -25,12 +25,23 @@ import numpy as np
 __all__ = ["load_mesh", "mesh_names", "fetch_meshes", "mesh_dir", "PRIMITIVES", "FETCHED"]
 
 # name -> default height in metres
-PRIMITIVES = {"sphere": 0.5, "cone": 0.8, "cylinder": 0.8, "box": 0.5, "barrel": 0.9,
-              "rocket": 1.5, "tower": 2.5}
+PRIMITIVES = {
+    "sphere": 0.5,
+    "cone": 0.8,
+    "cylinder": 0.8,
+    "box": 0.5,
+    "barrel": 0.9,
+    "rocket": 1.5,
+    "tower": 2.5,
+}
 # (The package's elephant and pig are left out: they do not stand upright in any axis order.)
-FETCHED = {"bunny": ("bunny00.off", 0.5), "cow": ("cow.off", 1.2),
-           "camel": ("camel.off", 1.5), "dragon": ("ChineseDragon-10kv.off", 0.8),
-           "armadillo": ("armadillo.off", 1.0)}
+FETCHED = {
+    "bunny": ("bunny00.off", 0.5),
+    "cow": ("cow.off", 1.2),
+    "camel": ("camel.off", 1.5),
+    "dragon": ("ChineseDragon-10kv.off", 0.8),
+    "armadillo": ("armadillo.off", 1.0),
+}
 CGAL_PACKAGE = "libcgal-demo"
 
 
@@ -71,15 +82,15 @@ def _primitive(name: str):
         r = r + 0.012 * ring
         m = _revolve(np.r_[[[0, 0]], np.c_[r, t], [[0, 1.0]]])
     elif name == "rocket":
-        body = _revolve(np.array([[0, 0.15], [0.12, 0.15], [0.12, 0.75], [0.10, 0.85],
-                                  [0.05, 0.95], [0, 1.0]]))
+        body = _revolve(
+            np.array([[0, 0.15], [0.12, 0.15], [0.12, 0.75], [0.10, 0.85], [0.05, 0.95], [0, 1.0]])
+        )
         nozzle = _revolve(np.array([[0, 0.0], [0.09, 0.0], [0.07, 0.15], [0, 0.15]]))
         fins = []
         for k in range(4):
             fin = trimesh.creation.box((0.2, 0.25, 0.015))
             fin.apply_translation((0.2, 0.2, 0))
-            fin.apply_transform(trimesh.transformations.rotation_matrix(k * np.pi / 2,
-                                                                        (0, 1, 0)))
+            fin.apply_transform(trimesh.transformations.rotation_matrix(k * np.pi / 2, (0, 1, 0)))
             fins.append(fin)
         m = trimesh.util.concatenate([body, nozzle, *fins])
     elif name == "tower":
@@ -96,8 +107,9 @@ def _primitive(name: str):
     return m
 
 
-def fetch_meshes(dest: str | Path | None = None, cache: str | Path | None = None,
-                 progress: bool = True) -> Path:
+def fetch_meshes(
+    dest: str | Path | None = None, cache: str | Path | None = None, progress: bool = True
+) -> Path:
     """Download Debian's ``libcgal-demo`` once and extract the named meshes into ``dest``."""
     dest = Path(dest) if dest else mesh_dir()
     dest.mkdir(parents=True, exist_ok=True)
@@ -113,16 +125,24 @@ def fetch_meshes(dest: str | Path | None = None, cache: str | Path | None = None
         print(f"downloading {CGAL_PACKAGE} (24 MB) ...", file=sys.stderr)
     root, version = debian_package(cache, CGAL_PACKAGE)
     with tarfile.open(root / "usr/share/doc/libcgal-dev/data.tar.gz") as tar:
-        members = {Path(m.name).name: m for m in tar.getmembers()
-                   if m.name.startswith("data/meshes/")}
+        members = {
+            Path(m.name).name: m for m in tar.getmembers() if m.name.startswith("data/meshes/")
+        }
         for name, fname in wanted.items():
             src = tar.extractfile(members[fname])
             (dest / f"{name}.off").write_bytes(src.read())
-    manifest.write_text(json.dumps({
-        "source": f"Debian {CGAL_PACKAGE} {version}, data/meshes/",
-        "licence": "CGAL data files, distributed with Debian's libcgal-demo (see its copyright "
-                   "file); the Stanford bunny: Stanford 3D Scanning Repository",
-        "meshes": {n: f for n, f in wanted.items()}}, indent=1) + "\n")
+    manifest.write_text(
+        json.dumps(
+            {
+                "source": f"Debian {CGAL_PACKAGE} {version}, data/meshes/",
+                "licence": "CGAL data files, distributed with Debian's libcgal-demo (see its "
+                "copyright file); the Stanford bunny: Stanford 3D Scanning Repository",
+                "meshes": {n: f for n, f in wanted.items()},
+            },
+            indent=1,
+        )
+        + "\n"
+    )
     return dest
 
 
@@ -142,19 +162,21 @@ def load_mesh(name_or_path: str, up: str = "y", height: float | None = None):
     elif name_or_path in FETCHED:
         path = mesh_dir() / f"{name_or_path}.off"
         if not path.exists():
-            raise ValueError(f"mesh {name_or_path!r} is not fetched yet: run 'photocal meshes "
-                             "fetch' first")
+            raise ValueError(
+                f"mesh {name_or_path!r} is not fetched yet: run 'photocal meshes fetch' first"
+            )
         mesh, default_height = trimesh.load(path, force="mesh"), FETCHED[name_or_path][1]
     else:
         path = Path(name_or_path)
         if not path.exists():
-            raise ValueError(f"{name_or_path}: no such mesh file, and not a mesh name "
-                             f"({', '.join(mesh_names())})")
+            raise ValueError(
+                f"{name_or_path}: no such mesh file, and not a mesh name "
+                f"({', '.join(mesh_names())})"
+            )
         try:
             mesh = trimesh.load(path, force="mesh")
         except Exception as exc:
-            raise ValueError(f"{path}: not a readable mesh ({type(exc).__name__}: {exc})") \
-                from None
+            raise ValueError(f"{path}: not a readable mesh ({type(exc).__name__}: {exc})") from None
         if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
             raise ValueError(f"{path}: holds no triangles")
     mesh = mesh.copy()

@@ -67,8 +67,14 @@ def degrade(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return x
 
 
-def zoom_crop(image: np.ndarray, label: dict, scale: float, rho_limit: float,
-              vfov_min: float, min_height: int = 16) -> tuple[np.ndarray, dict]:
+def zoom_crop(
+    image: np.ndarray,
+    label: dict,
+    scale: float,
+    rho_limit: float,
+    vfov_min: float,
+    min_height: int = 16,
+) -> tuple[np.ndarray, dict]:
     """The centre ``scale`` of a crop, with its camera: the same view, zoomed in.
 
     A centred crop keeps the principal point, pitch and roll; its focal length in crop heights
@@ -90,4 +96,4 @@ def zoom_crop(image: np.ndarray, label: dict, scale: float, rho_limit: float,
         return image, label
     y0, x0 = (h - ch) // 2, (w - cw) // 2
     out = dict(label, vfov=vfov, rho=rho, rho_clipped=rho, height=ch, width=cw)
-    return np.ascontiguousarray(image[y0:y0 + ch, x0:x0 + cw]), out
+    return np.ascontiguousarray(image[y0 : y0 + ch, x0 : x0 + cw]), out

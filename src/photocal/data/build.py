@@ -39,8 +39,15 @@ from ..sampling import SamplerConfig, iter_cameras, sample_cameras
 from .augment import tonemap
 from .sources import read_manifest
 
-__all__ = ["BuildConfig", "build_dataset", "assign_splits", "export_labelled_folder",
-           "iter_shard", "decode_png", "list_shards"]
+__all__ = [
+    "BuildConfig",
+    "build_dataset",
+    "assign_splits",
+    "export_labelled_folder",
+    "iter_shard",
+    "decode_png",
+    "list_shards",
+]
 
 SPLITS = ("train", "val", "test")
 
@@ -48,8 +55,7 @@ SPLITS = ("train", "val", "test")
 @dataclass
 class BuildConfig:
     seed: int = 0
-    crops_per_panorama: dict = field(default_factory=lambda: {"train": 7, "val": 100,
-                                                               "test": 100})
+    crops_per_panorama: dict = field(default_factory=lambda: {"train": 7, "val": 100, "test": 100})
     val_scenes: int = 4
     test_scenes: int = 4
     shard_size: int = 1000
@@ -73,8 +79,10 @@ def assign_splits(records: list[dict], val_scenes: int, test_scenes: int, seed: 
     """Scene -> split, stratified by source so each split sees every kind of panorama."""
     scenes = sorted({r["scene"] for r in records})
     if val_scenes + test_scenes >= len(scenes):
-        raise ValueError(f"{len(scenes)} scenes cannot give {val_scenes} validation and "
-                         f"{test_scenes} test scenes and still leave some for training")
+        raise ValueError(
+            f"{len(scenes)} scenes cannot give {val_scenes} validation and "
+            f"{test_scenes} test scenes and still leave some for training"
+        )
     rng = np.random.default_rng(seed)
     by_source: dict[str, list[str]] = {}
     for s in scenes:
@@ -122,9 +130,16 @@ def _make_crop(pano: Panorama, rng: np.random.Generator, cfg: BuildConfig, camer
     image = tonemap(crop, rng) if pano.hdr else np.round(crop * 255).astype(np.uint8)
     rho = float(pitch_to_rho(c.pitch, c.vfov))
     label = {
-        "vfov": c.vfov, "pitch": c.pitch, "roll": c.roll, "yaw": yaw,
-        "width": width, "height": height, "aspect": c.aspect, "focal_mm": c.focal_mm,
-        "rho": rho, "rho_clipped": float(np.clip(rho, -cfg.rho_limit, cfg.rho_limit)),
+        "vfov": c.vfov,
+        "pitch": c.pitch,
+        "roll": c.roll,
+        "yaw": yaw,
+        "width": width,
+        "height": height,
+        "aspect": c.aspect,
+        "focal_mm": c.focal_mm,
+        "rho": rho,
+        "rho_clipped": float(np.clip(rho, -cfg.rho_limit, cfg.rho_limit)),
         "rho_saturated": bool(abs(rho) > cfg.rho_limit),
         "source_density": pano.pixels_per_radian() / cam.focal_px,
     }
@@ -159,6 +174,7 @@ def _shard_plan(records, split_of, cfg: BuildConfig) -> dict[str, list[list[tupl
     """split -> list of shards, each a list of (record index, crop index)."""
     plan = {}
     for split in SPLITS:
+
         def count(r, split=split):
             n = cfg.extra_crops_per_panorama
             if r.get("extra") and isinstance(n, list | tuple):
@@ -167,17 +183,29 @@ def _shard_plan(records, split_of, cfg: BuildConfig) -> dict[str, list[list[tupl
                 return int(n)
             return int(cfg.crops_per_panorama[split])
 
-        items = [(i, k) for i, r in enumerate(records) if split_of[r["scene"]] == split
-                 for k in range(count(r))]
+        items = [
+            (i, k)
+            for i, r in enumerate(records)
+            if split_of[r["scene"]] == split
+            for k in range(count(r))
+        ]
         rng = np.random.default_rng([cfg.seed, SPLITS.index(split), 999])
         order = rng.permutation(len(items))  # shards mix panoramas for streaming shuffles
         items = [items[j] for j in order]
-        plan[split] = [items[s:s + cfg.shard_size] for s in range(0, len(items), cfg.shard_size)]
+        plan[split] = [items[s : s + cfg.shard_size] for s in range(0, len(items), cfg.shard_size)]
     return plan
 
 
-def _write_shard(path: Path, items, records, panos: _PanoramaCache, cfg: BuildConfig, seed_key,
-                 stats, train: bool = True) -> int:
+def _write_shard(
+    path: Path,
+    items,
+    records,
+    panos: _PanoramaCache,
+    cfg: BuildConfig,
+    seed_key,
+    stats,
+    train: bool = True,
+) -> int:
     rng = np.random.default_rng(seed_key)
     # Steep cameras beyond Table 1 are a training device: validation and test stay Table 1,
     # comparable across builds.
@@ -196,8 +224,13 @@ def _write_shard(path: Path, items, records, panos: _PanoramaCache, cfg: BuildCo
     return len(items)
 
 
-def build_dataset(panoramas: str | Path, out: str | Path, cfg: BuildConfig | None = None,
-                  progress: bool = True, extra: list[str | Path] = ()) -> dict:
+def build_dataset(
+    panoramas: str | Path,
+    out: str | Path,
+    cfg: BuildConfig | None = None,
+    progress: bool = True,
+    extra: list[str | Path] = (),
+) -> dict:
     """Build (or finish building) a dataset; returns the summary.
 
     ``extra`` folders (with a manifest, e.g. from ``photocal data render``) add training-only
@@ -229,15 +262,18 @@ def build_dataset(panoramas: str | Path, out: str | Path, cfg: BuildConfig | Non
             if r.get("sky") in held_out_files:
                 left_out.append(r["file"])
                 continue
-            records.append({**r, "file": str(path), "extra": True,
-                            **({"extra_folder": k} if k else {})})
+            records.append(
+                {**r, "file": str(path), "extra": True, **({"extra_folder": k} if k else {})}
+            )
             split_of[r["scene"]] = "train"
     out.mkdir(parents=True, exist_ok=True)
     config = {"build": cfg.to_json(), "panoramas": records}
     cfg_path = out / "config.json"
     if cfg_path.exists() and json.loads(cfg_path.read_text()) != json.loads(json.dumps(config)):
-        raise ValueError(f"{out}: holds a dataset built with another config or panorama set; "
-                         "choose a new --out folder")
+        raise ValueError(
+            f"{out}: holds a dataset built with another config or panorama set; "
+            "choose a new --out folder"
+        )
     cfg_path.write_text(json.dumps(config, indent=1) + "\n")
     (out / "splits.json").write_text(json.dumps(split_of, indent=1, sort_keys=True) + "\n")
 
@@ -245,8 +281,14 @@ def build_dataset(panoramas: str | Path, out: str | Path, cfg: BuildConfig | Non
     panos = _PanoramaCache(panoramas)
     stats = {"drawn": 0, "rejected_vfov_range": 0, "rejected_roll": 0, "rejected_resolution": 0}
     total = sum(len(s) for shards in plan.values() for s in shards)
-    bar = tqdm(total=total, desc="crops", unit="crop", disable=not progress, file=sys.stderr,
-               smoothing=0.05)
+    bar = tqdm(
+        total=total,
+        desc="crops",
+        unit="crop",
+        disable=not progress,
+        file=sys.stderr,
+        smoothing=0.05,
+    )
     made, t0 = 0, time.perf_counter()
     for split, shards in plan.items():
         for k, items in enumerate(shards):
@@ -254,9 +296,16 @@ def build_dataset(panoramas: str | Path, out: str | Path, cfg: BuildConfig | Non
             if path.exists():
                 bar.update(len(items))
                 continue
-            made += _write_shard(path, items, records, panos, cfg,
-                                 [cfg.seed, SPLITS.index(split), k], stats,
-                                 train=split == "train")
+            made += _write_shard(
+                path,
+                items,
+                records,
+                panos,
+                cfg,
+                [cfg.seed, SPLITS.index(split), k],
+                stats,
+                train=split == "train",
+            )
             bar.update(len(items))
     bar.close()
     elapsed = time.perf_counter() - t0
@@ -264,9 +313,12 @@ def build_dataset(panoramas: str | Path, out: str | Path, cfg: BuildConfig | Non
     if left_out:
         summary["extra_left_out_held_out_sky"] = left_out
     if made:
-        summary["last_run"] = {"crops_made": made, "seconds": round(elapsed, 1),
-                               "crops_per_second": round(made / max(elapsed, 1e-9), 1),
-                               "sampler": stats}
+        summary["last_run"] = {
+            "crops_made": made,
+            "seconds": round(elapsed, 1),
+            "crops_per_second": round(made / max(elapsed, 1e-9), 1),
+            "sampler": stats,
+        }
     elif (out / "summary.json").exists():
         summary["last_run"] = json.loads((out / "summary.json").read_text()).get("last_run")
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
@@ -309,9 +361,14 @@ def _summarise(out: Path, plan, split_of, cfg: BuildConfig) -> dict:
     labels = {s: [lab for p in list_shards(out, s) for lab in _shard_labels(p)] for s in SPLITS}
     all_labels = [x for v in labels.values() for x in v]
     summary = {
-        "splits": {s: {"crops": len(labels[s]),
-                       "scenes": sorted({x["scene"] for x in labels[s]}),
-                       "shards": len(list_shards(out, s))} for s in SPLITS},
+        "splits": {
+            s: {
+                "crops": len(labels[s]),
+                "scenes": sorted({x["scene"] for x in labels[s]}),
+                "shards": len(list_shards(out, s)),
+            }
+            for s in SPLITS
+        },
         "size_bytes": sum(p.stat().st_size for p in out.glob("*.tar")),
     }
     if labels["train"]:
@@ -323,8 +380,10 @@ def _summarise(out: Path, plan, split_of, cfg: BuildConfig) -> dict:
 
 def mean_camera(labels: list[dict]) -> dict:
     """The mean camera of crop labels, in degrees: the constant-prior baseline."""
-    return {f"{k}_deg": round(math.degrees(float(np.mean([x[k] for x in labels]))), 4)
-            for k in ("vfov", "pitch", "roll")}
+    return {
+        f"{k}_deg": round(math.degrees(float(np.mean([x[k] for x in labels]))), 4)
+        for k in ("vfov", "pitch", "roll")
+    }
 
 
 def _departure(labels: list[dict], cfg: BuildConfig) -> dict:
@@ -335,20 +394,29 @@ def _departure(labels: list[dict], cfg: BuildConfig) -> dict:
     for key, scale in (("vfov", 180 / math.pi), ("pitch", 180 / math.pi), ("roll", 180 / math.pi)):
         got = np.array([x[key] for x in labels]) * scale
         want = ref[key] * scale
-        out[f"{key}_deg"] = {"quantiles": qs,
-                             "dataset": np.round(np.quantile(got, qs), 2).tolist(),
-                             "table1": np.round(np.quantile(want, qs), 2).tolist()}
+        out[f"{key}_deg"] = {
+            "quantiles": qs,
+            "dataset": np.round(np.quantile(got, qs), 2).tolist(),
+            "table1": np.round(np.quantile(want, qs), 2).tolist(),
+        }
     asp = np.array([x["aspect"] for x in labels])
     square = sum(p for a, p in zip(cfg.sampler.aspects, cfg.sampler.aspect_probs) if a == 1.0)
-    out["portrait_share"] = {"dataset": round(float(np.mean(asp < 1)), 3),  # 1:1 not counted
-                             "table1": round(cfg.sampler.portrait_prob * (1 - square), 3)}
+    out["portrait_share"] = {
+        "dataset": round(float(np.mean(asp < 1)), 3),  # 1:1 not counted
+        "table1": round(cfg.sampler.portrait_prob * (1 - square), 3),
+    }
     out["rho_saturated_share"] = round(float(np.mean([x["rho_saturated"] for x in labels])), 4)
     return out
 
 
-def export_labelled_folder(panoramas: str | Path, dataset: str | Path, out: str | Path,
-                           split: str = "test", long_side: int = 640,
-                           progress: bool = True) -> int:
+def export_labelled_folder(
+    panoramas: str | Path,
+    dataset: str | Path,
+    out: str | Path,
+    split: str = "test",
+    long_side: int = 640,
+    progress: bool = True,
+) -> int:
     """Write a split's cameras as unsquashed JPEG crops plus ``labels.json`` (docs/CONVENTIONS.md).
 
     The crops repeat the cameras and yaws of the split's shards, rendered at ``long_side`` pixels
@@ -366,15 +434,25 @@ def export_labelled_folder(panoramas: str | Path, dataset: str | Path, out: str 
     if not shards:
         raise ValueError(f"{dataset}: no {split} shards (build the dataset first)")
     items = [lab for path in shards for lab in _shard_labels(path)]
-    for n, lab in enumerate(tqdm(items, desc="export", unit="crop", disable=not progress,
-                                 file=sys.stderr)):
+    for n, lab in enumerate(
+        tqdm(items, desc="export", unit="crop", disable=not progress, file=sys.stderr)
+    ):
         aspect = lab["aspect"]
-        w, h = (long_side, round(long_side / aspect)) if aspect >= 1 else (
-            round(long_side * aspect), long_side)
+        w, h = (
+            (long_side, round(long_side / aspect))
+            if aspect >= 1
+            else (round(long_side * aspect), long_side)
+        )
         name = f"{n:06d}_{Path(lab['file']).stem}.jpg"
-        labels.append({"file": name, "vfov_deg": math.degrees(lab["vfov"]),
-                       "pitch_deg": math.degrees(lab["pitch"]),
-                       "roll_deg": math.degrees(lab["roll"]), "scene": lab["scene"]})
+        labels.append(
+            {
+                "file": name,
+                "vfov_deg": math.degrees(lab["vfov"]),
+                "pitch_deg": math.degrees(lab["pitch"]),
+                "roll_deg": math.degrees(lab["roll"]),
+                "scene": lab["scene"],
+            }
+        )
         if (out / name).exists():
             continue
         pano = panos(lab["file"])

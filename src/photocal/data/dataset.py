@@ -27,12 +27,15 @@ def encode_targets(labels: list[dict], bins: dict[str, Bins], smoothing: float) 
         "rho": np.array([x["rho_clipped"] for x in labels]),
         "vfov": np.array([x["vfov"] for x in labels]),
     }
-    return {k: torch.from_numpy(bins[k].encode(v, smoothing).astype(np.float32))
-            for k, v in values.items()}
+    return {
+        k: torch.from_numpy(bins[k].encode(v, smoothing).astype(np.float32))
+        for k, v in values.items()
+    }
 
 
-def field_targets(label: dict, width: int, height: int, input_size: int,
-                  grid: int = 3) -> np.ndarray:
+def field_targets(
+    label: dict, width: int, height: int, input_size: int, grid: int = 3
+) -> np.ndarray:
     """The perspective field (latitude, up u, up v) at the centres of a ``grid x grid`` split
     of the letterboxed network input, for a ``width x height`` crop: ``(3, grid, grid)``.
 
@@ -43,8 +46,9 @@ def field_targets(label: dict, width: int, height: int, input_size: int,
     c = (np.arange(grid) + 0.5) * input_size / grid
     uu, vv = np.meshgrid((c - x0) * width / nw, (c - y0) * height / nh)
     focal = float(vfov_to_focal(label["vfov"], height))
-    lat, up = perspective_field(np.stack([uu, vv], -1), label["pitch"], label["roll"], focal,
-                                width, height)
+    lat, up = perspective_field(
+        np.stack([uu, vv], -1), label["pitch"], label["roll"], focal, width, height
+    )
     return np.concatenate([lat[None], up.transpose(2, 0, 1)]).astype(np.float32)
 
 
@@ -59,9 +63,18 @@ class ShardStream(IterableDataset):
     samples of the epoch (to resume mid-epoch).
     """
 
-    def __init__(self, folder: str | Path, split: str, preprocess: Preprocess, augment: bool,
-                 shuffle: bool, seed: int = 0, buffer: int = 2000, zoom: float = 0.0,
-                 field: bool = False):
+    def __init__(
+        self,
+        folder: str | Path,
+        split: str,
+        preprocess: Preprocess,
+        augment: bool,
+        shuffle: bool,
+        seed: int = 0,
+        buffer: int = 2000,
+        zoom: float = 0.0,
+        field: bool = False,
+    ):
         self.shards = list_shards(folder, split)
         if not self.shards:
             raise ValueError(f"{folder}: no '{split}' shards (build the dataset first)")
@@ -77,8 +90,9 @@ class ShardStream(IterableDataset):
         label = dict(label)
         if self.augment:
             if self.zoom > 0 and rng.random() < self.zoom:
-                image, label = zoom_crop(image, label, float(rng.uniform(0.6, 1.0)),
-                                         self.rho_limit, self.vfov_min)
+                image, label = zoom_crop(
+                    image, label, float(rng.uniform(0.6, 1.0)), self.rho_limit, self.vfov_min
+                )
             image = colour_jitter(image, rng)
             image = degrade(image, rng)
             if rng.random() < 0.5:
@@ -89,8 +103,9 @@ class ShardStream(IterableDataset):
             interp = cv2.INTER_LINEAR
         x = letterbox(np.ascontiguousarray(image), self.pre.input_size, interp)
         if self.field:
-            label["field"] = field_targets(label, image.shape[1], image.shape[0],
-                                           self.pre.input_size)
+            label["field"] = field_targets(
+                label, image.shape[1], image.shape[0], self.pre.input_size
+            )
         return torch.from_numpy(to_tensor_layout(x, self.pre.mean, self.pre.std)), label
 
     def __iter__(self):

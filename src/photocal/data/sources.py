@@ -39,13 +39,37 @@ __all__ = ["fetch_panoramas", "decode_ktx_cubemap", "cubemap_to_equirect", "read
 
 MANIFEST = "manifest.json"
 
-BLENDER_SCENES = ["city", "courtyard", "forest", "interior", "night", "studio", "sunrise",
-                  "sunset"]
-PMNDRS_SCENES = ["apartment", "bridge", "city", "dawn", "esplanade", "forest", "hall", "lab",
-                 "lobby", "night", "park", "studio", "sunrise", "sunset", "venice", "warehouse",
-                 "workshop"]
-OPEN3D_SCENES = ["brightday", "crossroads", "hall", "konzerthaus", "nightlights", "park2", "park",
-                 "pillars", "streetlamp"]
+BLENDER_SCENES = ["city", "courtyard", "forest", "interior", "night", "studio", "sunrise", "sunset"]
+PMNDRS_SCENES = [
+    "apartment",
+    "bridge",
+    "city",
+    "dawn",
+    "esplanade",
+    "forest",
+    "hall",
+    "lab",
+    "lobby",
+    "night",
+    "park",
+    "studio",
+    "sunrise",
+    "sunset",
+    "venice",
+    "warehouse",
+    "workshop",
+]
+OPEN3D_SCENES = [
+    "brightday",
+    "crossroads",
+    "hall",
+    "konzerthaus",
+    "nightlights",
+    "park2",
+    "park",
+    "pillars",
+    "streetlamp",
+]
 # Stellarium landscapes that are photographs of real places with a ground plane ("moon" is
 # left out: its ground has a hole; "trees" is a 512-px fisheye, under 1 px per degree; "ocean"
 # is a Terragen rendering, not a photograph).
@@ -54,15 +78,23 @@ STELLARIUM_SCENES = ["garching", "grossmugl", "guereins", "hurricane", "mars"]
 STELLARIUM_SKIES = ["blender-sunrise", "pmndrs-park", "blender-night", "pmndrs-venice"]
 # Files of one scene published twice; they share the scene id so no split holds both.
 SAME_SCENE = {"pmndrs-sunrise": "blender-sunrise"}
-SAME_SCENE.update({f"stellarium-{n}-{sky}": f"stellarium-{n}" for n in STELLARIUM_SCENES
-                   for sky in STELLARIUM_SKIES})
+SAME_SCENE.update(
+    {
+        f"stellarium-{n}-{sky}": f"stellarium-{n}"
+        for n in STELLARIUM_SCENES
+        for sky in STELLARIUM_SKIES
+    }
+)
 
 
 def _stellarium_files() -> list[tuple[str, str]]:
     """(landscape, sky) of every Stellarium file: each landscape under two different skies."""
     k = len(STELLARIUM_SKIES)
-    return [(n, STELLARIUM_SKIES[(2 * i + j) % k]) for i, n in enumerate(STELLARIUM_SCENES)
-            for j in range(2)]
+    return [
+        (n, STELLARIUM_SKIES[(2 * i + j) % k])
+        for i, n in enumerate(STELLARIUM_SCENES)
+        for j in range(2)
+    ]
 
 
 # Files that show another panorama's sky: manifest field "sky" (as rendered panoramas record
@@ -156,17 +188,23 @@ def decode_ktx_cubemap(data: bytes) -> np.ndarray:
     if data[:12] != b"\xabKTX 11\xbb\r\n\x1a\n":
         raise ValueError("not a KTX1 file")
     header = np.frombuffer(data[12:64], dtype="<u4")
-    gl_type, width, height, faces, kv_bytes = (int(header[1]), int(header[6]), int(header[7]),
-                                               int(header[10]), int(header[12]))
+    gl_type, width, height, faces, kv_bytes = (
+        int(header[1]),
+        int(header[6]),
+        int(header[7]),
+        int(header[10]),
+        int(header[12]),
+    )
     if gl_type != 35898 or faces != 6:
         raise ValueError(f"unsupported KTX (glType {gl_type}, {faces} faces): need R11G11B10F cube")
     offset = 64 + kv_bytes
-    face_size = int(np.frombuffer(data[offset:offset + 4], "<u4")[0])
+    face_size = int(np.frombuffer(data[offset : offset + 4], "<u4")[0])
     offset += 4
     if face_size != width * height * 4:
         raise ValueError("unexpected KTX face size")
-    texels = np.frombuffer(data[offset:offset + 6 * face_size], dtype="<u4").reshape(6, height,
-                                                                                      width)
+    texels = np.frombuffer(data[offset : offset + 6 * face_size], dtype="<u4").reshape(
+        6, height, width
+    )
     r = _unpack_float(texels & 0x7FF, 6)
     g = _unpack_float((texels >> 11) & 0x7FF, 6)
     b = _unpack_float((texels >> 22) & 0x3FF, 5)
@@ -185,8 +223,11 @@ def cubemap_to_equirect(faces: np.ndarray, width: int = 1024) -> np.ndarray:
     lon, lat = np.meshgrid(lon, lat)
     x, y, z = np.cos(lat) * np.sin(lon), np.sin(lat), np.cos(lat) * np.cos(lon)
     ax, ay, az = np.abs(x), np.abs(y), np.abs(z)
-    face = np.where((ax >= ay) & (ax >= az), np.where(x > 0, 0, 1),
-                    np.where(ay >= az, np.where(y > 0, 2, 3), np.where(z > 0, 4, 5)))
+    face = np.where(
+        (ax >= ay) & (ax >= az),
+        np.where(x > 0, 0, 1),
+        np.where(ay >= az, np.where(y > 0, 2, 3), np.where(z > 0, 4, 5)),
+    )
     # OpenGL cube map face coordinates (sc, tc, ma) per face.
     sc = np.select([face == 0, face == 1, face == 2, face == 3, face == 4], [-z, z, x, x, x], -x)
     tc = np.select([face == 0, face == 1, face == 2, face == 3, face == 4], [-y, -y, z, -z, -y], -y)
@@ -197,8 +238,13 @@ def cubemap_to_equirect(faces: np.ndarray, width: int = 1024) -> np.ndarray:
     out = np.zeros((height, width, 3), np.float32)
     for f in range(6):
         sel = face == f
-        sample = cv2.remap(faces[f], s.astype(np.float32), t.astype(np.float32),
-                           cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        sample = cv2.remap(
+            faces[f],
+            s.astype(np.float32),
+            t.astype(np.float32),
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
         out[sel] = sample[sel]
     return out
 
@@ -211,8 +257,14 @@ def _blender(cache: Path) -> Iterator[tuple[str, str, str, str, Callable[[], np.
 
     for name in BLENDER_SCENES:
         path = world / f"{name}.exr"
-        yield (f"blender-{name}", "debian:blender-data", version, "CC0-1.0 (Poly Haven)",
-               str(path.relative_to(root)), lambda p=path: read_image_file(p)[0])
+        yield (
+            f"blender-{name}",
+            "debian:blender-data",
+            version,
+            "CC0-1.0 (Poly Haven)",
+            str(path.relative_to(root)),
+            lambda p=path: read_image_file(p)[0],
+        )
 
 
 def _pmndrs(cache: Path):
@@ -230,14 +282,32 @@ def _pmndrs(cache: Path):
 
     for name in PMNDRS_SCENES:
         member = f"package/hdri/{name}.exr.js"
-        yield (f"pmndrs-{name}", "npm:@pmndrs/assets", "1.7.0", "CC0-1.0 (Poly Haven)", member,
-               lambda m=member: decode(m))
+        yield (
+            f"pmndrs-{name}",
+            "npm:@pmndrs/assets",
+            "1.7.0",
+            "CC0-1.0 (Poly Haven)",
+            member,
+            lambda m=member: decode(m),
+        )
 
 
 def _open3d(cache: Path):
-    wheel = _download(cache, "open3d-0.20.0-*.whl",
-                      [sys.executable, "-m", "pip", "download", "--no-deps", "--only-binary=:all:",
-                       "open3d==0.20.0", "-d", "."])
+    wheel = _download(
+        cache,
+        "open3d-0.20.0-*.whl",
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "download",
+            "--no-deps",
+            "--only-binary=:all:",
+            "open3d==0.20.0",
+            "-d",
+            ".",
+        ],
+    )
 
     def decode(member: str) -> np.ndarray:
         with zipfile.ZipFile(wheel) as zf:
@@ -245,8 +315,14 @@ def _open3d(cache: Path):
 
     for name in OPEN3D_SCENES:
         member = f"open3d/resources/{name}_skybox.ktx"
-        yield (f"open3d-{name}", "pypi:open3d", "0.20.0", "MIT (Open3D)", member,
-               lambda m=member: decode(m))
+        yield (
+            f"open3d-{name}",
+            "pypi:open3d",
+            "0.20.0",
+            "MIT (Open3D)",
+            member,
+            lambda m=member: decode(m),
+        )
 
 
 def _stellarium(cache: Path):
@@ -271,10 +347,14 @@ def _stellarium(cache: Path):
 
     for i, (name, sky) in enumerate(_stellarium_files()):
         author = read_landscape_ini(landscapes / name / "landscape.ini").get("author", "?")
-        yield (f"stellarium-{name}-{sky}", "debian:stellarium-data", version,
-               f"GPL-2.0-or-later (Stellarium landscape by {author}); sky: {sky}, CC0-1.0",
-               str((landscapes / name).relative_to(root)),
-               lambda n=name, s=sky, y=2.0 * math.pi * i / 12: load(n, s, y))
+        yield (
+            f"stellarium-{name}-{sky}",
+            "debian:stellarium-data",
+            version,
+            f"GPL-2.0-or-later (Stellarium landscape by {author}); sky: {sky}, CC0-1.0",
+            str((landscapes / name).relative_to(root)),
+            lambda n=name, s=sky, y=2.0 * math.pi * i / 12: load(n, s, y),
+        )
 
 
 SOURCES = {"blender": _blender, "pmndrs": _pmndrs, "open3d": _open3d, "stellarium": _stellarium}
@@ -287,8 +367,12 @@ SOURCE_FILES = {
 }
 
 
-def fetch_panoramas(folder: str | Path, sources=DEFAULT_SOURCES, cache: str | Path | None = None,
-                    progress: bool = True) -> list[dict]:
+def fetch_panoramas(
+    folder: str | Path,
+    sources=DEFAULT_SOURCES,
+    cache: str | Path | None = None,
+    progress: bool = True,
+) -> list[dict]:
     """Fetch and decode the training panoramas into ``folder`` as EXR, with a manifest.
 
     Downloads go to ``cache`` (default ``folder/.downloads``) and are reused. Files already in the
@@ -308,12 +392,19 @@ def fetch_panoramas(folder: str | Path, sources=DEFAULT_SOURCES, cache: str | Pa
     if unknown:
         raise ValueError(f"unknown panorama source {unknown[0]!r} (known: {', '.join(SOURCES)})")
     records = []
-    bar = tqdm(total=sum(len(SOURCE_FILES[s]) for s in sources), desc="panoramas", unit="pano",
-               disable=not progress, file=sys.stderr)
+    bar = tqdm(
+        total=sum(len(SOURCE_FILES[s]) for s in sources),
+        desc="panoramas",
+        unit="pano",
+        disable=not progress,
+        file=sys.stderr,
+    )
     for source in sources:
         done = [f"{fid}.exr" for fid in SOURCE_FILES[source]]
-        if all(f in old and (folder / f).exists() and _sha256(folder / f) == old[f]["sha256"]
-               for f in done):
+        if all(
+            f in old and (folder / f).exists() and _sha256(folder / f) == old[f]["sha256"]
+            for f in done
+        ):
             records += [old[f] for f in done]
             bar.update(len(done))
             continue
@@ -326,15 +417,27 @@ def fetch_panoramas(folder: str | Path, sources=DEFAULT_SOURCES, cache: str | Pa
                 continue
             image = load()
             _write_exr(out, image)
-            records.append(asdict(PanoramaRecord(
-                file=out.name, scene=SAME_SCENE.get(file_id, file_id), source=package,
-                version=version, licence=licence, width=image.shape[1], height=image.shape[0],
-                sha256=_sha256(out), original=original)))
+            records.append(
+                asdict(
+                    PanoramaRecord(
+                        file=out.name,
+                        scene=SAME_SCENE.get(file_id, file_id),
+                        source=package,
+                        version=version,
+                        licence=licence,
+                        width=image.shape[1],
+                        height=image.shape[0],
+                        sha256=_sha256(out),
+                        original=original,
+                    )
+                )
+            )
             bar.update(1)
     bar.close()
     # Files of sources not asked for this time stay listed (file names start with the source).
-    records += [r for f, r in old.items()
-                if f.split("-", 1)[0] not in sources and (folder / f).exists()]
+    records += [
+        r for f, r in old.items() if f.split("-", 1)[0] not in sources and (folder / f).exists()
+    ]
     records = [r | _lit_by(Path(r["file"]).stem) for r in records]
     manifest_path.write_text(json.dumps({"panoramas": records}, indent=1) + "\n")
     return records

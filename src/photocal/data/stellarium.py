@@ -32,9 +32,12 @@ __all__ = ["read_landscape_ini", "landscape_rgba", "composite_sky", "native_widt
 
 
 def read_landscape_ini(path: str | Path) -> dict:
-    parser = configparser.ConfigParser(inline_comment_prefixes=(";",),
-                                       comment_prefixes=(";", "#"), strict=False,
-                                       interpolation=None)
+    parser = configparser.ConfigParser(
+        inline_comment_prefixes=(";",),
+        comment_prefixes=(";", "#"),
+        strict=False,
+        interpolation=None,
+    )
     parser.read(path, encoding="utf-8")
     if "landscape" not in parser:
         raise ValueError(f"{path}: no [landscape] section")
@@ -180,13 +183,15 @@ def _old_style(folder: Path, ini: dict, lon: np.ndarray, lat: np.ndarray) -> np.
             g[..., 3] = 1.0
         side_px = out[below]
         a = side_px[:, 3:4]
-        out[below] = np.concatenate([side_px[:, :3] * a + g[:, :3] * (1 - a) * g[:, 3:4],
-                                     a + (1 - a) * g[:, 3:4]], axis=1)
+        out[below] = np.concatenate(
+            [side_px[:, :3] * a + g[:, :3] * (1 - a) * g[:, 3:4], a + (1 - a) * g[:, 3:4]], axis=1
+        )
     return out
 
 
-def composite_sky(land: np.ndarray, sky: np.ndarray, yaw: float = 0.0,
-                  sky_to_land: float = 3.0) -> np.ndarray:
+def composite_sky(
+    land: np.ndarray, sky: np.ndarray, yaw: float = 0.0, sky_to_land: float = 3.0
+) -> np.ndarray:
     """Fill the landscape's transparent part with a real sky; returns linear RGB float32.
 
     The sky panorama's band from 20 deg of altitude to the zenith is stretched over altitudes
@@ -195,13 +200,19 @@ def composite_sky(land: np.ndarray, sky: np.ndarray, yaw: float = 0.0,
     """
     h, w = land.shape[:2]
     lon, lat = _directions(w)
-    lat_src = np.radians(20.0) + (np.clip(lat, np.radians(-10.0), None) + np.radians(10.0)) \
-        * (70.0 / 100.0)
+    lat_src = np.radians(20.0) + (np.clip(lat, np.radians(-10.0), None) + np.radians(10.0)) * (
+        70.0 / 100.0
+    )
     sh, sw = sky.shape[:2]
     x = (np.mod((lon + yaw + math.pi) / (2 * math.pi), 1.0) * sw - 0.5).astype(np.float32)
     y = ((math.pi / 2 - lat_src) / math.pi * sh - 0.5).astype(np.float32)
-    filled = cv2.remap(np.ascontiguousarray(sky[..., :3], np.float32), x, y, cv2.INTER_LINEAR,
-                       borderMode=cv2.BORDER_WRAP)
+    filled = cv2.remap(
+        np.ascontiguousarray(sky[..., :3], np.float32),
+        x,
+        y,
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_WRAP,
+    )
     lum = lambda im: im @ np.array([0.2126, 0.7152, 0.0722], np.float32)  # noqa: E731
     alpha = land[..., 3:4]
     near = (np.abs(lat) < np.radians(20.0)) & (alpha[..., 0] > 0.99)

@@ -50,8 +50,9 @@ def _read_jsonl(path: Path) -> list[dict]:
     return out
 
 
-def run_method(method: Method, folder: Path, records: list[dict], cache_dir: Path,
-               progress: bool = True) -> list[dict]:
+def run_method(
+    method: Method, folder: Path, records: list[dict], cache_dir: Path, progress: bool = True
+) -> list[dict]:
     """Predictions for every record, in order, predicting only those not cached yet."""
     from tqdm import tqdm
 
@@ -63,18 +64,28 @@ def run_method(method: Method, folder: Path, records: list[dict], cache_dir: Pat
     meta.write_text(json.dumps({"method": method.name, "fingerprint": fp}) + "\n")
     done = {d["file"]: d for d in _read_jsonl(cache) if "file" in d}
     todo = [r for r in records if r["file"] not in done]
-    with open(cache, "a") as f, tqdm(total=len(todo), desc=method.name, unit="img",
-                                     disable=not progress or not todo, file=sys.stderr) as bar:
+    with (
+        open(cache, "a") as f,
+        tqdm(
+            total=len(todo),
+            desc=method.name,
+            unit="img",
+            disable=not progress or not todo,
+            file=sys.stderr,
+        ) as bar,
+    ):
         for i in range(0, len(todo), max(1, method.batch_size)):
-            batch = todo[i:i + max(1, method.batch_size)]
+            batch = todo[i : i + max(1, method.batch_size)]
             t0 = time.perf_counter()
             preds = method.predict([folder / r["file"] for r in batch])
             dt = (time.perf_counter() - t0) / len(batch)
             for r, p in zip(batch, preds, strict=True):
-                line = {"file": r["file"], **{k: p.get(k) for k in
-                                              ("vfov_deg", "pitch_deg", "roll_deg")},
-                        **({"error": p["error"]} if p.get("error") else {}),
-                        "seconds": round(dt, 5)}
+                line = {
+                    "file": r["file"],
+                    **{k: p.get(k) for k in ("vfov_deg", "pitch_deg", "roll_deg")},
+                    **({"error": p["error"]} if p.get("error") else {}),
+                    "seconds": round(dt, 5),
+                }
                 done[r["file"]] = line
                 f.write(json.dumps(line) + "\n")
             f.flush()
@@ -89,8 +100,9 @@ def horizon_error(truth: dict, pred: dict, width: int, height: int) -> float:
 
     def rows(c):
         f = float(vfov_to_focal(math.radians(c["vfov_deg"]), height))
-        (_, vl), (_, vr) = horizon_endpoints(math.radians(c["pitch_deg"]),
-                                             math.radians(c["roll_deg"]), f, width, height)
+        (_, vl), (_, vr) = horizon_endpoints(
+            math.radians(c["pitch_deg"]), math.radians(c["roll_deg"]), f, width, height
+        )
         return np.array([vl, vr])
 
     with np.errstate(invalid="ignore"):
@@ -107,29 +119,38 @@ def _summarise(truth: list[dict], preds: list[dict], sizes: list[tuple[int, int]
         out[key] = summarise_errors(e)
     h = np.array([horizon_error(t, p, *s) for t, p, s in zip(truth, preds, sizes, strict=True)])
     ok = h[np.isfinite(h)]
-    out["horizon"] = {"n": len(h), "failures": int(len(h) - len(ok)),
-                      "mean": float(ok.mean()) if len(ok) else None,
-                      "median": float(np.median(ok)) if len(ok) else None,
-                      "auc": [round(recall_auc(h, (HORIZON_AUC_LIMIT,))[0], 2)]}
+    out["horizon"] = {
+        "n": len(h),
+        "failures": int(len(h) - len(ok)),
+        "mean": float(ok.mean()) if len(ok) else None,
+        "median": float(np.median(ok)) if len(ok) else None,
+        "auc": [round(recall_auc(h, (HORIZON_AUC_LIMIT,))[0], 2)],
+    }
     out["failures"] = int(failed.sum())
     secs = [p["seconds"] for p in preds if "seconds" in p]
     out["seconds_per_image"] = float(np.mean(secs)) if secs else None
     return out
 
 
-def score(records: list[dict], predictions: dict[str, list[dict]],
-          sizes: list[tuple[int, int]]) -> dict:
+def score(
+    records: list[dict], predictions: dict[str, list[dict]], sizes: list[tuple[int, int]]
+) -> dict:
     """The summary: every method overall and, where labels name scenes, per scene."""
-    summary = {"n": len(records),
-               "methods": {m: _summarise(records, p, sizes) for m, p in predictions.items()}}
+    summary = {
+        "n": len(records),
+        "methods": {m: _summarise(records, p, sizes) for m, p in predictions.items()},
+    }
     scenes = sorted({r["scene"] for r in records if r.get("scene")})
     if scenes:
         summary["scenes"] = {}
         for s in scenes:
             idx = [i for i, r in enumerate(records) if r.get("scene") == s]
             summary["scenes"][s] = {
-                m: _summarise([records[i] for i in idx], [p[i] for i in idx],
-                              [sizes[i] for i in idx]) for m, p in predictions.items()}
+                m: _summarise(
+                    [records[i] for i in idx], [p[i] for i in idx], [sizes[i] for i in idx]
+                )
+                for m, p in predictions.items()
+            }
     return summary
 
 
@@ -138,39 +159,60 @@ def _f(v, digits=2) -> str:
 
 
 def report_markdown(summary: dict, folder: str) -> str:
-    lines = [f"# Calibration accuracy on `{folder}`", "",
-             f"{summary['n']} labelled images. Absolute errors in degrees; a failure counts as an "
-             "infinite error in the AUC (recall up to 1°/5°/10°, in %); means and medians are over "
-             "successes, with the failures beside. Horizon: HLW error in image heights, AUC up to "
-             f"{HORIZON_AUC_LIMIT}.", "",
-             "| method | parameter | n | failures | mean | median | AUC@1° | AUC@5° | AUC@10° |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = [
+        f"# Calibration accuracy on `{folder}`",
+        "",
+        f"{summary['n']} labelled images. Absolute errors in degrees; a failure counts as an "
+        "infinite error in the AUC (recall up to 1°/5°/10°, in %); means and medians are over "
+        "successes, with the failures beside. Horizon: HLW error in image heights, AUC up to "
+        f"{HORIZON_AUC_LIMIT}.",
+        "",
+        "| method | parameter | n | failures | mean | median | AUC@1° | AUC@5° | AUC@10° |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     for m, s in summary["methods"].items():
         for key in PARAMS:
             r = s[key]
-            lines.append(f"| {m} | {key} | {r['n']} | {r['failures']} | {_f(r['mean'])} | "
-                         f"{_f(r['median'])} | " + " | ".join(_f(a, 1) for a in r["auc"]) + " |")
-    lines += ["", "| method | horizon mean | horizon median | AUC@0.25 | failures | s / image |",
-              "|---|---:|---:|---:|---:|---:|"]
+            lines.append(
+                f"| {m} | {key} | {r['n']} | {r['failures']} | {_f(r['mean'])} | "
+                f"{_f(r['median'])} | " + " | ".join(_f(a, 1) for a in r["auc"]) + " |"
+            )
+    lines += [
+        "",
+        "| method | horizon mean | horizon median | AUC@0.25 | failures | s / image |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
     for m, s in summary["methods"].items():
         h = s["horizon"]
-        lines.append(f"| {m} | {_f(h['mean'], 3)} | {_f(h['median'], 3)} | {_f(h['auc'][0], 1)}"
-                     f" | {h['failures']} | {_f(s['seconds_per_image'], 3)} |")
+        lines.append(
+            f"| {m} | {_f(h['mean'], 3)} | {_f(h['median'], 3)} | {_f(h['auc'][0], 1)}"
+            f" | {h['failures']} | {_f(s['seconds_per_image'], 3)} |"
+        )
     if all("perceptual" in s for s in summary["methods"].values()):
-        lines += ["", "Perceptual sensitivity (percent of people who would notice the error in an "
-                  f"object insertion; measure: {summary.get('perceptual_measure')}; a failure "
-                  "counts as 100):", "",
-                  "| method | median | mean | 3rd quartile | share above 50 % |",
-                  "|---|---:|---:|---:|---:|"]
+        lines += [
+            "",
+            "Perceptual sensitivity (percent of people who would notice the error in an "
+            f"object insertion; measure: {summary.get('perceptual_measure')}; a failure "
+            "counts as 100):",
+            "",
+            "| method | median | mean | 3rd quartile | share above 50 % |",
+            "|---|---:|---:|---:|---:|",
+        ]
         for m, s in summary["methods"].items():
             p = s["perceptual"]
-            lines.append(f"| {m} | {_f(p['median'], 1)} | {_f(p['mean'], 1)} | "
-                         f"{_f(p['q75'], 1)} | {_f(p['share_above_50'], 1)} |")
+            lines.append(
+                f"| {m} | {_f(p['median'], 1)} | {_f(p['mean'], 1)} | "
+                f"{_f(p['q75'], 1)} | {_f(p['share_above_50'], 1)} |"
+            )
     if summary.get("scenes"):
         methods = list(summary["methods"])
-        lines += ["", "## Per scene (median error, degrees: roll / pitch / vFoV)", "",
-                  "| scene | n | " + " | ".join(methods) + " |",
-                  "|---|---:|" + "---|" * len(methods)]
+        lines += [
+            "",
+            "## Per scene (median error, degrees: roll / pitch / vFoV)",
+            "",
+            "| scene | n | " + " | ".join(methods) + " |",
+            "|---|---:|" + "---|" * len(methods),
+        ]
         for scene, per in summary["scenes"].items():
             n = next(iter(per.values()))["n"]
             cells = [" / ".join(_f(per[m][k]["median"], 1) for k in PARAMS) for m in methods]
@@ -178,8 +220,13 @@ def report_markdown(summary: dict, folder: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def evaluate(folder: str | Path, methods: list[Method], out: str | Path, plots: bool = True,
-             progress: bool = True) -> dict:
+def evaluate(
+    folder: str | Path,
+    methods: list[Method],
+    out: str | Path,
+    plots: bool = True,
+    progress: bool = True,
+) -> dict:
     """Run, score and report; returns the summary (also written to ``out/summary.json``)."""
     from ..imageio import image_size
 
@@ -198,8 +245,9 @@ def evaluate(folder: str | Path, methods: list[Method], out: str | Path, plots: 
     records = kept
     if not records:
         raise ValueError(f"{folder}: none of the labelled images can be read")
-    predictions = {m.name: run_method(m, folder, records, out / "predictions", progress)
-                   for m in methods}
+    predictions = {
+        m.name: run_method(m, folder, records, out / "predictions", progress) for m in methods
+    }
     summary = score(records, predictions, sizes)
     summary["skipped"] = skipped
     from ..perceptual import add_perceptual

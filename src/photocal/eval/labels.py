@@ -26,18 +26,22 @@ def load_labels(folder: str | Path, ignore: str | Path | None = None) -> list[di
         raise ValueError(f"{folder}: no such folder")
     path = folder / "labels.json"
     if not path.exists():
-        raise ValueError(f"{folder}: no labels.json (a labelled folder holds images and a "
-                         "labels.json listing their cameras; see docs/CONVENTIONS.md)")
+        raise ValueError(
+            f"{folder}: no labels.json (a labelled folder holds images and a "
+            "labels.json listing their cameras; see docs/CONVENTIONS.md)"
+        )
     try:
         records = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno} column "
-                         f"{exc.colno})") from None
+        raise ValueError(
+            f"{path}: not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})"
+        ) from None
     except UnicodeDecodeError:
         raise ValueError(f"{path}: not a text file") from None
     if not isinstance(records, list):
-        raise ValueError(f"{path}: must hold a JSON list of label objects, got "
-                         f"{type(records).__name__}")
+        raise ValueError(
+            f"{path}: must hold a JSON list of label objects, got {type(records).__name__}"
+        )
     if not records:
         raise ValueError(f"{path}: lists no images")
     seen = set()
@@ -53,19 +57,26 @@ def load_labels(folder: str | Path, ignore: str | Path | None = None) -> list[di
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ValueError(f"{where}: {k} must be a finite number, got {v!r}")
         if not 0 < r["vfov_deg"] < 180 or abs(r["pitch_deg"]) >= 90:
-            raise ValueError(f"{where}: impossible camera (vfov {r['vfov_deg']}, pitch "
-                             f"{r['pitch_deg']})")
+            raise ValueError(
+                f"{where}: impossible camera (vfov {r['vfov_deg']}, pitch {r['pitch_deg']})"
+            )
         if r["file"] in seen:
             raise ValueError(f"{where}: {r['file']!r} is listed twice")
         seen.add(r["file"])
         if not (folder / r["file"]).is_file():
             raise ValueError(f"{where}: image {r['file']!r} not found in {folder}")
-    unlabelled = sorted(str(p.relative_to(folder)) for p in folder.rglob("*")
-                        if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES
-                        and not p.name.startswith(".")
-                        and str(p.relative_to(folder)) not in seen
-                        and not (ignore and p.resolve().is_relative_to(ignore)))
+    unlabelled = sorted(
+        str(p.relative_to(folder))
+        for p in folder.rglob("*")
+        if p.is_file()
+        and p.suffix.lower() in IMAGE_SUFFIXES
+        and not p.name.startswith(".")
+        and str(p.relative_to(folder)) not in seen
+        and not (ignore and p.resolve().is_relative_to(ignore))
+    )
     if unlabelled:
-        raise ValueError(f"{folder}: {len(unlabelled)} image(s) have no entry in labels.json, "
-                         f"e.g. {unlabelled[0]!r}")
+        raise ValueError(
+            f"{folder}: {len(unlabelled)} image(s) have no entry in labels.json, "
+            f"e.g. {unlabelled[0]!r}"
+        )
     return records

@@ -72,17 +72,24 @@ class PhotocalMethod(Method):
         from .. import refine
 
         code = _file_digest(Path(refine.__file__)) if self.refine else "-"
-        return (f"{self.name}:{_file_digest(self.model_path)}:tta={self.calib.flip_tta}:"
-                f"refine={code}")
+        return (
+            f"{self.name}:{_file_digest(self.model_path)}:tta={self.calib.flip_tta}:refine={code}"
+        )
 
     def predict(self, paths):
         try:
             ests = self.calib.calibrate_batch(paths)
         except ValueError:  # one bad image in the batch: redo it one by one
             return super().predict(paths)
-        return [{"vfov_deg": e.vfov_deg, "pitch_deg": e.pitch_deg, "roll_deg": e.roll_deg,
-                 **({"error": "; ".join(e.warnings)} if e.pitch_deg is None else {})}
-                for e in ests]
+        return [
+            {
+                "vfov_deg": e.vfov_deg,
+                "pitch_deg": e.pitch_deg,
+                "roll_deg": e.roll_deg,
+                **({"error": "; ".join(e.warnings)} if e.pitch_deg is None else {}),
+            }
+            for e in ests
+        ]
 
     def predict_one(self, path):
         e = self.calib.calibrate(path)
@@ -110,8 +117,10 @@ class ConstantMethod(Method):
             info = read_checkpoint_info(Path(model) if model else default_model_path())
             cam = info.get("train_mean_camera")
             if not cam:
-                raise ValueError("the model does not record its training set's mean camera; "
-                                 "give the constant camera with --constant VFOV,PITCH,ROLL")
+                raise ValueError(
+                    "the model does not record its training set's mean camera; "
+                    "give the constant camera with --constant VFOV,PITCH,ROLL"
+                )
             constant = (cam["vfov_deg"], cam["pitch_deg"], cam["roll_deg"])
         self.camera = dict(zip(PARAMS, (float(c) for c in constant)))
 

@@ -48,8 +48,9 @@ def _bin_edges(truth: np.ndarray) -> np.ndarray:
     return edges if len(edges) > 1 else np.array([truth.min(), truth.max() + 1e-9])
 
 
-def write_plots(records: list[dict], predictions: dict[str, list[dict]], out: Path,
-                summary: dict | None = None) -> list[Path]:
+def write_plots(
+    records: list[dict], predictions: dict[str, list[dict]], out: Path, summary: dict | None = None
+) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -75,8 +76,14 @@ def write_plots(records: list[dict], predictions: dict[str, list[dict]], out: Pa
                 x = b - 0.4 + slot * (m_i + 0.5)
                 box_percentile(ax, e, x, slot * 0.9, colors[m_i % len(colors)])
             fails = int((~np.isfinite(err)).sum())
-            ax.plot([], [], color=colors[m_i % len(colors)], linewidth=6, alpha=0.45,
-                    label=m + (f" ({fails} failures)" if fails else ""))
+            ax.plot(
+                [],
+                [],
+                color=colors[m_i % len(colors)],
+                linewidth=6,
+                alpha=0.45,
+                label=m + (f" ({fails} failures)" if fails else ""),
+            )
         ax.set_xticks(range(len(edges) - 1))
         ax.set_xticklabels([f"{a:.0f}…{b:.0f}°" for a, b in zip(edges[:-1], edges[1:])])
         ax.set_xlabel(f"true {title}")
@@ -94,8 +101,13 @@ def write_plots(records: list[dict], predictions: dict[str, list[dict]], out: Pa
         err = np.sort(angle_errors([p.get("vfov_deg") for p in predictions[m]], truth))
         share = np.arange(1, len(err) + 1) / len(err)
         ok = np.isfinite(err)
-        ax.step(np.r_[0, err[ok]], np.r_[0, share[ok]] * 100, where="post",
-                color=colors[m_i % len(colors)], label=m)
+        ax.step(
+            np.r_[0, err[ok]],
+            np.r_[0, share[ok]] * 100,
+            where="post",
+            color=colors[m_i % len(colors)],
+            label=m,
+        )
     ax.set_xlim(0, 40)
     ax.set_ylim(0, 100)
     ax.set_xlabel("absolute vFoV error (°)")
@@ -109,8 +121,13 @@ def write_plots(records: list[dict], predictions: dict[str, list[dict]], out: Pa
     if summary and all("perceptual" in s for s in summary["methods"].values()):
         fig, ax = plt.subplots(figsize=(6, 4.2))
         for m_i, m in enumerate(methods):
-            box_percentile(ax, np.array(summary["methods"][m]["perceptual"]["values"]), m_i, 0.7,
-                           colors[m_i % len(colors)])
+            box_percentile(
+                ax,
+                np.array(summary["methods"][m]["perceptual"]["values"]),
+                m_i,
+                0.7,
+                colors[m_i % len(colors)],
+            )
         ax.set_xticks(range(len(methods)))
         ax.set_xticklabels(methods)
         ax.set_ylim(0, 100)

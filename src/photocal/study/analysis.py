@@ -21,9 +21,11 @@ from ..perceptual import features
 __all__ = ["pair_records", "write_analysis"]
 
 # feature columns: rho, roll, vfov, rho error, roll error, vfov error
-PARAMS = {"pitch": (0, 3, "pitch error (image units)", "true horizon (image units)"),
-          "roll": (1, 4, "roll error (°)", "true roll (°)"),
-          "vfov": (2, 5, "vFoV error (°)", "true vFoV (°)")}
+PARAMS = {
+    "pitch": (0, 3, "pitch error (image units)", "true horizon (image units)"),
+    "roll": (1, 4, "roll error (°)", "true roll (°)"),
+    "vfov": (2, 5, "vFoV error (°)", "true vFoV (°)"),
+}
 
 
 def pair_records(db: str | Path, pairs: list[dict]) -> list[dict]:
@@ -31,16 +33,25 @@ def pair_records(db: str | Path, pairs: list[dict]) -> list[dict]:
     if not Path(db).exists():
         raise ValueError(f"{db}: no such study database")
     with sqlite3.connect(str(db)) as c:
-        rows = c.execute("SELECT pair_id, SUM(chose_truth), COUNT(*) FROM votes WHERE rejected = 0 "
-                         "AND sentinel = 0 GROUP BY pair_id").fetchall()
+        rows = c.execute(
+            "SELECT pair_id, SUM(chose_truth), COUNT(*) FROM votes WHERE rejected = 0 "
+            "AND sentinel = 0 GROUP BY pair_id"
+        ).fetchall()
     by_id = {p["pair_id"]: p for p in pairs}
     keys = ("vfov_deg", "pitch_deg", "roll_deg")
     out = []
     for pid, wins, n in rows:
         p = by_id[pid]
-        out.append({"pair_id": pid, "truth": [p["truth"][k] for k in keys],
-                    "estimate": [p["distorted"][k] for k in keys], "share": wins / n,
-                    "votes": n, "distorted_params": p.get("distorted_params", [])})
+        out.append(
+            {
+                "pair_id": pid,
+                "truth": [p["truth"][k] for k in keys],
+                "estimate": [p["distorted"][k] for k in keys],
+                "share": wins / n,
+                "votes": n,
+                "distorted_params": p.get("distorted_params", []),
+            }
+        )
     return out
 
 
@@ -56,8 +67,9 @@ def write_analysis(records: list[dict], out: str | Path) -> list[Path]:
     written = [out / "records.json"]
     if not records:
         return written
-    f = features(np.array([r["truth"] for r in records]).T,
-                 np.array([r["estimate"] for r in records]).T)
+    f = features(
+        np.array([r["truth"] for r in records]).T, np.array([r["estimate"] for r in records]).T
+    )
     share = np.array([r["share"] for r in records]) * 100
     single = {k: np.array([r["distorted_params"] == [k] for r in records]) for k in PARAMS}
 

@@ -12,7 +12,6 @@ incomplete or malformed one. ``/admin`` (token required) shows the progress; ``/
 exports every vote with its pair's cameras.
 """
 
-
 import csv
 import html
 import io
@@ -29,9 +28,11 @@ __all__ = ["create_app", "StudyStore", "BATCH_SIZE", "SENTINELS_PER_BATCH"]
 BATCH_SIZE = 20
 SENTINELS_PER_BATCH = 2
 BLOCK_AFTER_FAILED_SENTINELS = 3
-INSTRUCTION = ("In which image does the object's orientation look better? Ignore the colour, "
-               "texture, shadows and lighting on or around the object: judge only how it stands "
-               "in the scene.")
+INSTRUCTION = (
+    "In which image does the object's orientation look better? Ignore the colour, "
+    "texture, shadows and lighting on or around the object: judge only how it stands "
+    "in the scene."
+)
 ID_PATTERN = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
 SCHEMA = """
@@ -63,11 +64,15 @@ class StudyStore:
         self.pairs = {p["pair_id"]: p for p in pairs}
         self.regular = [p["pair_id"] for p in pairs if not p.get("sentinel")]
         self.sentinels = [p["pair_id"] for p in pairs if p.get("sentinel")]
-        if len(self.sentinels) < SENTINELS_PER_BATCH or \
-                len(self.regular) < BATCH_SIZE - SENTINELS_PER_BATCH:
-            raise ValueError(f"a study needs at least {BATCH_SIZE - SENTINELS_PER_BATCH} pairs "
-                             f"and {SENTINELS_PER_BATCH} sentinels, got {len(self.regular)} and "
-                             f"{len(self.sentinels)}")
+        if (
+            len(self.sentinels) < SENTINELS_PER_BATCH
+            or len(self.regular) < BATCH_SIZE - SENTINELS_PER_BATCH
+        ):
+            raise ValueError(
+                f"a study needs at least {BATCH_SIZE - SENTINELS_PER_BATCH} pairs "
+                f"and {SENTINELS_PER_BATCH} sentinels, got {len(self.regular)} and "
+                f"{len(self.sentinels)}"
+            )
         self._rng = secrets.SystemRandom() if seed is None else random.Random(seed)
         with self._connect() as c:
             c.executescript(SCHEMA)
@@ -82,32 +87,46 @@ class StudyStore:
         if not ID_PATTERN.match(participant or ""):
             raise StudyError(422, "a participant id is 1-64 letters, digits, '.', '_' or '-'")
         with self._connect() as c:
-            row = c.execute("SELECT blocked FROM participants WHERE id = ?",
-                            (participant,)).fetchone()
+            row = c.execute(
+                "SELECT blocked FROM participants WHERE id = ?", (participant,)
+            ).fetchone()
             if row is None:
-                c.execute("INSERT INTO participants (id, created) VALUES (?, ?)",
-                          (participant, time.time()))
+                c.execute(
+                    "INSERT INTO participants (id, created) VALUES (?, ?)",
+                    (participant, time.time()),
+                )
             elif row["blocked"]:
-                raise StudyError(403, "this participant id is blocked (too many sentinel pairs "
-                                      "answered wrongly)")
-            open_batch = c.execute("SELECT id FROM batches WHERE participant = ? AND submitted "
-                                   "IS NULL", (participant,)).fetchone()
+                raise StudyError(
+                    403, "this participant id is blocked (too many sentinel pairs answered wrongly)"
+                )
+            open_batch = c.execute(
+                "SELECT id FROM batches WHERE participant = ? AND submitted IS NULL", (participant,)
+            ).fetchone()
             if open_batch:
                 return open_batch["id"]
-            seen = {r["pair_id"] for r in c.execute(
-                "SELECT pair_id FROM votes WHERE participant = ?", (participant,))}
-            counts = dict(c.execute("SELECT pair_id, COUNT(*) FROM votes WHERE rejected = 0 "
-                                    "GROUP BY pair_id").fetchall())
+            seen = {
+                r["pair_id"]
+                for r in c.execute(
+                    "SELECT pair_id FROM votes WHERE participant = ?", (participant,)
+                )
+            }
+            counts = dict(
+                c.execute(
+                    "SELECT pair_id, COUNT(*) FROM votes WHERE rejected = 0 GROUP BY pair_id"
+                ).fetchall()
+            )
             fresh = [p for p in self.regular if p not in seen] or list(self.regular)
             self._rng.shuffle(fresh)
             fresh.sort(key=lambda p: counts.get(p, 0))  # the least-voted pairs first
-            chosen = fresh[:BATCH_SIZE - SENTINELS_PER_BATCH]
+            chosen = fresh[: BATCH_SIZE - SENTINELS_PER_BATCH]
             chosen += self._rng.sample(self.sentinels, SENTINELS_PER_BATCH)
             self._rng.shuffle(chosen)
             items = [{"pair_id": p, "truth_side": self._rng.choice("AB")} for p in chosen]
             batch = secrets.token_urlsafe(12)
-            c.execute("INSERT INTO batches (id, participant, created, items) VALUES (?, ?, ?, ?)",
-                      (batch, participant, time.time(), json.dumps(items)))
+            c.execute(
+                "INSERT INTO batches (id, participant, created, items) VALUES (?, ?, ?, ?)",
+                (batch, participant, time.time(), json.dumps(items)),
+            )
         return batch
 
     def batch(self, batch: str) -> sqlite3.Row:
@@ -131,8 +150,10 @@ class StudyStore:
             extra = set(answers) - expected
             missing = expected - set(answers)
             if missing or extra:
-                raise StudyError(422, f"every pair needs an answer (missing {len(missing)}, "
-                                      f"unexpected {len(extra)})")
+                raise StudyError(
+                    422,
+                    f"every pair needs an answer (missing {len(missing)}, unexpected {len(extra)})",
+                )
             bad = [k for k, v in answers.items() if v not in ("A", "B")]
             if bad:
                 raise StudyError(422, f"answers must be A or B (got {answers[bad[0]]!r})")
@@ -142,68 +163,102 @@ class StudyStore:
                 sentinel = bool(self.pairs[item["pair_id"]].get("sentinel"))
                 truth = choice == item["truth_side"]
                 failed += sentinel and not truth
-                c.execute("INSERT INTO votes (batch, participant, pair_id, sentinel, truth_side, "
-                          "choice, chose_truth, submitted) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                          (batch, row["participant"], item["pair_id"], int(sentinel),
-                           item["truth_side"], choice, int(truth), now))
+                c.execute(
+                    "INSERT INTO votes (batch, participant, pair_id, sentinel, truth_side, "
+                    "choice, chose_truth, submitted) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                    (
+                        batch,
+                        row["participant"],
+                        item["pair_id"],
+                        int(sentinel),
+                        item["truth_side"],
+                        choice,
+                        int(truth),
+                        now,
+                    ),
+                )
             c.execute("UPDATE batches SET submitted = ? WHERE id = ?", (now, batch))
-            c.execute("UPDATE participants SET failed_sentinels = failed_sentinels + ? "
-                      "WHERE id = ?", (failed, row["participant"]))
-            total = c.execute("SELECT failed_sentinels FROM participants WHERE id = ?",
-                              (row["participant"],)).fetchone()[0]
+            c.execute(
+                "UPDATE participants SET failed_sentinels = failed_sentinels + ? WHERE id = ?",
+                (failed, row["participant"]),
+            )
+            total = c.execute(
+                "SELECT failed_sentinels FROM participants WHERE id = ?", (row["participant"],)
+            ).fetchone()[0]
             blocked = failed >= SENTINELS_PER_BATCH or total >= BLOCK_AFTER_FAILED_SENTINELS
             if blocked:
-                c.execute("UPDATE participants SET blocked = 1 WHERE id = ?",
-                          (row["participant"],))
-                c.execute("UPDATE votes SET rejected = 1 WHERE participant = ?",
-                          (row["participant"],))
-        return {"participant": row["participant"], "failed_sentinels": failed,
-                "blocked": blocked}
+                c.execute("UPDATE participants SET blocked = 1 WHERE id = ?", (row["participant"],))
+                c.execute(
+                    "UPDATE votes SET rejected = 1 WHERE participant = ?", (row["participant"],)
+                )
+        return {"participant": row["participant"], "failed_sentinels": failed, "blocked": blocked}
 
     def stats(self) -> dict:
         with self._connect() as c:
             q = lambda sql: c.execute(sql).fetchone()[0]  # noqa: E731
-            return {"participants": q("SELECT COUNT(*) FROM participants"),
-                    "blocked": q("SELECT COUNT(*) FROM participants WHERE blocked = 1"),
-                    "batches_submitted": q("SELECT COUNT(*) FROM batches WHERE submitted IS NOT "
-                                           "NULL"),
-                    "votes": q("SELECT COUNT(*) FROM votes"),
-                    "accepted_votes": q("SELECT COUNT(*) FROM votes WHERE rejected = 0"),
-                    "pairs_with_votes": q("SELECT COUNT(DISTINCT pair_id) FROM votes WHERE "
-                                          "rejected = 0 AND sentinel = 0")}
+            return {
+                "participants": q("SELECT COUNT(*) FROM participants"),
+                "blocked": q("SELECT COUNT(*) FROM participants WHERE blocked = 1"),
+                "batches_submitted": q("SELECT COUNT(*) FROM batches WHERE submitted IS NOT NULL"),
+                "votes": q("SELECT COUNT(*) FROM votes"),
+                "accepted_votes": q("SELECT COUNT(*) FROM votes WHERE rejected = 0"),
+                "pairs_with_votes": q(
+                    "SELECT COUNT(DISTINCT pair_id) FROM votes WHERE rejected = 0 AND sentinel = 0"
+                ),
+            }
 
     def export_csv(self) -> str:
         buf = io.StringIO()
-        cols = ["participant", "batch", "pair_id", "sentinel", "truth_side", "choice",
-                "chose_truth", "rejected", "submitted"]
-        cam = [f"{w}_{k}" for w in ("truth", "distorted") for k in ("vfov_deg", "pitch_deg",
-                                                                      "roll_deg")]
+        cols = [
+            "participant",
+            "batch",
+            "pair_id",
+            "sentinel",
+            "truth_side",
+            "choice",
+            "chose_truth",
+            "rejected",
+            "submitted",
+        ]
+        cam = [
+            f"{w}_{k}"
+            for w in ("truth", "distorted")
+            for k in ("vfov_deg", "pitch_deg", "roll_deg")
+        ]
         writer = csv.writer(buf)
         writer.writerow(cols + cam + ["distorted_params"])
         with self._connect() as c:
             for r in c.execute(f"SELECT {', '.join(cols)} FROM votes ORDER BY submitted, batch"):
                 p = self.pairs[r["pair_id"]]
-                writer.writerow([r[k] for k in cols]
-                                + [p[w][k] for w in ("truth", "distorted")
-                                   for k in ("vfov_deg", "pitch_deg", "roll_deg")]
-                                + ["+".join(p.get("distorted_params", []))])
+                writer.writerow(
+                    [r[k] for k in cols]
+                    + [
+                        p[w][k]
+                        for w in ("truth", "distorted")
+                        for k in ("vfov_deg", "pitch_deg", "roll_deg")
+                    ]
+                    + ["+".join(p.get("distorted_params", []))]
+                )
         return buf.getvalue()
 
 
-CSS = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}"
-       ".pair{display:flex;gap:1em;margin:1.5em 0;align-items:flex-start}"
-       ".pair label{flex:1;text-align:center;cursor:pointer}"
-       ".pair img{width:100%;border:3px solid #ddd}input:checked+img{border-color:#2a6}"
-       ".err{color:#b00}")
+CSS = (
+    "body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}"
+    ".pair{display:flex;gap:1em;margin:1.5em 0;align-items:flex-start}"
+    ".pair label{flex:1;text-align:center;cursor:pointer}"
+    ".pair img{width:100%;border:3px solid #ddd}input:checked+img{border-color:#2a6}"
+    ".err{color:#b00}"
+)
 
 
 def _page(title: str, body: str) -> str:
-    return (f"<!doctype html><html lang='en'><head><meta charset='utf-8'><title>"
-            f"{html.escape(title)}</title><style>{CSS}</style></head><body>{body}</body></html>")
+    return (
+        f"<!doctype html><html lang='en'><head><meta charset='utf-8'><title>"
+        f"{html.escape(title)}</title><style>{CSS}</style></head><body>{body}</body></html>"
+    )
 
 
-def create_app(pairs_dir: str | Path, db: str | Path, admin_token: str,
-               seed: int | None = None):
+def create_app(pairs_dir: str | Path, db: str | Path, admin_token: str, seed: int | None = None):
     """The FastAPI application for a folder made by ``photocal study pairs``."""
     from fastapi import FastAPI, Form, Request
     from fastapi.responses import HTMLResponse, PlainTextResponse, RedirectResponse
@@ -212,8 +267,9 @@ def create_app(pairs_dir: str | Path, db: str | Path, admin_token: str,
     pairs_dir = Path(pairs_dir)
     manifest = pairs_dir / "manifest.jsonl"
     if not manifest.exists():
-        raise ValueError(f"{pairs_dir}: no manifest.jsonl (make the pairs with 'photocal study "
-                         "pairs' first)")
+        raise ValueError(
+            f"{pairs_dir}: no manifest.jsonl (make the pairs with 'photocal study pairs' first)"
+        )
     if not admin_token or len(admin_token) < 8:
         raise ValueError("the admin token must be at least 8 characters")
     pairs = [json.loads(line) for line in manifest.read_text().splitlines() if line.strip()]
@@ -223,8 +279,13 @@ def create_app(pairs_dir: str | Path, db: str | Path, admin_token: str,
     app.mount("/images", StaticFiles(directory=pairs_dir / "images"), name="images")
 
     def error(exc: StudyError) -> HTMLResponse:
-        return HTMLResponse(_page("Error", f"<p class='err' id='error'>{html.escape(str(exc))}"
-                                  "</p><p><a href='/'>Back</a></p>"), status_code=exc.status)
+        return HTMLResponse(
+            _page(
+                "Error",
+                f"<p class='err' id='error'>{html.escape(str(exc))}</p><p><a href='/'>Back</a></p>",
+            ),
+            status_code=exc.status,
+        )
 
     def check_token(request: Request):
         given = request.query_params.get("token") or request.headers.get("x-admin-token", "")
@@ -233,12 +294,15 @@ def create_app(pairs_dir: str | Path, db: str | Path, admin_token: str,
 
     @app.get("/", response_class=HTMLResponse)
     def index():
-        return _page("Perception study", f"<h1>Which object looks right?</h1><p>You will see "
-                     f"{BATCH_SIZE} pairs of images. Each shows the same object inserted into "
-                     f"the same photo. {html.escape(INSTRUCTION)}</p><form method='post' "
-                     "action='/start'><label>Participant id <input name='participant' "
-                     "id='participant' required></label> <button id='start'>Start</button>"
-                     "</form>")
+        return _page(
+            "Perception study",
+            f"<h1>Which object looks right?</h1><p>You will see "
+            f"{BATCH_SIZE} pairs of images. Each shows the same object inserted into "
+            f"the same photo. {html.escape(INSTRUCTION)}</p><form method='post' "
+            "action='/start'><label>Participant id <input name='participant' "
+            "id='participant' required></label> <button id='start'>Start</button>"
+            "</form>",
+        )
 
     @app.post("/start")
     def start(participant: str = Form("")):
@@ -259,13 +323,18 @@ def create_app(pairs_dir: str | Path, db: str | Path, admin_token: str,
         parts = [f"<h1>{html.escape(INSTRUCTION)}</h1><form method='post' id='batch'>"]
         for k, item in enumerate(json.loads(row["items"])):
             p = store.pairs[item["pair_id"]]
-            a, b = ((p["truth_file"], p["distorted_file"]) if item["truth_side"] == "A"
-                    else (p["distorted_file"], p["truth_file"]))
-            parts.append(f"<div class='pair'><span>{k + 1}.</span>"
-                         f"<label><input type='radio' name='c{k}' value='A' required "
-                         f"id='c{k}A'><img src='/{html.escape(a)}' alt='A'><br>A</label>"
-                         f"<label><input type='radio' name='c{k}' value='B' id='c{k}B'>"
-                         f"<img src='/{html.escape(b)}' alt='B'><br>B</label></div>")
+            a, b = (
+                (p["truth_file"], p["distorted_file"])
+                if item["truth_side"] == "A"
+                else (p["distorted_file"], p["truth_file"])
+            )
+            parts.append(
+                f"<div class='pair'><span>{k + 1}.</span>"
+                f"<label><input type='radio' name='c{k}' value='A' required "
+                f"id='c{k}A'><img src='/{html.escape(a)}' alt='A'><br>A</label>"
+                f"<label><input type='radio' name='c{k}' value='B' id='c{k}B'>"
+                f"<img src='/{html.escape(b)}' alt='B'><br>B</label></div>"
+            )
         parts.append("<button id='submit'>Submit</button></form>")
         return _page("Perception study", "".join(parts))
 
@@ -277,14 +346,24 @@ def create_app(pairs_dir: str | Path, db: str | Path, admin_token: str,
         except StudyError as exc:
             return error(exc)
         if out["blocked"]:
-            return HTMLResponse(_page("Thank you", "<p id='blocked'>Thank you. Too many "
-                                      "control pairs were answered wrongly, so this id can "
-                                      "take no more batches.</p>"))
+            return HTMLResponse(
+                _page(
+                    "Thank you",
+                    "<p id='blocked'>Thank you. Too many "
+                    "control pairs were answered wrongly, so this id can "
+                    "take no more batches.</p>",
+                )
+            )
         pid = html.escape(out["participant"])
-        return HTMLResponse(_page("Thank you", f"<p id='done'>Thank you, {pid}: your "
-                                  f"{BATCH_SIZE} answers are saved.</p><form method='post' "
-                                  f"action='/start'><input type='hidden' name='participant' "
-                                  f"value='{pid}'><button id='next'>Next batch</button></form>"))
+        return HTMLResponse(
+            _page(
+                "Thank you",
+                f"<p id='done'>Thank you, {pid}: your "
+                f"{BATCH_SIZE} answers are saved.</p><form method='post' "
+                f"action='/start'><input type='hidden' name='participant' "
+                f"value='{pid}'><button id='next'>Next batch</button></form>",
+            )
+        )
 
     @app.get("/admin", response_class=HTMLResponse)
     def admin(request: Request):
@@ -292,11 +371,16 @@ def create_app(pairs_dir: str | Path, db: str | Path, admin_token: str,
             check_token(request)
         except StudyError as exc:
             return error(exc)
-        rows = "".join(f"<tr><td>{k}</td><td id='{k}'>{v}</td></tr>"
-                       for k, v in store.stats().items())
-        return _page("Study admin", f"<h1>Study progress</h1><table>{rows}</table><p><a "
-                     "href='/admin/export.csv?token=" + html.escape(admin_token) +
-                     "'>Export votes (CSV)</a></p>")
+        rows = "".join(
+            f"<tr><td>{k}</td><td id='{k}'>{v}</td></tr>" for k, v in store.stats().items()
+        )
+        return _page(
+            "Study admin",
+            f"<h1>Study progress</h1><table>{rows}</table><p><a "
+            "href='/admin/export.csv?token="
+            + html.escape(admin_token)
+            + "'>Export votes (CSV)</a></p>",
+        )
 
     @app.get("/admin/export.csv")
     def export(request: Request):

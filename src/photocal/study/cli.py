@@ -12,21 +12,30 @@ __all__ = ["add_study_parser"]
 def _read_manifest(pairs: str) -> list[dict]:
     path = Path(pairs) / "manifest.jsonl"
     if not path.exists():
-        raise ValueError(f"{pairs}: no manifest.jsonl (make the pairs with 'photocal study "
-                         "pairs' first)")
+        raise ValueError(
+            f"{pairs}: no manifest.jsonl (make the pairs with 'photocal study pairs' first)"
+        )
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
 def _cmd_pairs(args) -> int:
     from .pairs import PairConfig, make_pairs
 
-    cfg = PairConfig(n=args.n, seed=args.seed, size=args.size, spp=args.spp,
-                     objects_per_image=args.objects_per_image)
+    cfg = PairConfig(
+        n=args.n,
+        seed=args.seed,
+        size=args.size,
+        spp=args.spp,
+        objects_per_image=args.objects_per_image,
+    )
     if args.objects:
         cfg.objects = tuple(o.strip() for o in args.objects.split(",") if o.strip())
     made = make_pairs(args.folder, args.out, cfg, progress=not args.quiet)
-    print(f"{len(made)} of {cfg.n} pairs in {args.out} "
-          f"({sum(p['sentinel'] for p in made)} sentinels)", file=sys.stderr)
+    print(
+        f"{len(made)} of {cfg.n} pairs in {args.out} "
+        f"({sum(p['sentinel'] for p in made)} sentinels)",
+        file=sys.stderr,
+    )
     return 0 if len(made) == cfg.n else 1
 
 
@@ -46,8 +55,11 @@ def _cmd_analyse(args) -> int:
 
     records = pair_records(args.db, _read_manifest(args.pairs))
     written = write_analysis(records, args.out)
-    print(f"{len(records)} pairs with votes; wrote {', '.join(p.name for p in written)} to "
-          f"{args.out}", file=sys.stderr)
+    print(
+        f"{len(records)} pairs with votes; wrote {', '.join(p.name for p in written)} to "
+        f"{args.out}",
+        file=sys.stderr,
+    )
     return 0
 
 
@@ -63,8 +75,11 @@ def add_study_parser(sub, parser_class, size_type) -> None:
     p.add_argument("--size", type=size_type, default=(480, 360), help="WIDTHxHEIGHT (480x360)")
     p.add_argument("--spp", type=int, default=24, help="samples per pixel (24)")
     p.add_argument("--objects-per-image", type=int, default=2)
-    p.add_argument("--objects", help="comma-separated mesh names (default: sphere, cone, rocket, "
-                   "barrel, tower, bunny, cow)")
+    p.add_argument(
+        "--objects",
+        help="comma-separated mesh names (default: sphere, cone, rocket, "
+        "barrel, tower, bunny, cow)",
+    )
     p.add_argument("-q", "--quiet", action="store_true")
     p.set_defaults(func=_cmd_pairs)
 

@@ -47,14 +47,21 @@ class PairConfig:
         return d
 
 
-def distort(truth: tuple[float, float, float], rng: np.random.Generator, which: list[str],
-            sentinel: bool = False) -> tuple[float, float, float]:
+def distort(
+    truth: tuple[float, float, float],
+    rng: np.random.Generator,
+    which: list[str],
+    sentinel: bool = False,
+) -> tuple[float, float, float]:
     """A distorted ``(vfov, pitch, roll)`` (degrees) changing the parameters in ``which``."""
     v, p, r = truth
     sign = lambda: rng.choice((-1.0, 1.0))  # noqa: E731
     if sentinel:
-        return v, float(np.clip(p + sign() * rng.uniform(20, 30), -80, 80)), \
-            r + sign() * rng.uniform(25, 35)
+        return (
+            v,
+            float(np.clip(p + sign() * rng.uniform(20, 30), -80, 80)),
+            r + sign() * rng.uniform(25, 35),
+        )
     for _ in range(100):
         dv = sign() * rng.uniform(5, 55) if "vfov" in which else 0.0
         dp = sign() * rng.uniform(1, 30) if "pitch" in which else 0.0
@@ -64,8 +71,15 @@ def distort(truth: tuple[float, float, float], rng: np.random.Generator, which: 
     raise ValueError(f"cannot distort camera {truth}")
 
 
-def matching_height(truth: Camera, distorted: Camera, x: float, y: float, mesh, yaw_deg: float,
-                    camera_height: float = 1.6) -> float:
+def matching_height(
+    truth: Camera,
+    distorted: Camera,
+    x: float,
+    y: float,
+    mesh,
+    yaw_deg: float,
+    camera_height: float = 1.6,
+) -> float:
     """Height (m) of ``mesh`` under ``distorted`` whose silhouette at ``(x, y)`` is as tall in
     the image as that of the mesh, at its own height, under ``truth``."""
     from ..apps.insert import object_mask
@@ -89,12 +103,18 @@ def _bbox(mask: np.ndarray) -> dict:
     ys, xs = np.nonzero(mask > 0.5)
     if not len(ys):
         return {"visible": False}
-    return {"visible": True, "bottom": float(ys.max() + 1), "top": float(ys.min()),
-            "centre_x": float(xs.mean() + 0.5), "height_px": float(ys.max() + 1 - ys.min())}
+    return {
+        "visible": True,
+        "bottom": float(ys.max() + 1),
+        "top": float(ys.min()),
+        "centre_x": float(xs.mean() + 0.5),
+        "height_px": float(ys.max() + 1 - ys.min()),
+    }
 
 
-def _make_pair(i: int, record: dict, folder: Path, out: Path, cfg: PairConfig,
-               meshes_by_name: dict) -> dict:
+def _make_pair(
+    i: int, record: dict, folder: Path, out: Path, cfg: PairConfig, meshes_by_name: dict
+) -> dict:
     from ..apps.insert import ground_point, insert_object
     from ..imageio import read_rgb, write_image
 
@@ -151,7 +171,7 @@ def _make_pair(i: int, record: dict, folder: Path, out: Path, cfg: PairConfig,
     est, spots = best  # fewer objects where the ground leaves no room for all of them
     if not spots:
         raise ValueError(f"{record['file']}: no ground visible under both cameras")
-    names, meshes = names[:len(spots)], meshes[:len(spots)]
+    names, meshes = names[: len(spots)], meshes[: len(spots)]
     objects = []
     img_t, img_d = photo, photo
     for (x, y, scale), name, mesh in zip(spots, names, meshes, strict=True):
@@ -159,27 +179,53 @@ def _make_pair(i: int, record: dict, folder: Path, out: Path, cfg: PairConfig,
         height = float(mesh.extents[1])
         yaw = float(rng.uniform(0, 360))
         h_d = matching_height(cam_t, cam_d, x, y, mesh, yaw, cfg.camera_height)
-        rt = insert_object(img_t, cam_t, (x, y), mesh, cfg.camera_height, yaw, spp=cfg.spp,
-                           seed=i)
-        rd = insert_object(img_d, cam_d, (x, y), mesh.copy().apply_scale(h_d / height),
-                           cfg.camera_height, yaw, spp=cfg.spp, seed=i)
+        rt = insert_object(img_t, cam_t, (x, y), mesh, cfg.camera_height, yaw, spp=cfg.spp, seed=i)
+        rd = insert_object(
+            img_d,
+            cam_d,
+            (x, y),
+            mesh.copy().apply_scale(h_d / height),
+            cfg.camera_height,
+            yaw,
+            spp=cfg.spp,
+            seed=i,
+        )
         img_t, img_d = rt.image, rd.image
-        objects.append({"mesh": name, "x": x, "y": y, "yaw_deg": yaw, "height_m": height,
-                        "distorted_height_m": h_d, "truth_mask": _bbox(rt.mask),
-                        "distorted_mask": _bbox(rd.mask)})
+        objects.append(
+            {
+                "mesh": name,
+                "x": x,
+                "y": y,
+                "yaw_deg": yaw,
+                "height_m": height,
+                "distorted_height_m": h_d,
+                "truth_mask": _bbox(rt.mask),
+                "distorted_mask": _bbox(rd.mask),
+            }
+        )
     (out / "images").mkdir(parents=True, exist_ok=True)
-    files = {"truth_file": f"images/{i:05d}_truth.jpg",
-             "distorted_file": f"images/{i:05d}_distorted.jpg"}
+    files = {
+        "truth_file": f"images/{i:05d}_truth.jpg",
+        "distorted_file": f"images/{i:05d}_distorted.jpg",
+    }
     write_image(out / files["truth_file"], img_t)
     write_image(out / files["distorted_file"], img_d)
-    return {"pair_id": i, "source": record["file"], "scene": record.get("scene"),
-            "truth": dict(zip(("vfov_deg", "pitch_deg", "roll_deg"), truth)),
-            "distorted": dict(zip(("vfov_deg", "pitch_deg", "roll_deg"), est)),
-            "distorted_params": which, "sentinel": sentinel, "objects": objects, **files}
+    return {
+        "pair_id": i,
+        "source": record["file"],
+        "scene": record.get("scene"),
+        "truth": dict(zip(("vfov_deg", "pitch_deg", "roll_deg"), truth)),
+        "distorted": dict(zip(("vfov_deg", "pitch_deg", "roll_deg"), est)),
+        "distorted_params": which,
+        "sentinel": sentinel,
+        "objects": objects,
+        **files,
+    }
 
 
-def make_pairs(folder: str | Path, out: str | Path, cfg: PairConfig | None = None,
-               progress: bool = True) -> list[dict]:
+def make_pairs(
+    folder: str | Path, out: str | Path, cfg: PairConfig | None = None, progress: bool = True
+) -> list[dict]:
     """Make (or finish making) the study pairs; returns the manifest records."""
     from tqdm import tqdm
 
@@ -195,8 +241,7 @@ def make_pairs(folder: str | Path, out: str | Path, cfg: PairConfig | None = Non
     out.mkdir(parents=True, exist_ok=True)
     cfg_path = out / "config.json"
     if cfg_path.exists() and json.loads(cfg_path.read_text()) != cfg.to_json():
-        raise ValueError(f"{out}: holds pairs made with another configuration; choose a new "
-                         "folder")
+        raise ValueError(f"{out}: holds pairs made with another configuration; choose a new folder")
     cfg_path.write_text(json.dumps(cfg.to_json(), indent=1) + "\n")
     manifest = out / "manifest.jsonl"
     done = {}
