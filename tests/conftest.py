@@ -50,3 +50,13 @@ def pano_folder(tmp_path_factory):
         )
     (folder / "manifest.json").write_text(json.dumps({"panoramas": records}))
     return folder
+
+
+@pytest.fixture(scope="session")
+def download_cache(tmp_path_factory):
+    """One folder of registry downloads for the whole run ($PHOTOCAL_DOWNLOAD_CACHE if set), so
+    that the tests that fetch panoramas and meshes download each package once."""
+    import os
+
+    given = os.environ.get("PHOTOCAL_DOWNLOAD_CACHE")
+    return Path(given) if given else tmp_path_factory.mktemp("downloads")

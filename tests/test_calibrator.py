@@ -146,7 +146,7 @@ def test_saturated_horizon_is_low_confidence_not_a_wrong_pitch(calib):
     assert est.pitch is None and est.horizon_offset is None
     assert any("far down" in w for w in est.warnings)
     js = est.to_json()
-    assert js["pitch_deg"] is None and js["warning"]
+    assert js["pitch_deg"] is None and js["warnings"] and "warning" not in js
     assert pitch_to_rho(math.radians(-45), 0.5) > 1.6  # such a camera exists
 
 

@@ -69,7 +69,7 @@ def test_json_lines_and_overlay(tmp_path, capsys):
         r = np.array(row["R"])
         assert np.allclose(r @ r.T, np.eye(3), atol=1e-5)
     assert (rows[1]["width"], rows[1]["height"]) == (200, 300)
-    for name in ("a.jpg", "b.jpg"):
+    for name in ("a.jpg", "b.png.jpg"):  # a JPEG keeps its name, others add .jpg
         with Image.open(tmp_path / "ov" / name) as im:
             assert im.size in ((320, 240), (200, 300))
     assert "NaN" not in out
@@ -283,3 +283,73 @@ def test_data_fetch_names_an_unknown_source(tmp_path, capsys):
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "unknown source 'sun360'" in err[0] and "stellarium" in err[0]
+
+
+def test_images_too_small_are_refused_and_the_batch_goes_on(tmp_path, capsys):
+    for w, h in ((1, 1), (10, 10), (400, 20)):
+        _photo(tmp_path / f"tiny{w}x{h}.png", w, h)
+    _photo(tmp_path / "ok.png")
+    code, out, err = _run(["calibrate", str(tmp_path), "--json", "-q"], capsys)
+    rows = [json.loads(x) for x in out.strip().splitlines()]
+    bad = [r for r in rows if "error" in r]
+    assert code == 1 and len(rows) == 4 and len(bad) == 3
+    assert all("too small to calibrate" in r["error"] and "32 px" in r["error"] for r in bad)
+    assert "1 calibrated, 3 failed" in err
+
+
+def test_json_has_warnings_and_no_stray_warning_key(tmp_path, capsys):
+    _photo(tmp_path / "wide.png", 800, 200)  # an unusual aspect ratio earns a warning
+    code, out, _ = _run(["calibrate", str(tmp_path / "wide.png"), "--json", "-q"], capsys)
+    row = json.loads(out)
+    assert code == 0 and row["warnings"] and "warning" not in row
+
+
+def test_overlays_of_same_named_inputs_in_two_folders_are_both_kept(tmp_path, capsys):
+    for sub in ("day", "night"):
+        (tmp_path / sub).mkdir()
+        _photo(tmp_path / sub / "x.jpg", seed=len(sub))
+    _photo(tmp_path / "night" / "x.png", seed=7)
+    ov = tmp_path / "ov"
+    code, _, err = _run(
+        ["calibrate", str(tmp_path / "day"), str(tmp_path / "night"), "-q", "--overlay", str(ov)],
+        capsys,
+    )
+    assert code == 0 and "3 calibrated, 0 failed" in err
+    made = sorted(p.relative_to(ov).as_posix() for p in ov.rglob("*.jpg"))
+    assert made == ["day/x.jpg", "night/x.jpg", "night/x.png.jpg"]
+
+
+def test_output_file_drops_a_partial_last_line_on_resume(tmp_path, capsys):
+    (tmp_path / "in").mkdir()
+    for i in range(3):
+        _photo(tmp_path / "in" / f"p{i}.jpg", seed=i)
+    log = tmp_path / "cams.jsonl"
+    code, _, _ = _run(["calibrate", str(tmp_path / "in" / "p0.jpg"), "-o", str(log), "-q"], capsys)
+    assert code == 0
+    with open(log, "a") as f:  # a crash in the middle of writing the next line
+        f.write('{"path": "' + str(tmp_path / "in" / "p1.jpg") + '", "vfov_d')
+    code, _, err = _run(["calibrate", str(tmp_path / "in"), "-o", str(log), "-q"], capsys)
+    assert code == 0 and "dropped a partial last line" in err and "1 inputs already" in err
+    rows = [json.loads(x) for x in log.read_text().splitlines()]  # every line parses
+    assert sorted(r["path"].rsplit("/", 1)[1] for r in rows) == ["p0.jpg", "p1.jpg", "p2.jpg"]
+
+
+@pytest.mark.parametrize(
+    "args, says",
+    [
+        (["--threads", "-1"], "--threads -1 is impossible"),
+        (["--vfov-deg", "-5"], "strictly between 0 and 180 degrees"),
+        (["--vfov-deg", "60", "--focal-px", "500"], "--vfov-deg and --focal-px conflict"),
+        (["--focal-px", "0"], "--focal-px 0 is impossible"),
+        (["--roll-deg", "95"], "--roll-deg 95 is impossible"),
+        (["--overlay", "/proc/nope/deeper"], "--overlay /proc/nope/deeper: cannot create"),
+    ],
+)
+def test_calibrate_usage_errors_come_before_any_work(tmp_path, capsys, args, says):
+    photo = _photo(tmp_path / "a.jpg")
+    # A model that does not exist: loading it first would fail differently (exit 1).
+    code, out, err = _run(
+        ["calibrate", str(photo), "--model", str(tmp_path / "none.safetensors"), *args], capsys
+    )
+    lines = err.strip().splitlines()
+    assert code == 2 and out == "" and len(lines) == 1 and says in lines[0], err

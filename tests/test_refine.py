@@ -156,7 +156,7 @@ def test_calibrator_fuses_by_default_explains_and_takes_gravity(tmp_path, capsys
     out = json.loads(capsys.readouterr().out)
     assert out["refined"] is True and out["roll_deg"] == 5 and out["pitch_deg"] == -10
     assert main(["calibrate", str(path), "--pitch-deg", "95"]) == 2
-    assert "--pitch-deg 95.0 is impossible" in capsys.readouterr().err
+    assert "--pitch-deg 95 is impossible" in capsys.readouterr().err
 
 
 def test_each_model_reports_at_least_its_own_floor():

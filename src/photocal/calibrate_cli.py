@@ -10,6 +10,7 @@ from __future__ import annotations
 import glob
 import json
 import math
+import os
 import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -59,7 +60,71 @@ def _table_row(d: dict) -> str:
     )
 
 
+def _check_arguments(args) -> None:
+    """Usage errors (``ValueError``, exit status 2) before any work or model load."""
+    from .camera import check_given
+
+    if args.threads < 0:
+        raise ValueError(f"--threads {args.threads} is impossible: give 0 (all) or more")
+    check_given(
+        vfov=math.radians(args.vfov_deg) if args.vfov_deg is not None else None,
+        focal_px=args.focal_px,
+        roll=math.radians(args.roll_deg) if args.roll_deg is not None else None,
+        pitch=math.radians(args.pitch_deg) if args.pitch_deg is not None else None,
+        names={
+            "vfov": "--vfov-deg",
+            "focal_px": "--focal-px",
+            "roll": "--roll-deg",
+            "pitch": "--pitch-deg",
+        },
+    )
+    if args.overlay:
+        try:
+            Path(args.overlay).mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ValueError(
+                f"--overlay {args.overlay}: cannot create the folder ({exc.strerror})"
+            ) from None
+
+
+def overlay_paths(folder: Path, images: list[Path], example: Path | None = None) -> list[Path]:
+    """Where each input's overlay goes: its path relative to the inputs' common folder, under
+    ``folder``, so that two inputs of the same name in different folders keep both overlays
+    (the bundled example goes to the top). ``.jpg`` replaces a JPEG suffix and follows any other.
+
+    >>> [p.as_posix() for p in overlay_paths(Path("out"), [Path("/d/a/x.jpg"), Path("/d/b/x.png")])]
+    ['out/a/x.jpg', 'out/b/x.png.jpg']
+    """
+    resolved = [p.resolve() for p in images]
+    others = [r.parent for p, r in zip(images, resolved) if p != example]
+    base = Path(os.path.commonpath(others)) if others else None
+    out = []
+    for p, r in zip(images, resolved):
+        rel = Path(p.name) if p == example or base is None else r.relative_to(base)
+        name = rel.stem + ".jpg" if rel.suffix.lower() in (".jpg", ".jpeg") else rel.name + ".jpg"
+        out.append(folder / rel.parent / name)
+    return out
+
+
 def _cmd_calibrate(args) -> int:
+    try:
+        _check_arguments(args)
+    except ValueError as exc:
+        print(f"photocal calibrate: error: {exc}", file=sys.stderr)
+        return 2
+    paths = list(args.paths)
+    example = None
+    if args.example:
+        from .calibrator import example_photo_path
+
+        example = example_photo_path()
+        paths.insert(0, str(example))
+    if not paths:
+        print(
+            "photocal calibrate: error: give images, folders or globs (or --example)",
+            file=sys.stderr,
+        )
+        return 2
     import torch
     from tqdm import tqdm
 
@@ -68,37 +133,11 @@ def _cmd_calibrate(args) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    for name in ("vfov_deg", "focal_px"):
-        v = getattr(args, name)
-        if (
-            v is not None
-            and not (v > 0 and math.isfinite(v))
-            or (name == "vfov_deg" and v is not None and v >= 180)
-        ):
-            print(f"photocal: error: --{name.replace('_', '-')} {v} is impossible", file=sys.stderr)
-            return 2
-    for name in ("roll_deg", "pitch_deg"):
-        v = getattr(args, name)
-        if v is not None and not (math.isfinite(v) and abs(v) < 90):
-            print(
-                f"photocal: error: --{name.replace('_', '-')} {v} is impossible (it must lie "
-                "strictly between -90 and 90)",
-                file=sys.stderr,
-            )
-            return 2
-    paths = list(args.paths)
-    if args.example:
-        from .calibrator import example_photo_path
-
-        paths.insert(0, str(example_photo_path()))
-    if not paths:
-        print(
-            "photocal calibrate: error: give images, folders or globs (or --example)",
-            file=sys.stderr,
-        )
-        return 2
     files, errors = expand_inputs(paths)
-    failed = 0
+    overlays = (
+        dict(zip(files, overlay_paths(Path(args.overlay), files, example))) if args.overlay else {}
+    )
+    failed = done_before = 0
     for raw, msg in errors:
         failed += 1
         if args.json:
@@ -111,78 +150,101 @@ def _cmd_calibrate(args) -> int:
         if done:
             before = len(files)
             files = [f for f in files if str(f) not in done]
+            done_before = before - len(files)
             print(
-                f"photocal: {before - len(files)} inputs already in {args.output}, skipped",
+                f"photocal: {done_before} inputs already in {args.output}, skipped",
                 file=sys.stderr,
             )
         Path(args.output).parent.mkdir(parents=True, exist_ok=True)
         record = open(args.output, "a")  # noqa: SIM115 - closed below
-    if not files:
-        return 1 if failed or not args.output else 0
-    calib = Calibrator.load(args.model, refine=not args.no_refine)
-    vfov = math.radians(args.vfov_deg) if args.vfov_deg else None
-    roll = math.radians(args.roll_deg) if args.roll_deg is not None else None
-    pitch = math.radians(args.pitch_deg) if args.pitch_deg is not None else None
-    overlay_dir = Path(args.overlay) if args.overlay else None
+    calibrated = 0
+    if files:
+        calib = Calibrator.load(args.model, refine=not args.no_refine)
+        vfov = math.radians(args.vfov_deg) if args.vfov_deg else None
+        roll = math.radians(args.roll_deg) if args.roll_deg is not None else None
+        pitch = math.radians(args.pitch_deg) if args.pitch_deg is not None else None
 
-    def run(path: Path):
-        try:
-            est = calib.calibrate(
-                path,
-                use_exif=not args.no_exif,
-                vfov=vfov,
-                focal_px=args.focal_px,
-                roll=roll,
-                pitch=pitch,
-            )
-            if overlay_dir is not None:
-                write_overlay(path, est, overlay_dir / (path.stem + ".jpg"))
-            return est.to_json(), None
-        except (ValueError, OSError) as exc:
-            return None, str(exc)
+        def run(path: Path):
+            try:
+                est = calib.calibrate(
+                    path,
+                    use_exif=not args.no_exif,
+                    vfov=vfov,
+                    focal_px=args.focal_px,
+                    roll=roll,
+                    pitch=pitch,
+                )
+                if path in overlays:
+                    write_overlay(path, est, overlays[path])
+                return est.to_json(), None
+            except (ValueError, OSError) as exc:
+                return None, str(exc)
 
-    bar = tqdm(
-        total=len(files),
-        desc="calibrating",
-        unit="img",
-        file=sys.stderr,
-        disable=args.quiet or len(files) < 2,
-    )
-    # Decoding runs in threads (PIL releases the GIL); the network batches one image at a time.
-    with ThreadPoolExecutor(max_workers=max(1, args.threads or 2)) as pool:
-        for path, (result, error) in zip(files, pool.map(run, files)):
-            bar.update(1)
-            if record is not None:
-                record.write(json.dumps(result or {"path": str(path), "error": error}) + "\n")
-                record.flush()
-            if error:
-                failed += 1
+        bar = tqdm(
+            total=len(files),
+            desc="calibrating",
+            unit="img",
+            file=sys.stderr,
+            disable=args.quiet or len(files) < 2,
+        )
+        # Decoding runs in threads (PIL releases the GIL); the network sees one image at a time.
+        with ThreadPoolExecutor(max_workers=max(1, args.threads or 2)) as pool:
+            for path, (result, error) in zip(files, pool.map(run, files)):
+                bar.update(1)
+                if record is not None:
+                    record.write(json.dumps(result or {"path": str(path), "error": error}) + "\n")
+                    record.flush()
+                if error:
+                    failed += 1
+                    if args.json:
+                        print(json.dumps({"path": str(path), "error": error}), flush=True)
+                    else:
+                        bar.write(f"photocal: error: {error}", file=sys.stderr)
+                    continue
+                calibrated += 1
                 if args.json:
-                    print(json.dumps({"path": str(path), "error": error}), flush=True)
+                    print(json.dumps(result), flush=True)
                 else:
-                    bar.write(f"photocal: error: {error}", file=sys.stderr)
-                continue
-            if args.json:
-                print(json.dumps(result), flush=True)
-            else:
-                print(_table_row(result), flush=True)
-                for w in result["warnings"]:
-                    bar.write(f"photocal: warning: {path}: {w}", file=sys.stderr)
-    bar.close()
+                    print(_table_row(result), flush=True)
+                    for w in result["warnings"]:
+                        bar.write(f"photocal: warning: {path}: {w}", file=sys.stderr)
+        bar.close()
     if record is not None:
         record.close()
+    if calibrated + failed + done_before > 1:
+        print(
+            f"photocal: {calibrated} calibrated, {failed} failed"
+            + (f", {done_before} done before" if done_before else ""),
+            file=sys.stderr,
+        )
+    if not files and not failed and not args.output:
+        return 1
     return 1 if failed else 0
 
 
 def _finished_paths(path: Path) -> set[str]:
-    """Inputs with a successful result in an earlier ``--output`` file (failures are retried)."""
+    """Inputs with a successful result in an earlier ``--output`` file (failures are retried).
+
+    A last line cut short by an interrupted run is dropped from the file (and said on stderr),
+    so that the lines appended next start on a line of their own.
+    """
     if not path.exists():
         return set()
+    data = path.read_bytes()
+    if data and not data.endswith(b"\n"):
+        keep = data.rfind(b"\n") + 1
+        with open(path, "r+b") as f:
+            f.truncate(keep)
+        print(
+            f"photocal: {path}: dropped a partial last line left by an interrupted run",
+            file=sys.stderr,
+        )
+        data = data[:keep]
     done = set()
-    for line in path.read_text().splitlines():
+    for line in data.decode("utf-8", errors="replace").splitlines():
         try:
             row = json.loads(line)
-        except json.JSONDecodeError:  # a line cut short by an interrupted run
+        except json.JSONDecodeError:  # a damaged line: that input is done again
             continue
         if isinstance(row, dict) and "error" not in row and "path" in row:
             done.add(row["path"])

@@ -1,9 +1,10 @@
 """The public calibration API.
 
->>> from photocal import Calibrator                     # doctest: +SKIP
->>> calib = Calibrator.load()                           # the shipped default model
->>> est = calib.calibrate("photo.jpg")                  # a CameraEstimate
->>> est.vfov_deg, est.pitch_deg, est.roll_deg
+>>> from photocal import Calibrator
+>>> calib = Calibrator.load()  # the shipped default model
+>>> est = calib.calibrate(example_photo_path())  # a path, PIL image or RGB array
+>>> 45 < est.vfov_deg < 65 and 0 < est.pitch_deg < 15  # the example: 55, 8 degrees
+True
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import numpy as np
 import torch
 
 from .bins import Bins
-from .camera import Camera, horizon_endpoints, rho_to_pitch, vfov_to_focal
+from .camera import Camera, check_given, horizon_endpoints, rho_to_pitch, vfov_to_focal
 from .decode import decode_distributions
 from .exif import EXIF_FOCAL_REL_STD, exif_prior
 from .imageio import open_photo
@@ -33,6 +34,7 @@ LOW_CONFIDENCE_PITCH_STD_DEG = 9.0
 REFINE_HEIGHT = 480  # pixels of height the line refinement decodes (JPEG draft)
 WIDE_VFOV = math.radians(95.0)
 UNCERTAIN_VFOV_DEG = 10.0  # a reported vFoV sigma above this is said in words
+MIN_SIDE = 32  # pixels: a smaller image holds no camera to speak of
 
 
 def default_model_path() -> Path:
@@ -142,8 +144,6 @@ class CameraEstimate:
             "fusion": dict(self.fusion),
             "warnings": list(self.warnings),
         }
-        if self.warnings:
-            out["warning"] = "; ".join(self.warnings)
         return out
 
 
@@ -202,6 +202,16 @@ class Calibrator:
     # ------------------------------------------------------------------ inputs
     def _load(self, image):
         """-> (uint8 image, original width, height, EXIF vfov or None, path or None, warnings)."""
+        loaded = self._read(image)
+        w, h = loaded[1], loaded[2]
+        if min(w, h) < MIN_SIDE:
+            raise ValueError(
+                f"{loaded[4] or 'image'}: {w}x{h} px is too small to calibrate (the short side "
+                f"needs at least {MIN_SIDE} px)"
+            )
+        return loaded
+
+    def _read(self, image):
         if isinstance(image, np.ndarray):
             if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
                 raise ValueError(
@@ -282,9 +292,7 @@ class Calibrator:
         refine: bool | None = None,
     ) -> list[CameraEstimate]:
         refine = self.refine if refine is None else refine
-        for name, value in (("roll", roll), ("pitch", pitch)):
-            if value is not None and not (math.isfinite(value) and abs(value) < math.pi / 2):
-                raise ValueError(f"given {name} {math.degrees(value):g} deg is impossible")
+        check_given(vfov=vfov, focal_px=focal_px, roll=roll, pitch=pitch)
         loaded = [self._load(im) for im in images]
         if not loaded:
             return []

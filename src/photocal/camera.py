@@ -37,6 +37,7 @@ __all__ = [
     "unproject",
     "perspective_field",
     "check_camera",
+    "check_given",
 ]
 
 
@@ -206,6 +207,49 @@ def check_camera(vfov: float, pitch: float, roll: float) -> None:
         raise ValueError(
             f"pitch must lie strictly between -90 and 90 degrees, got {math.degrees(pitch):g}"
         )
+
+
+def check_given(
+    vfov: float | None = None,
+    focal_px: float | None = None,
+    roll: float | None = None,
+    pitch: float | None = None,
+    names: dict[str, str] | None = None,
+) -> None:
+    """Raise a one-line ``ValueError`` for impossible user-given values (angles in radians):
+    vfov in (0, 180) degrees, a positive focal length, roll and pitch in (-90, 90) degrees,
+    and not both a field of view and a focal length. ``names`` renames the parameters in the
+    message (the command line's flags).
+
+    >>> check_given(vfov=math.radians(-5))
+    Traceback (most recent call last):
+    ValueError: vfov -5 is impossible: it must lie strictly between 0 and 180 degrees
+    >>> check_given(vfov=1.0, focal_px=500.0)
+    Traceback (most recent call last):
+    ValueError: vfov and focal_px conflict: give the field of view or the focal length, not both
+    """
+    name = {"vfov": "vfov", "focal_px": "focal_px", "roll": "roll", "pitch": "pitch"}
+    name.update(names or {})
+    if vfov is not None and focal_px is not None:
+        raise ValueError(
+            f"{name['vfov']} and {name['focal_px']} conflict: give the field of view or the "
+            "focal length, not both"
+        )
+    if vfov is not None and not (math.isfinite(vfov) and 0.0 < vfov < math.pi):
+        raise ValueError(
+            f"{name['vfov']} {math.degrees(vfov):g} is impossible: it must lie strictly "
+            "between 0 and 180 degrees"
+        )
+    if focal_px is not None and not (math.isfinite(focal_px) and focal_px > 0):
+        raise ValueError(
+            f"{name['focal_px']} {focal_px:g} is impossible: it must be a positive number of pixels"
+        )
+    for key, value in (("roll", roll), ("pitch", pitch)):
+        if value is not None and not (math.isfinite(value) and abs(value) < math.pi / 2):
+            raise ValueError(
+                f"{name[key]} {math.degrees(value):g} is impossible: it must lie strictly "
+                "between -90 and 90 degrees"
+            )
 
 
 @dataclass(frozen=True)

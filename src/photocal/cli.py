@@ -10,6 +10,8 @@ import math
 import sys
 from pathlib import Path
 
+from .extras import check_needs, needs, require
+
 __all__ = ["main"]
 
 
@@ -206,19 +208,53 @@ def _triple(text: str) -> tuple[float, float, float]:
     return parts
 
 
+def _provenance(model: str | None, argv: list[str]) -> dict:
+    """What produced a report: photocal's version, the checkpoint and its digest, the date and
+    the command line."""
+    import datetime
+    import hashlib
+    import shlex
+
+    from . import __version__
+    from .calibrator import default_model_path
+
+    path = Path(model) if model else default_model_path()
+    digest = hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else "missing"
+    return {
+        "photocal": __version__,
+        "model": str(path) if model else "shipped default",
+        "model_sha256": digest,
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "command": shlex.join(["photocal", *argv]),
+    }
+
+
 def _cmd_evaluate(args) -> int:
     from .eval.evaluate import PARAMS, evaluate
-    from .eval.methods import make_method
+    from .eval.labels import load_labels
+    from .eval.methods import available_methods, make_method
 
     names = [m.strip() for m in args.methods.split(",") if m.strip()]
     if not names:
         raise UsageError("--methods names no method")
-    from .eval.labels import load_labels
+    known = available_methods()
+    for name in names:
+        if name not in known:
+            raise UsageError(
+                f"--methods: unknown method {name!r} (available: {', '.join(sorted(known))})"
+            )
+    if not args.no_plots:
+        require("eval", "plotting in photocal evaluate (--no-plots skips it)")
 
     load_labels(args.folder, ignore=args.out)  # a bad folder fails before any model loads
     methods = [make_method(n, model=args.model, constant=args.constant) for n in names]
     summary = evaluate(
-        args.folder, methods, args.out, plots=not args.no_plots, progress=not args.quiet
+        args.folder,
+        methods,
+        args.out,
+        plots=not args.no_plots,
+        progress=not args.quiet,
+        provenance=_provenance(args.model, args.argv),
     )
     print(
         f"{'method':<12} {'n':>5} {'fail':>5} "
@@ -291,6 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     f.add_argument("-q", "--quiet", action="store_true")
     f.set_defaults(func=_cmd_data_fetch)
+    needs(f, "data")
 
     c = dsub.add_parser("crop", help="cut a pinhole crop out of an equirectangular panorama")
     c.add_argument("panorama")
@@ -370,6 +407,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("-q", "--quiet", action="store_true")
     b.set_defaults(func=_cmd_data_build)
+    needs(b, "data")
 
     r = dsub.add_parser("render", help="render random scenes as training panoramas (Mitsuba)")
     r.add_argument("out")
@@ -395,6 +433,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--test-scenes", type=int, default=4, help="as given to data build (4)")
     r.add_argument("-q", "--quiet", action="store_true")
     r.set_defaults(func=_cmd_data_render)
+    needs(r, "data", "render")
 
     e = dsub.add_parser("export", help="export a split as a labelled folder (labels.json)")
     e.add_argument("--panoramas", required=True)
@@ -404,6 +443,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--long-side", type=int, default=640)
     e.add_argument("-q", "--quiet", action="store_true")
     e.set_defaults(func=_cmd_data_export)
+    needs(e, "data")
 
     ev = sub.add_parser("evaluate", help="score calibration methods on a labelled folder")
     ev.add_argument("folder", help="images plus labels.json (docs/CONVENTIONS.md)")
@@ -468,7 +508,9 @@ def _version() -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     try:
+        check_needs(args)
         return int(args.func(args) or 0)
     except UsageError as exc:
         print(f"photocal: error: {exc}", file=sys.stderr)

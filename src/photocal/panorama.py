@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from .camera import Camera, check_camera
+from .extras import require
 
 __all__ = ["Panorama", "load_panorama", "crop_from_panorama", "crop_directions", "read_image_file"]
 
@@ -124,6 +125,7 @@ def read_image_file(path: str | Path) -> tuple[np.ndarray, bool]:
     path = Path(path)
     check_image_file(path)
     if path.suffix.lower() == ".exr":
+        require("data", "reading EXR images")
         try:
             return _read_exr(path), True
         except Exception as exc:  # OpenEXR raises bare exceptions for corrupt files

@@ -3,11 +3,12 @@ import math
 import numpy as np
 import pytest
 
-from photocal.apps.insert import ground_point, insert_object, to_mitsuba_envmap
+from photocal.apps.insert import ground_point, insert_object
 from photocal.apps.meshes import load_mesh
 from photocal.camera import Camera
 from photocal.cli import main
 from photocal.imageio import read_rgb, write_image
+from photocal.rendering import to_mitsuba_envmap
 
 pytest.importorskip("mitsuba")
 trimesh = pytest.importorskip("trimesh")
@@ -41,21 +42,22 @@ def test_envmap_resampling_matches_photocal_crops():
     """Mitsuba sees the panorama exactly as photocal's own crops do (orientation and mirror)."""
     from pathlib import Path
 
-    from photocal.apps.insert import _mitsuba, _render, _sensor
+    from photocal.apps.insert import _sensor
     from photocal.panorama import crop_from_panorama, load_panorama
+    from photocal.rendering import mitsuba, render
 
     pano = load_panorama(Path(__file__).parents[1] / "fixtures" / "courtyard.exr")
     cam = Camera.from_vfov(96, 72, math.radians(60), math.radians(10), math.radians(-8))
     yaw = math.radians(70)
     ref = crop_from_panorama(pano, cam, yaw, antialias=False)[..., :3]
-    mi = _mitsuba()
+    mi = mitsuba("test")
     scene = {
         "type": "scene",
         "integrator": {"type": "path"},
         "sensor": _sensor(mi, cam, 1.6, 16),
         "env": {"type": "envmap", "bitmap": mi.Bitmap(to_mitsuba_envmap(pano.image, yaw))},
     }
-    img = _render(mi, scene, 0)
+    img = render(mi, scene, 0)
 
     def err(a):
         return float(np.median(np.abs(a - ref) / (ref + 0.05 * ref.mean())))
@@ -159,7 +161,8 @@ def test_cli_insert_and_its_errors(tmp_path, capsys):
         == 0
     )
     assert read_rgb(out).shape == (H, W, 3)
-    capsys.readouterr()
+    err = capsys.readouterr().err
+    assert "rendering" in err and "4/4" in err  # progress over the four renders
     cases = [
         (["--at", "100,20"], "above the horizon"),
         (["--at", "100,120", "--mesh", "no-such-mesh"], "no such mesh"),

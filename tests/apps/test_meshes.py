@@ -1,5 +1,3 @@
-import os
-
 import pytest
 
 from photocal.apps.meshes import FETCHED, fetch_meshes, load_mesh
@@ -7,9 +5,9 @@ from photocal.apps.meshes import FETCHED, fetch_meshes, load_mesh
 pytest.importorskip("trimesh")
 
 
-@pytest.mark.skipif(os.environ.get("PHOTOCAL_SKIP_NETWORK") == "1", reason="no registry access")
-def test_fetch_scanned_meshes_from_debian(tmp_path, monkeypatch):
-    cache = os.environ.get("PHOTOCAL_DOWNLOAD_CACHE")
+@pytest.mark.network
+def test_fetch_scanned_meshes_from_debian(tmp_path, monkeypatch, download_cache):
+    cache = download_cache
     dest = fetch_meshes(tmp_path / "meshes", cache=cache, progress=False)
     monkeypatch.setenv("PHOTOCAL_MESHES", str(dest))
     for name in FETCHED:

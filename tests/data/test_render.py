@@ -16,9 +16,9 @@ def test_cube_faces_stitch_back_into_the_environment():
     """An empty scene lit by a panorama renders as that panorama (orientation, no mirror)."""
     import cv2
 
-    from photocal.apps.insert import _mitsuba, to_mitsuba_envmap
+    from photocal.rendering import mitsuba, to_mitsuba_envmap
 
-    mi = _mitsuba()
+    mi = mitsuba("test")
     rng = np.random.default_rng(0)
     pano = cv2.GaussianBlur(rng.uniform(0.1, 1.0, (64, 128, 3)).astype(np.float32), (0, 0), 2)
     pano[:32, 96:] += 2.0  # a bright patch in the upper right: breaks every symmetry

@@ -193,6 +193,36 @@ def test_images_without_labels_and_unreadable_images(tmp_path, capsys):
     assert json.loads((out / "summary.json").read_text())["methods"]["constant"]["n"] == 1
 
 
-def test_unknown_method_is_a_clear_error(folder, tmp_path, capsys):
-    assert main(["evaluate", str(folder), "--methods", "nope", "--out", str(tmp_path)]) == 1
-    assert "unknown method 'nope'" in capsys.readouterr().err
+def test_unknown_method_is_a_usage_error_before_any_work(folder, tmp_path, capsys):
+    out = tmp_path / "rep"
+    args = ["evaluate", str(folder), "--methods", "vp,nope", "--out", str(out), "-q"]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown method 'nope'" in err[0] and "vp" in err[0]
+    assert not out.exists()  # vp did not run first
+
+
+def test_report_says_what_produced_it_and_counts_scene_failures(tmp_path, capsys):
+    from photocal import __version__
+
+    d = tmp_path / "mixed"
+    d.mkdir()
+    cam = Camera.from_vfov(480, 360, math.radians(50), math.radians(5), math.radians(-3))
+    write_image(d / "lines.png", manhattan_image(cam, seed=0, yaw_deg=30))
+    write_image(d / "grey.png", np.full((360, 480, 3), 128, np.uint8))  # no lines: vp fails
+    labels = [
+        {"file": "lines.png", "vfov_deg": 50, "pitch_deg": 5, "roll_deg": -3, "scene": "a"},
+        {"file": "grey.png", "vfov_deg": 50, "pitch_deg": 0, "roll_deg": 0, "scene": "b"},
+    ]
+    (d / "labels.json").write_text(json.dumps(labels))
+    out = tmp_path / "rep"
+    args = ["evaluate", str(d), "--methods", "constant,vp", "--out", str(out), "-q", "--no-plots"]
+    assert main(args) == 0
+    report = (out / "report.md").read_text()
+    prov = json.loads((out / "summary.json").read_text())["provenance"]
+    assert prov["photocal"] == __version__ and len(prov["model_sha256"]) == 64
+    assert prov["command"] == "photocal " + " ".join(args) and prov["date"][:2] == "20"
+    assert f"photocal {__version__}" in report and prov["model_sha256"][:16] in report
+    rows = {line.split(" | ")[0]: line for line in report.splitlines() if line.startswith("| ")}
+    assert "all 1 failed" in rows["| b"] and "–" not in rows["| b"]
+    assert "failed" not in rows["| a"]

@@ -6,6 +6,8 @@ import argparse
 import math
 import sys
 
+from ..extras import needs
+
 __all__ = ["add_app_parsers"]
 
 
@@ -68,6 +70,7 @@ def _cmd_insert(args) -> int:
         envmap=envmap,
         envmap_yaw=math.radians(args.envmap_yaw_deg),
         spp=args.spp,
+        progress=not args.quiet,
     )
     write_image(args.output, res.image)
     print(
@@ -129,7 +132,9 @@ def add_app_parsers(sub, parser_class) -> None:
     )
     i.add_argument("--spp", type=int, default=64, help="samples per pixel (64)")
     i.add_argument("--model", help="checkpoint for estimating the camera")
+    i.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     i.set_defaults(func=_cmd_insert)
+    needs(i, "render")
 
     m = sub.add_parser("meshes", help="the objects photocal insert knows")
     msub = m.add_subparsers(dest="meshes_command", required=True, parser_class=parser_class)

@@ -16,6 +16,7 @@ mapping world to camera coordinates, looking along its +z.
 from __future__ import annotations
 
 import math
+import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -26,6 +27,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..data.augment import display_decode, display_encode
+from ..rendering import mitsuba, render, to_mitsuba_envmap
 
 __all__ = [
     "insert_object",
@@ -33,23 +35,9 @@ __all__ = [
     "InsertResult",
     "ground_point",
     "default_sky",
-    "to_mitsuba_envmap",
 ]
 
 MAX_DISTANCE = 500.0  # metres: a point further away is too close to the horizon to place
-
-
-def _mitsuba():
-    try:
-        import mitsuba as mi
-    except ImportError:
-        raise RuntimeError(
-            "object insertion renders with Mitsuba 3: pip install 'photocal[render]'"
-        ) from None
-    if mi.variant() is None:
-        mi.set_variant("scalar_rgb")
-        mi.set_log_level(mi.LogLevel.Error)
-    return mi
 
 
 def ground_point(camera: Camera, x: float, y: float, camera_height: float) -> np.ndarray:
@@ -74,24 +62,6 @@ def ground_point(camera: Camera, x: float, y: float, camera_height: float) -> np
             f"is {t:.0f} m away)"
         )
     return np.array([0.0, camera_height, 0.0]) + t * ray
-
-
-def to_mitsuba_envmap(pano: np.ndarray, yaw: float = 0.0) -> np.ndarray:
-    """Resample a panorama in photocal's convention (docs/CONVENTIONS.md;
-    ``yaw`` = the longitude the
-    camera faces) into Mitsuba's envmap parameterisation for the camera's world frame."""
-    h, w = pano.shape[:2]
-    u, v = np.meshgrid((np.arange(w) + 0.5) / w, (np.arange(h) + 0.5) / h)
-    phi, theta = 2 * np.pi * u, np.pi * v  # Mitsuba: u = atan2(x, -z) / 2pi, v = acos(y) / pi
-    d = np.stack([np.sin(theta) * np.sin(phi), np.cos(theta), -np.sin(theta) * np.cos(phi)], -1)
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    d = d @ np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]]).T
-    lon, lat = np.arctan2(d[..., 0], d[..., 2]), np.arcsin(np.clip(d[..., 1], -1, 1))
-    col = ((lon + np.pi) / (2 * np.pi) * w - 0.5).astype(np.float32)
-    row = ((np.pi / 2 - lat) / np.pi * h - 0.5).astype(np.float32)
-    img = np.clip(np.ascontiguousarray(pano[..., :3], dtype=np.float32), 0.0, None)
-    wrapped = np.concatenate([img[:, -1:], img, img[:, :1]], 1)  # the seam wraps
-    return cv2.remap(wrapped, col + 1, row, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
 def default_sky(
@@ -146,12 +116,6 @@ def _sensor(mi, camera: Camera, camera_height: float, spp: int, box: bool = True
     }
 
 
-def _render(mi, scene: dict, seed: int) -> np.ndarray:
-    img = np.array(mi.render(mi.load_dict(scene), seed=seed), dtype=np.float32)
-    # Mitsuba's look_at camera has its x axis to the image's left: mirror into photocal's frame.
-    return img[:, ::-1, :3] if img.shape[2] >= 3 else img[:, ::-1]
-
-
 def _object_dict(mi, mesh, ply: Path, p: np.ndarray, yaw_deg: float, albedo, roughness) -> dict:
     tr = mi.ScalarTransform4f
     mesh.export(ply)
@@ -177,7 +141,7 @@ def _mask(mi, obj: dict, camera: Camera, camera_height: float, spp: int, seed: i
             "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [1, 1, 1]}},
         },
     }
-    return np.clip(_render(mi, scene, seed)[..., 0], 0.0, 1.0)
+    return np.clip(render(mi, scene, seed)[..., 0], 0.0, 1.0)
 
 
 def object_mask(
@@ -190,7 +154,7 @@ def object_mask(
     seed: int = 0,
 ) -> np.ndarray:
     """The antialiased image coverage ``(H, W)`` of ``mesh`` standing at pixel ``at``."""
-    mi = _mitsuba()
+    mi = mitsuba("object insertion")
     p = ground_point(camera, float(at[0]), float(at[1]), camera_height)
     with tempfile.TemporaryDirectory() as tmp:
         obj = _object_dict(mi, mesh, Path(tmp) / "object.ply", p, yaw_deg, (1, 1, 1), 0.5)
@@ -210,12 +174,16 @@ def insert_object(
     albedo: tuple[float, float, float] = (0.75, 0.75, 0.75),
     roughness: float = 0.35,
     seed: int = 0,
+    progress: bool = False,
 ) -> InsertResult:
     """Render ``mesh`` (a ``trimesh.Trimesh`` standing on y = 0, see ``load_mesh``) into
     ``image`` (uint8 RGB) at pixel ``at``; ``envmap`` is an equirectangular float image in
-    photocal's convention (linear light), ``envmap_yaw`` the longitude the photo faces."""
+    photocal's convention (linear light), ``envmap_yaw`` the longitude the photo faces.
+    ``progress`` shows a bar on stderr over the four renders."""
+    from tqdm import tqdm
+
     t0 = time.perf_counter()
-    mi = _mitsuba()
+    mi = mitsuba("object insertion")
     h, w = image.shape[:2]
     if (camera.width, camera.height) != (w, h):
         camera = camera.scaled(w, h)
@@ -251,7 +219,10 @@ def insert_object(
             "env": emitter,
             "ground": plane,
         }
+        bar = tqdm(total=4, desc="rendering", unit="pass", file=sys.stderr, disable=not progress)
+        bar.set_postfix_str("coverage")
         mask = _mask(mi, obj, camera, camera_height, max(16, spp // 2), seed)
+        bar.update(1)
         if not (mask > 0).any():
             raise ValueError(f"the object at ({at[0]:g}, {at[1]:g}) is not visible in the image")
         # The shadow: the plane with the object as a black occluder against the plane alone,
@@ -262,18 +233,25 @@ def insert_object(
             **obj,
             "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0, 0, 0]}},
         }
-        shadowed = _render(mi, {**base, "object": black}, seed)
-        plane_only = _render(mi, base, seed)
+        bar.set_postfix_str("shadow")
+        shadowed = render(mi, {**base, "object": black}, seed)
+        bar.update(1)
+        bar.set_postfix_str("ground")
+        plane_only = render(mi, base, seed)
+        bar.update(1)
         # The object itself, rendered only inside its bounding box.
         rows, cols = np.flatnonzero(mask.max(1) > 0), np.flatnonzero(mask.max(0) > 0)
         x0, x1 = int(cols[0]), int(cols[-1]) + 1
         y0, y1 = int(rows[0]), int(rows[-1]) + 1
         crop_sensor = _sensor(mi, camera, camera_height, spp)
-        # Mitsuba's film is mirrored in x relative to photocal's image (see _render).
+        # Mitsuba's film is mirrored in x relative to photocal's image (see rendering.render).
         crop_sensor["film"].update(
             crop_offset_x=w - x1, crop_offset_y=y0, crop_width=x1 - x0, crop_height=y1 - y0
         )
-        appearance = _render(mi, {**base, "sensor": crop_sensor, "object": obj}, seed)
+        bar.set_postfix_str("object")
+        appearance = render(mi, {**base, "sensor": crop_sensor, "object": obj}, seed)
+        bar.update(1)
+        bar.close()
 
     lum = np.array([0.2126, 0.7152, 0.0722], np.float32)
     smooth = [cv2.GaussianBlur(x, (0, 0), 1.0) for x in (shadowed, plane_only)]

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..extras import require
+
 __all__ = ["load_mesh", "mesh_names", "fetch_meshes", "mesh_dir", "PRIMITIVES", "FETCHED"]
 
 # name -> default height in metres
@@ -55,9 +57,16 @@ def mesh_dir() -> Path:
     return Path(env) if env else Path.home() / ".cache" / "photocal" / "meshes"
 
 
+def _trimesh():
+    require("render", "meshes for object insertion")
+    import trimesh
+
+    return trimesh
+
+
 def _revolve(profile: np.ndarray, segments: int = 48):
     """A surface of revolution about +Y from ``(radius, y)`` profile points (bottom to top)."""
-    import trimesh
+    trimesh = _trimesh()
 
     m = trimesh.creation.revolve(np.asarray(profile, float), sections=segments)  # axis: +Z
     m.apply_transform(trimesh.transformations.rotation_matrix(-np.pi / 2, (1, 0, 0)))
@@ -65,7 +74,7 @@ def _revolve(profile: np.ndarray, segments: int = 48):
 
 
 def _primitive(name: str):
-    import trimesh
+    trimesh = _trimesh()
 
     if name == "sphere":
         m = trimesh.creation.icosphere(subdivisions=4, radius=0.5)
@@ -152,7 +161,7 @@ def load_mesh(name_or_path: str, up: str = "y", height: float | None = None):
     ``up="z"`` turns a Z-up mesh upright. ``height`` scales it uniformly to that height (named
     meshes default to a typical height; files keep their size).
     """
-    import trimesh
+    trimesh = _trimesh()
 
     if up not in ("y", "z"):
         raise ValueError(f"up axis must be 'y' or 'z', got {up!r}")

@@ -96,9 +96,9 @@ def render_panorama(
 ) -> np.ndarray:
     """Path trace ``scene`` (a Mitsuba scene dict without a sensor) as an equirectangular
     float32 panorama seen from ``eye``."""
-    from ..apps.insert import _mitsuba, _render
+    from ..rendering import mitsuba, render
 
-    mi = _mitsuba()
+    mi = mitsuba("rendering training scenes")
     tr = mi.ScalarTransform4f
     size = max(8, width // 4)
     faces = []
@@ -118,7 +118,7 @@ def render_panorama(
             },
             "sampler": {"type": "independent", "sample_count": spp},
         }
-        faces.append(_render(mi, {**scene, "sensor": sensor}, seed))
+        faces.append(render(mi, {**scene, "sensor": sensor}, seed))
     return faces_to_equirect(faces, width)
 
 
@@ -197,8 +197,8 @@ def _plane(mi, y, size, bsdf, normal_up=True, centre=(0.0, 0.0)) -> dict:
 def _sky_env(mi, rng, skies: list[Path]) -> tuple[dict, Path, np.ndarray]:
     """One of ``skies`` drawn, normalised and turned at random: (Mitsuba envmap, its path, the
     normalised panorama)."""
-    from ..apps.insert import to_mitsuba_envmap
     from ..panorama import read_image_file
+    from ..rendering import to_mitsuba_envmap
 
     sky_path = Path(skies[int(rng.integers(len(skies)))])
     sky, _ = read_image_file(sky_path)
@@ -239,9 +239,9 @@ def random_scene(
 
     The first generator (``photocal-render-1``); ``kind`` forces one of ``KINDS`` (the draw of
     the kind still happens, so without it every seed gives the scene it always gave)."""
-    from ..apps.insert import _mitsuba
+    from ..rendering import mitsuba
 
-    mi = _mitsuba()
+    mi = mitsuba("rendering training scenes")
     rng = np.random.default_rng([seed, 7])
     drawn = KINDS[int(rng.integers(len(KINDS)))]
     kind = kind or drawn
@@ -599,10 +599,10 @@ def random_scene_2(
     seed: int, skies: list[Path]
 ) -> tuple[dict, tuple[float, float, float], str, str]:
     """The second generator (``photocal-render-2``): ``KINDS_2``; as ``random_scene``."""
-    from ..apps.insert import _mitsuba
     from ..panorama import read_image_file
+    from ..rendering import mitsuba
 
-    mi = _mitsuba()
+    mi = mitsuba("rendering training scenes")
     rng = np.random.default_rng([seed, 8])
     kind = KINDS_2[int(rng.integers(len(KINDS_2)))]
     # Eye heights: mostly standing, a quarter from 0.5 m (a child, a low tripod) to 8 m (a

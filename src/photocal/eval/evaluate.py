@@ -158,10 +158,25 @@ def _f(v, digits=2) -> str:
     return "–" if v is None else f"{v:.{digits}f}"
 
 
+def _scene_cell(result: dict) -> str:
+    """Medians of one method on one scene, with its failure count where it has any."""
+    n, failed = result["n"], result["failures"]
+    if failed == n:
+        return f"all {n} failed"
+    cell = " / ".join(_f(result[k]["median"], 1) for k in PARAMS)
+    return cell + (f" ({failed} failed)" if failed else "")
+
+
 def report_markdown(summary: dict, folder: str) -> str:
-    lines = [
-        f"# Calibration accuracy on `{folder}`",
-        "",
+    lines = [f"# Calibration accuracy on `{folder}`", ""]
+    prov = summary.get("provenance")
+    if prov:
+        lines += [
+            f"photocal {prov['photocal']}, model `{prov['model']}` (sha256 "
+            f"{prov['model_sha256'][:16]}), {prov['date']}; command: `{prov['command']}`",
+            "",
+        ]
+    lines += [
         f"{summary['n']} labelled images. Absolute errors in degrees; a failure counts as an "
         "infinite error in the AUC (recall up to 1°/5°/10°, in %); means and medians are over "
         "successes, with the failures beside. Horizon: HLW error in image heights, AUC up to "
@@ -215,7 +230,7 @@ def report_markdown(summary: dict, folder: str) -> str:
         ]
         for scene, per in summary["scenes"].items():
             n = next(iter(per.values()))["n"]
-            cells = [" / ".join(_f(per[m][k]["median"], 1) for k in PARAMS) for m in methods]
+            cells = [_scene_cell(per[m]) for m in methods]
             lines.append(f"| {scene} | {n} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -226,8 +241,12 @@ def evaluate(
     out: str | Path,
     plots: bool = True,
     progress: bool = True,
+    provenance: dict | None = None,
 ) -> dict:
-    """Run, score and report; returns the summary (also written to ``out/summary.json``)."""
+    """Run, score and report; returns the summary (also written to ``out/summary.json``).
+
+    ``provenance`` (``photocal``, ``model``, ``model_sha256``, ``date``, ``command``) heads the
+    report and is kept in the summary, so that a report says what produced it."""
     from ..imageio import image_size
 
     folder, out = Path(folder), Path(out)
@@ -250,6 +269,8 @@ def evaluate(
     }
     summary = score(records, predictions, sizes)
     summary["skipped"] = skipped
+    if provenance:
+        summary["provenance"] = dict(provenance)
     from ..perceptual import add_perceptual
 
     add_perceptual(summary, records, predictions)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..extras import require
 from ..metrics import angle_errors
 
 __all__ = ["write_plots", "box_percentile", "save_figure"]
@@ -34,6 +35,7 @@ def box_percentile(ax, values: np.ndarray, x: float, width: float, color) -> Non
 
 def save_figure(fig, out: Path, name: str, dpi: int = 120) -> list[Path]:
     """Save as PNG and SVG, close; returns the paths."""
+    require("eval", "evaluation plots")
     import matplotlib.pyplot as plt
 
     paths = [out / f"{name}.{ext}" for ext in ("png", "svg")]
@@ -51,6 +53,7 @@ def _bin_edges(truth: np.ndarray) -> np.ndarray:
 def write_plots(
     records: list[dict], predictions: dict[str, list[dict]], out: Path, summary: dict | None = None
 ) -> list[Path]:
+    require("eval", "evaluation plots")
     import matplotlib
 
     matplotlib.use("Agg")

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..eval.plots import save_figure
+from ..extras import require
 from ..perceptual import features
 
 __all__ = ["pair_records", "write_analysis"]
@@ -56,6 +57,7 @@ def pair_records(db: str | Path, pairs: list[dict]) -> list[dict]:
 
 
 def write_analysis(records: list[dict], out: str | Path) -> list[Path]:
+    require("eval", "the study's figures")
     import matplotlib
 
     matplotlib.use("Agg")

@@ -1,6 +1,6 @@
 """The study web app: forced-choice A/B pages, batches with sentinels, results in SQLite.
 
-    photocal study serve --pairs PAIRS --db study.sqlite --admin-token SECRET
+    photocal study serve --pairs PAIRS --db study.sqlite --admin-token "$(openssl rand -hex 16)"
 
 A participant enters an id and gets batches of 20 pairs, 2 of them sentinels (obviously distorted
 pairs), each pair with the ground-truth composite randomly on the left or the right. They choose
@@ -22,6 +22,8 @@ import secrets
 import sqlite3
 import time
 from pathlib import Path
+
+from ..extras import require
 
 __all__ = ["create_app", "StudyStore", "BATCH_SIZE", "SENTINELS_PER_BATCH"]
 
@@ -260,6 +262,7 @@ def _page(title: str, body: str) -> str:
 
 def create_app(pairs_dir: str | Path, db: str | Path, admin_token: str, seed: int | None = None):
     """The FastAPI application for a folder made by ``photocal study pairs``."""
+    require("study", "the study web app")
     from fastapi import FastAPI, Form, Request
     from fastapi.responses import HTMLResponse, PlainTextResponse, RedirectResponse
     from fastapi.staticfiles import StaticFiles

@@ -6,6 +6,8 @@ import json
 import sys
 from pathlib import Path
 
+from ..extras import needs
+
 __all__ = ["add_study_parser"]
 
 
@@ -82,6 +84,7 @@ def add_study_parser(sub, parser_class, size_type) -> None:
     )
     p.add_argument("-q", "--quiet", action="store_true")
     p.set_defaults(func=_cmd_pairs)
+    needs(p, "render")
 
     v = ssub.add_parser("serve", help="run the study web app")
     v.add_argument("--pairs", required=True)
@@ -90,9 +93,11 @@ def add_study_parser(sub, parser_class, size_type) -> None:
     v.add_argument("--host", default="127.0.0.1")
     v.add_argument("--port", type=int, default=8000)
     v.set_defaults(func=_cmd_serve)
+    needs(v, "study")
 
     a = ssub.add_parser("analyse", help="sensitivity figures and records for the measure")
     a.add_argument("--pairs", required=True)
     a.add_argument("--db", required=True)
     a.add_argument("--out", required=True)
     a.set_defaults(func=_cmd_analyse)
+    needs(a, "eval")

@@ -1,0 +1,54 @@
+"""The Mitsuba 3 backend shared by object insertion and rendered training scenes.
+
+Mitsuba runs its CPU ``scalar_rgb`` variant; its images come back in photocal's frame (x to the
+right) and its environment maps are resampled from photocal's panorama convention
+(docs/CONVENTIONS.md).
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from .extras import require
+
+__all__ = ["mitsuba", "render", "to_mitsuba_envmap"]
+
+
+def mitsuba(feature: str):
+    """The ``mitsuba`` module, set to its CPU variant; a one-line error naming ``feature`` and
+    the extra when it is not installed."""
+    require("render", feature)
+    import mitsuba as mi
+
+    if mi.variant() is None:
+        mi.set_variant("scalar_rgb")
+        mi.set_log_level(mi.LogLevel.Error)
+    return mi
+
+
+def render(mi, scene: dict, seed: int) -> np.ndarray:
+    """Render a scene dictionary -> float32 ``(H, W, 3)`` (or ``(H, W)``) in photocal's frame."""
+    img = np.array(mi.render(mi.load_dict(scene), seed=seed), dtype=np.float32)
+    # Mitsuba's look_at camera has its x axis to the image's left: mirror into photocal's frame.
+    return img[:, ::-1, :3] if img.shape[2] >= 3 else img[:, ::-1]
+
+
+def to_mitsuba_envmap(pano: np.ndarray, yaw: float = 0.0) -> np.ndarray:
+    """Resample a panorama in photocal's convention (docs/CONVENTIONS.md; ``yaw`` = the
+    longitude the camera faces) into Mitsuba's envmap parameterisation for the camera's world
+    frame."""
+    h, w = pano.shape[:2]
+    u, v = np.meshgrid((np.arange(w) + 0.5) / w, (np.arange(h) + 0.5) / h)
+    phi, theta = 2 * np.pi * u, np.pi * v  # Mitsuba: u = atan2(x, -z) / 2pi, v = acos(y) / pi
+    d = np.stack([np.sin(theta) * np.sin(phi), np.cos(theta), -np.sin(theta) * np.cos(phi)], -1)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    d = d @ np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]]).T
+    lon, lat = np.arctan2(d[..., 0], d[..., 2]), np.arcsin(np.clip(d[..., 1], -1, 1))
+    col = ((lon + np.pi) / (2 * np.pi) * w - 0.5).astype(np.float32)
+    row = ((np.pi / 2 - lat) / np.pi * h - 0.5).astype(np.float32)
+    img = np.clip(np.ascontiguousarray(pano[..., :3], dtype=np.float32), 0.0, None)
+    wrapped = np.concatenate([img[:, -1:], img, img[:, :1]], 1)  # the seam wraps
+    return cv2.remap(wrapped, col + 1, row, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
