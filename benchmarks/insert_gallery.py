@@ -23,7 +23,7 @@ from photocal.apps.insert import insert_object
 from photocal.apps.meshes import load_mesh
 from photocal.calibrator import example_photo_path
 from photocal.camera import Camera
-from photocal.data.augment import display_encode
+from photocal.colour import display_encode
 from photocal.imageio import read_rgb, write_image
 from photocal.panorama import crop_from_panorama, load_panorama
 

@@ -175,7 +175,7 @@ def test_mirror_averaging_makes_a_mirrored_photo_the_mirrored_camera(calib, crop
 
 def test_steep_cameras_get_a_low_confidence_warning(calib):
     """The network never saw cameras pitched far down: it must not answer silently."""
-    from photocal.data.augment import display_encode
+    from photocal.colour import display_encode
     from photocal.eval.steep import flagged as is_flagged
     from photocal.panorama import crop_from_panorama, load_panorama
 

@@ -19,6 +19,7 @@ import urllib.request
 from pathlib import Path
 
 import numpy as np
+import pillow_heif
 import pytest
 from manhattan import manhattan_image
 from PIL import Image
@@ -33,7 +34,7 @@ TINY = [
     (r"(?<!extra)--crops-per-panorama \d+", "--crops-per-panorama 1 --eval-crops-per-panorama 2"),
     (r"--extra-crops-per-panorama \d+", "--extra-crops-per-panorama 1"),
     (r"(photocal data render .*)--n \d+", r"\1--n 1 --width 64 --spp 1"),
-    (r"(photocal study pairs .*)--n \d+", r"\1--n 2 --size 160x120 --spp 2"),
+    (r"(photocal study pairs .*)--n \d+", r"\1--n 20 --size 160x120 --spp 2"),  # a study's least
     (r"max_steps=\d+", "max_steps=2"),
     (r"val_every=\d+", "val_every=2"),
     (r"^(photocal train (?!.*--set).*)$", r"\1 --set max_steps=2 val_every=2 batch_size=8"),
@@ -105,6 +106,7 @@ def _workspace(folder: Path) -> None:
     for name in ("canon-6d.jpg", "olympus-sp720uz.jpg"):
         shutil.copy(ROOT / "tests" / "fixtures" / name, folder / "photos" / "trip" / name)
     (folder / "shots" / "day").mkdir(parents=True)
+    pillow_heif.register_heif_opener()
     Image.open(example_photo_path()).save(folder / "shots" / "day" / "a.heic")
     crop = Camera.from_vfov(640, 480, np.radians(60), np.radians(-6), np.radians(2))
     write_image(folder / "crop.png", manhattan_image(crop, seed=1))
@@ -144,7 +146,8 @@ def _serve(cmd: str, folder: Path) -> None:
             urllib.request.urlopen(f"http://127.0.0.1:{port}/admin", timeout=5)
         assert locked.value.code == 401
     finally:
-        os.killpg(proc.pid, 15)
+        if proc.poll() is None:
+            os.killpg(proc.pid, 15)
         proc.wait(30)
 
 

@@ -18,7 +18,14 @@ import numpy as np
 import torch
 
 from .bins import Bins
-from .camera import Camera, check_given, horizon_endpoints, rho_to_pitch, vfov_to_focal
+from .camera import (
+    Camera,
+    check_given,
+    focal_to_vfov,
+    horizon_endpoints,
+    rho_to_pitch,
+    vfov_to_focal,
+)
 from .decode import decode_distributions
 from .exif import EXIF_FOCAL_REL_STD, exif_prior
 from .imageio import open_photo
@@ -302,7 +309,7 @@ class Calibrator:
             p = {k: v[i : i + 1] for k, v in probs.items()}
             prior, prior_std, source = None, 0.0, "network"
             if focal_px is not None:
-                prior, source = 2 * math.atan(h / (2 * focal_px)), "given"
+                prior, source = float(focal_to_vfov(focal_px, h)), "given"
             elif vfov is not None:
                 prior, source = vfov, "given"
             elif use_exif and exif_v is not None:

@@ -71,7 +71,7 @@ def _cmd_data_fetch(args) -> int:
 
 def _cmd_data_crop(args) -> int:
     from .camera import Camera, check_camera
-    from .data.augment import display_encode
+    from .colour import display_encode
     from .imageio import write_image
     from .panorama import crop_from_panorama, load_panorama
 

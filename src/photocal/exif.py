@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import math
 
+from .camera import focal_to_vfov
+
 __all__ = ["exif_vfov", "exif_crop_warning", "exif_prior", "EXIF_FOCAL_REL_STD", "ASPECT_TOLERANCE"]
 
 EXIF_FOCAL_REL_STD = 0.02  # the EXIF focal length as a prior: sigma 2 % of it
@@ -67,7 +69,7 @@ def exif_vfov(exif: dict | None, width: int, height: int) -> float | None:
         focal_px = f_mm * res / unit
         if dims:  # the file may be a resized copy of the sensor image
             focal_px *= height / dims[1]
-        return 2.0 * math.atan(height / (2.0 * focal_px))
+        return float(focal_to_vfov(focal_px, height))
     return None
 
 

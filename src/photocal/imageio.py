@@ -12,6 +12,7 @@ from .extras import require
 
 __all__ = [
     "read_rgb",
+    "read_exr",
     "open_photo",
     "write_image",
     "check_image_file",
@@ -155,3 +156,22 @@ def write_image(path: str | Path, image: np.ndarray, quality: int = 95) -> None:
         pil.save(path)
     else:
         raise ValueError(f"{path}: unsupported output format '{suffix}' (use .png, .jpg or .exr)")
+
+
+def read_exr(path: str | Path) -> np.ndarray:
+    """An EXR file's RGB (or grey, repeated) as linear float32 ``(H, W, 3)``, NaN and inf as 0."""
+    require("data", "reading EXR images")
+    import OpenEXR
+
+    with OpenEXR.File(str(path)) as f:
+        channels = f.channels()
+        if "RGB" in channels:
+            img = channels["RGB"].pixels
+        elif "RGBA" in channels:
+            img = channels["RGBA"].pixels[..., :3]
+        elif all(c in channels for c in "RGB"):
+            img = np.stack([channels[c].pixels for c in "RGB"], -1)
+        else:
+            first = next(iter(channels.values())).pixels
+            img = first if first.ndim == 3 else np.repeat(first[..., None], 3, -1)
+    return np.nan_to_num(np.asarray(img, dtype=np.float32), nan=0.0, posinf=0.0, neginf=0.0)

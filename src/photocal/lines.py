@@ -21,7 +21,19 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-__all__ = ["detect_segments", "LineCalibration", "calibrate_from_lines", "fit_vanishing_point"]
+from .camera import focal_to_vfov, vfov_to_focal
+
+__all__ = [
+    "detect_segments",
+    "LineCalibration",
+    "calibrate_from_lines",
+    "fit_vanishing_point",
+    "normalise_segments",
+    "homogeneous_lines",
+    "ransac_vanishing_point",
+    "vanishing_ray",
+    "orthogonal_focal_squared",
+]
 
 MAX_SIDE = 1024  # LSD runs on at most this long side; angles do not change with the scale
 
@@ -49,7 +61,8 @@ def detect_segments(
     return seg[np.argsort(-length)][:max_segments], scale
 
 
-def _normalise(seg: np.ndarray, width: int, height: int) -> np.ndarray:
+def normalise_segments(seg: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Segments in pixels -> centred coordinates in units of half the long side, y down."""
     s = max(width, height) / 2.0
     out = seg.astype(float).copy()
     out[:, [0, 2]] = (out[:, [0, 2]] - width / 2.0) / s
@@ -57,7 +70,8 @@ def _normalise(seg: np.ndarray, width: int, height: int) -> np.ndarray:
     return out
 
 
-def _homogeneous_lines(seg: np.ndarray) -> np.ndarray:
+def homogeneous_lines(seg: np.ndarray) -> np.ndarray:
+    """The homogeneous line ``(a, b, c)`` through each segment, ``(a, b)`` of unit length."""
     p1 = np.c_[seg[:, :2], np.ones(len(seg))]
     p2 = np.c_[seg[:, 2:], np.ones(len(seg))]
     lines = np.cross(p1, p2)
@@ -86,7 +100,7 @@ def fit_vanishing_point(lines: np.ndarray, weights: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-def _ransac_vp(seg, lines, weights, candidates, rng, iters, thresh):
+def ransac_vanishing_point(seg, lines, weights, candidates, rng, iters, thresh):
     """Best-supported vanishing point among ``candidates`` (indices) -> (vp, inlier mask)."""
     idx = np.flatnonzero(candidates)
     if len(idx) < 2:
@@ -109,12 +123,14 @@ def _ransac_vp(seg, lines, weights, candidates, rng, iters, thresh):
     return vp, mask
 
 
-def _ray(vp: np.ndarray, f: float) -> np.ndarray:
+def vanishing_ray(vp: np.ndarray, f: float) -> np.ndarray:
+    """The unit camera-frame direction (x right, y up, z forward) of a homogeneous vanishing
+    point in normalised coordinates, for focal length ``f`` in the same units."""
     d = np.array([vp[0], -vp[1], f * vp[2]])
     return d / np.linalg.norm(d)
 
 
-def _focal_sq(a: np.ndarray, b: np.ndarray) -> float:
+def orthogonal_focal_squared(a: np.ndarray, b: np.ndarray) -> float:
     """Focal length squared making the rays of two vanishing points orthogonal (NaN if none)."""
     den = a[2] * b[2]
     if abs(den) < 1e-9:
@@ -157,8 +173,8 @@ def calibrate_from_lines(
     n = len(seg_px)
     if n < 2 * min_inliers:
         return LineCalibration(None, None, None, None, n, reason=f"only {n} line segments")
-    seg = _normalise(seg_px, w, h)
-    lines = _homogeneous_lines(seg)
+    seg = normalise_segments(seg_px, w, h)
+    lines = homogeneous_lines(seg)
     length = np.hypot(seg[:, 2] - seg[:, 0], seg[:, 3] - seg[:, 1])
     rng = np.random.default_rng(seed)
     thresh = math.sin(math.radians(thresh_deg))
@@ -166,7 +182,7 @@ def calibrate_from_lines(
     angle_from_vertical = np.degrees(
         np.arctan2(np.abs(seg[:, 2] - seg[:, 0]), np.abs(seg[:, 3] - seg[:, 1]))
     )
-    vz, vmask = _ransac_vp(
+    vz, vmask = ransac_vanishing_point(
         seg, lines, length, angle_from_vertical < vertical_deg, rng, iters, thresh
     )
     if vz is None or vmask.sum() < min_inliers:
@@ -180,39 +196,41 @@ def calibrate_from_lines(
     remaining = ~vmask
     horiz, supports = [], []
     for _ in range(3):
-        vp, mask = _ransac_vp(seg, lines, length, remaining, rng, iters, thresh)
+        vp, mask = ransac_vanishing_point(seg, lines, length, remaining, rng, iters, thresh)
         if vp is None or mask.sum() < min_inliers:
             break
         horiz.append(vp)
         supports.append(float(length[mask].sum()))
         remaining &= ~mask
     lo, hi = (math.radians(a) for a in vfov_range_deg)
-    f_lo, f_hi = (h / s) / (2 * math.tan(hi / 2)), (h / s) / (2 * math.tan(lo / 2))
+    f_lo, f_hi = float(vfov_to_focal(hi, h / s)), float(vfov_to_focal(lo, h / s))
 
     best = None
     for i in range(len(horiz)):
         for j in range(i + 1, len(horiz)):
-            f2 = _focal_sq(horiz[i], horiz[j])
+            f2 = orthogonal_focal_squared(horiz[i], horiz[j])
             if not f_lo**2 <= f2 <= f_hi**2:
                 continue
             f = math.sqrt(f2)
             # Ill-conditioned when one point is near the image centre and the other near
             # infinity (the camera looks along a wall): any focal length fits.
-            off_axis = [math.degrees(math.acos(abs(_ray(v, f)[2]))) for v in (horiz[i], horiz[j])]
+            off_axis = [
+                math.degrees(math.acos(abs(vanishing_ray(v, f)[2]))) for v in (horiz[i], horiz[j])
+            ]
             if not all(10.0 <= a <= 80.0 for a in off_axis):
                 continue
             # Both must also be (nearly) orthogonal to the vertical direction.
-            dz = _ray(vz, f)
-            if max(abs(dz @ _ray(horiz[i], f)), abs(dz @ _ray(horiz[j], f))) > math.sin(
-                math.radians(6)
-            ):
+            dz = vanishing_ray(vz, f)
+            if max(
+                abs(dz @ vanishing_ray(horiz[i], f)), abs(dz @ vanishing_ray(horiz[j], f))
+            ) > math.sin(math.radians(6)):
                 continue
             score = supports[i] + supports[j]
             if best is None or score > best[0]:
                 best = (score, f)
     if best is None and abs(vz[2]) > 0.05:  # a finite vertical vp pairs with one horizontal
         for i in range(len(horiz)):
-            f2 = _focal_sq(horiz[i], vz)
+            f2 = orthogonal_focal_squared(horiz[i], vz)
             if f_lo**2 <= f2 <= f_hi**2 and (best is None or supports[i] > best[0]):
                 best = (supports[i], math.sqrt(f2))
     n_h = [int(x) for x in np.round(np.array(supports) / max(length.mean(), 1e-12))]
@@ -228,10 +246,10 @@ def calibrate_from_lines(
             reason="no pair of orthogonal vanishing points for the focal length",
         )
     f = best[1]
-    up = _ray(vz, f)
+    up = vanishing_ray(vz, f)
     if up[1] < 0:
         up = -up
     pitch = math.asin(float(np.clip(up[2], -1, 1)))
     roll = math.atan2(-up[0], up[1])
-    vfov = 2 * math.atan((h / s) / (2 * f))
+    vfov = float(focal_to_vfov(f, h / s))
     return LineCalibration(roll, pitch, vfov, f * s, n, int(vmask.sum()), n_h)

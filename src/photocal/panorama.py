@@ -21,7 +21,8 @@ import cv2
 import numpy as np
 
 from .camera import Camera, check_camera
-from .extras import require
+from .extras import MissingExtra
+from .spherical import equirect_pixel, lonlat, yaw_matrix
 
 __all__ = ["Panorama", "load_panorama", "crop_from_panorama", "crop_directions", "read_image_file"]
 
@@ -98,36 +99,20 @@ class Panorama:
         return self.width / (2.0 * math.pi)
 
 
-def _read_exr(path: Path) -> np.ndarray:
-    import OpenEXR
-
-    with OpenEXR.File(str(path)) as f:
-        channels = f.channels()
-        if "RGB" in channels:
-            img = channels["RGB"].pixels
-        elif "RGBA" in channels:
-            img = channels["RGBA"].pixels[..., :3]
-        elif all(c in channels for c in "RGB"):
-            img = np.stack([channels[c].pixels for c in "RGB"], -1)
-        else:
-            first = next(iter(channels.values())).pixels
-            img = first if first.ndim == 3 else np.repeat(first[..., None], 3, -1)
-    return np.nan_to_num(np.asarray(img, dtype=np.float32), nan=0.0, posinf=0.0, neginf=0.0)
-
-
 def read_image_file(path: str | Path) -> tuple[np.ndarray, bool]:
     """Read an image as float32 RGB: ``(image, hdr)``. EXR is linear; others are in [0, 1].
 
     Raises ``ValueError`` with a one-line message for missing, unreadable or huge files.
     """
-    from .imageio import check_image_file, read_rgb
+    from .imageio import check_image_file, read_exr, read_rgb
 
     path = Path(path)
     check_image_file(path)
     if path.suffix.lower() == ".exr":
-        require("data", "reading EXR images")
         try:
-            return _read_exr(path), True
+            return read_exr(path), True
+        except MissingExtra:
+            raise
         except Exception as exc:  # OpenEXR raises bare exceptions for corrupt files
             raise ValueError(f"{path}: cannot read EXR file ({exc})") from None
     if path.suffix.lower() == ".hdr":
@@ -149,9 +134,7 @@ def crop_directions(camera: Camera, yaw: float = 0.0) -> np.ndarray:
     """World directions ``(H, W, 3)`` through every pixel centre of a crop."""
     u, v = np.meshgrid(np.arange(camera.width) + 0.5, np.arange(camera.height) + 0.5)
     d = camera.pixels_to_world(np.stack([u, v], -1))
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    ry = np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])
-    return d @ ry.T
+    return d @ yaw_matrix(yaw).T
 
 
 def crop_from_panorama(
@@ -164,8 +147,7 @@ def crop_from_panorama(
     if camera.width < 1 or camera.height < 1:
         raise ValueError(f"crop size must be at least 1x1, got {camera.width}x{camera.height}")
     d = crop_directions(camera, yaw)
-    lon = np.arctan2(d[..., 0], d[..., 2])
-    lat = np.arcsin(np.clip(d[..., 1], -1.0, 1.0))
+    lon, lat = lonlat(d)
 
     if antialias:
         # Angular footprint of each crop pixel: sqrt of its solid angle f / |p|^3.
@@ -195,8 +177,8 @@ def crop_from_panorama(
         img = pano.level(level)
         h = img.shape[0] - 2 * _PAD
         w = img.shape[1] - 2 * _PAD
-        col = (lon + math.pi) / (2.0 * math.pi) * w - 0.5 + _PAD
-        row = (math.pi / 2.0 - lat) / math.pi * h - 0.5 + _PAD
+        col, row = equirect_pixel(lon, lat, w, h)
+        col, row = col + _PAD, row + _PAD
         sample = cv2.remap(
             img,
             col.astype(np.float32),

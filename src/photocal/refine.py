@@ -51,7 +51,14 @@ import numpy as np
 
 from .bins import Bins
 from .camera import focal_to_vfov, pitch_to_rho, rotation_matrix_scalar, vfov_to_focal
-from .lines import _focal_sq, _homogeneous_lines, _normalise, _ransac_vp, _ray, detect_segments
+from .lines import (
+    detect_segments,
+    homogeneous_lines,
+    normalise_segments,
+    orthogonal_focal_squared,
+    ransac_vanishing_point,
+    vanishing_ray,
+)
 
 __all__ = ["Belief", "Refinement", "refine_camera", "MODELS", "WORK_SIDE"]
 
@@ -218,7 +225,7 @@ class _Structure:
 
     def vanishing_points(self, roll, pitch, f, azimuths) -> np.ndarray:
         """Homogeneous vanishing points ``(K, 3)`` (normalised image units, y down)."""
-        rot = _rotation(roll, pitch)
+        rot = rotation_matrix_scalar(pitch, roll)
         dirs = []
         if self.vertical:
             dirs.append(rot[:, 1])
@@ -229,10 +236,6 @@ class _Structure:
         dirs += [rot @ _horizontal(a) for a in az]
         d = np.array(dirs).reshape(-1, 3)
         return d * np.array([f, -f, 1.0])
-
-
-def _rotation(roll: float, pitch: float) -> np.ndarray:
-    return rotation_matrix_scalar(pitch, roll)
 
 
 def _horizontal(azimuth: float) -> np.ndarray:
@@ -413,7 +416,7 @@ def _focal_marginal(prob: _Problem, theta: np.ndarray, cov: np.ndarray):
 
 def _world_direction(vp: np.ndarray, roll: float, pitch: float, f: float) -> np.ndarray:
     """The world direction of a vanishing point seen by the camera (roll, pitch, f)."""
-    return _rotation(roll, pitch).T @ _ray(vp, f)
+    return rotation_matrix_scalar(pitch, roll).T @ vanishing_ray(vp, f)
 
 
 def _azimuth(vp: np.ndarray, roll: float, pitch: float, f: float) -> float:
@@ -427,7 +430,7 @@ def _elevation(vp: np.ndarray, roll: float, pitch: float, f: float) -> float:
 
 def _up_from_vertical(vp: np.ndarray, f: float) -> tuple[float, float]:
     """Roll and pitch that put the world's up on the vanishing point ``vp``."""
-    up = _ray(vp, f)
+    up = vanishing_ray(vp, f)
     if up[1] < 0:
         up = -up
     return math.atan2(-up[0], up[1]), math.asin(float(np.clip(up[2], -1, 1)))
@@ -485,9 +488,9 @@ def refine_camera(
 
     if n < 4:
         return unchanged(f"only {n} line segments")
-    seg = _normalise(seg_px, w, h)
+    seg = normalise_segments(seg_px, w, h)
     lines = _Lines(seg, np.hypot(seg_px[:, 2] - seg_px[:, 0], seg_px[:, 3] - seg_px[:, 1]))
-    hom = _homogeneous_lines(seg)
+    hom = homogeneous_lines(seg)
     length = np.hypot(seg[:, 2] - seg[:, 0], seg[:, 3] - seg[:, 1])
     f0 = float(vfov_to_focal(vfov, h_norm))
     base = np.array([roll, pitch, math.log(f0)])
@@ -498,7 +501,9 @@ def refine_camera(
     # Proposals: the vertical vanishing point near the network's, then horizontal ones.
     up_vp = _Structure(True, False, 0).vanishing_points(roll, pitch, f0, [])
     to_up = np.abs(_signed_residuals(up_vp, lines.mid, lines.d)[0])
-    vz, vmask = _ransac_vp(seg, hom, length, to_up < math.sin(math.radians(15)), rng, 150, thresh)
+    vz, vmask = ransac_vanishing_point(
+        seg, hom, length, to_up < math.sin(math.radians(15)), rng, 150, thresh
+    )
     cam_v = (roll, pitch)
     if vz is not None and vmask.sum() >= 2:
         r_v, p_v = _up_from_vertical(vz, f0)
@@ -508,7 +513,7 @@ def refine_camera(
     remaining = ~vmask
     horizontals = []
     for _ in range(3):
-        vp, mask = _ransac_vp(seg, hom, length, remaining, rng, 200, thresh)
+        vp, mask = ransac_vanishing_point(seg, hom, length, remaining, rng, 200, thresh)
         if vp is None or mask.sum() < 3:
             break
         remaining &= ~mask
@@ -546,7 +551,7 @@ def refine_camera(
         for j in range(i + 1, len(hv)):
             others = [v for m, v in enumerate(hv) if m not in (i, j)]
             logf = base[2]
-            f2 = _focal_sq(hv[i], hv[j])
+            f2 = orthogonal_focal_squared(hv[i], hv[j])
             if (
                 free[2]
                 and math.isfinite(f2)

@@ -7,12 +7,11 @@ right) and its environment maps are resampled from photocal's panorama conventio
 
 from __future__ import annotations
 
-import math
-
 import cv2
 import numpy as np
 
 from .extras import require
+from .spherical import equirect_pixel, lonlat, yaw_matrix
 
 __all__ = ["mitsuba", "render", "to_mitsuba_envmap"]
 
@@ -44,11 +43,8 @@ def to_mitsuba_envmap(pano: np.ndarray, yaw: float = 0.0) -> np.ndarray:
     u, v = np.meshgrid((np.arange(w) + 0.5) / w, (np.arange(h) + 0.5) / h)
     phi, theta = 2 * np.pi * u, np.pi * v  # Mitsuba: u = atan2(x, -z) / 2pi, v = acos(y) / pi
     d = np.stack([np.sin(theta) * np.sin(phi), np.cos(theta), -np.sin(theta) * np.cos(phi)], -1)
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    d = d @ np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]]).T
-    lon, lat = np.arctan2(d[..., 0], d[..., 2]), np.arcsin(np.clip(d[..., 1], -1, 1))
-    col = ((lon + np.pi) / (2 * np.pi) * w - 0.5).astype(np.float32)
-    row = ((np.pi / 2 - lat) / np.pi * h - 0.5).astype(np.float32)
+    col, row = equirect_pixel(*lonlat(d @ yaw_matrix(yaw).T), w, h)
+    col, row = col.astype(np.float32), row.astype(np.float32)
     img = np.clip(np.ascontiguousarray(pano[..., :3], dtype=np.float32), 0.0, None)
     wrapped = np.concatenate([img[:, -1:], img, img[:, :1]], 1)  # the seam wraps
     return cv2.remap(wrapped, col + 1, row, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)

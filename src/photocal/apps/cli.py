@@ -57,7 +57,7 @@ def _cmd_insert(args) -> int:
 
         envmap, hdr = read_image_file(args.envmap)
         if not hdr:
-            from ..data.augment import display_decode
+            from ..colour import display_decode
 
             envmap = display_decode(envmap)
     res = insert_object(

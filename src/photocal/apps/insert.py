@@ -26,8 +26,9 @@ import cv2
 import numpy as np
 
 from ..camera import Camera
-from ..data.augment import display_decode, display_encode
+from ..colour import display_decode, display_encode
 from ..rendering import mitsuba, render, to_mitsuba_envmap
+from ..spherical import direction, equirect_grid
 
 __all__ = [
     "insert_object",
@@ -70,17 +71,13 @@ def default_sky(
     """A clear-sky environment in photocal's panorama convention: a blue gradient, a sun (its
     azimuth measured like yaw, 135 = behind the camera on the right, so shadows fall towards the
     viewer and to the left), a grey ground below the horizon."""
-    h = width // 2
-    lat = (0.5 - (np.arange(h) + 0.5) / h) * np.pi
-    lon = ((np.arange(width) + 0.5) / width - 0.5) * 2 * np.pi
-    lon, lat = np.meshgrid(lon, lat)
+    lon, lat = equirect_grid(width, width // 2)
     up = np.clip(np.sin(lat), 0, 1)[..., None]
     zenith, horizon = np.array([0.25, 0.45, 0.95]), np.array([0.85, 0.9, 1.0])
     sky = horizon + (zenith - horizon) * up**0.5
     img = np.where(lat[..., None] > 0, sky, np.array([0.18, 0.17, 0.16])).astype(np.float32)
     e, a = math.radians(sun_elevation_deg), math.radians(sun_azimuth_deg)
-    sun = np.array([math.cos(e) * math.sin(a), math.sin(e), math.cos(e) * math.cos(a)])
-    d = np.stack([np.cos(lat) * np.sin(lon), np.sin(lat), np.cos(lat) * np.cos(lon)], -1)
+    sun, d = direction(a, e), direction(lon, lat)
     disc = d @ sun > math.cos(math.radians(2.0))
     img[disc] = 2000.0 * np.array([1.0, 0.95, 0.85])  # ~6x the sky's light on the ground
     return img

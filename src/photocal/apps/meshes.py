@@ -128,7 +128,7 @@ def fetch_meshes(
         return dest
     cache = Path(cache) if cache else dest / ".downloads"
     cache.mkdir(parents=True, exist_ok=True)
-    from ..data.sources import debian_package
+    from ..registry import debian_package
 
     if progress and not sorted(cache.glob(f"{CGAL_PACKAGE}_*.deb")):
         print(f"downloading {CGAL_PACKAGE} (24 MB) ...", file=sys.stderr)

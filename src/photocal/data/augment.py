@@ -10,19 +10,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["tonemap", "display_encode", "display_decode", "degrade", "colour_jitter", "zoom_crop"]
-
-
-def display_encode(linear: np.ndarray) -> np.ndarray:
-    """Linear radiance -> display values in [0, 1] with the sRGB transfer curve (no exposure)."""
-    x = np.clip(linear, 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
-
-
-def display_decode(display: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`display_encode`: display values in [0, 1] -> linear radiance."""
-    x = np.asarray(display, np.float32)
-    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+__all__ = ["tonemap", "degrade", "colour_jitter", "zoom_crop"]
 
 
 def tonemap(linear: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -33,7 +33,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..camera import Camera, pitch_to_rho
+from ..camera import Camera, pitch_to_rho, vfov_to_focal
 from ..panorama import Panorama, crop_from_panorama, load_panorama
 from ..sampling import SamplerConfig, iter_cameras, sample_cameras
 from .augment import tonemap
@@ -103,7 +103,7 @@ def assign_splits(records: list[dict], val_scenes: int, test_scenes: int, seed: 
 
 def _supported(cam_vfov: float, pano: Panorama, max_height: int) -> bool:
     """True when the panorama has at least one source pixel per crop pixel at ``max_height``."""
-    focal = max_height / (2.0 * math.tan(cam_vfov / 2.0))
+    focal = float(vfov_to_focal(cam_vfov, max_height))
     return focal <= pano.pixels_per_radian()
 
 

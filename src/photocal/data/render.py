@@ -32,6 +32,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..spherical import cube_to_equirect
+
 __all__ = [
     "render_panorama",
     "random_scene",
@@ -55,40 +57,9 @@ FACES = (
 )
 
 
-def _basis(forward, up) -> np.ndarray:
-    """Camera-to-world matrix with columns right, up, forward (right = up x forward)."""
-    f, u = np.asarray(forward, float), np.asarray(up, float)
-    return np.stack([np.cross(u, f), u, f], 1)
-
-
 def faces_to_equirect(faces: list[np.ndarray], width: int) -> np.ndarray:
     """Six square faces rendered with ``FACES`` (90° field of view) -> equirectangular image."""
-    h = width // 2
-    size = faces[0].shape[0]
-    lon = (np.arange(width) + 0.5) / width * 2 * math.pi - math.pi
-    lat = math.pi / 2 - (np.arange(h) + 0.5) / h * math.pi
-    lon, lat = np.meshgrid(lon, lat)
-    d = np.stack([np.cos(lat) * np.sin(lon), np.sin(lat), np.cos(lat) * np.cos(lon)], -1)
-    best = np.argmax(np.stack([d @ _basis(*f)[:, 2] for f in FACES]), 0)
-    out = np.zeros((h, width, 3), np.float32)
-    for i, face in enumerate(FACES):
-        sel = best == i
-        c = d[sel] @ _basis(*face)  # camera coordinates
-        focal = size / 2
-        u = size / 2 + focal * c[:, 0] / c[:, 2] - 0.5
-        v = size / 2 - focal * c[:, 1] / c[:, 2] - 0.5
-        out[sel] = _sample(faces[i], u, v)
-    return out
-
-
-def _sample(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Bilinear lookups at ``(u, v)`` (1-D), in rows short enough for OpenCV's remap."""
-    n, cols = len(u), 1024
-    rows = -(-n // cols)
-    pad = rows * cols - n
-    maps = [np.pad(a.astype(np.float32), (0, pad)).reshape(rows, cols) for a in (u, v)]
-    got = cv2.remap(img, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return got.reshape(rows * cols, -1)[:n]
+    return cube_to_equirect(faces, FACES, width)
 
 
 def render_panorama(
@@ -759,8 +730,9 @@ def render_scenes(
     """
     from tqdm import tqdm
 
+    from ..imageio import write_image
     from .build import assign_splits
-    from .sources import _write_exr, read_manifest
+    from .sources import read_manifest
 
     out, panoramas = Path(out), Path(panoramas)
     real = read_manifest(panoramas)
@@ -782,7 +754,7 @@ def render_scenes(
         name = f"{prefix}-{seed:03d}-{i:05d}"
         scene, eye, kind, sky = GENERATORS[generator](seed * 100000 + i, skies)
         pano = render_panorama(scene, eye, width, spp, seed=i)
-        _write_exr(out / f"{name}.exr", pano)
+        write_image(out / f"{name}.exr", pano)
         records.append(
             {
                 "file": f"{name}.exr",

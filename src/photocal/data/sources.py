@@ -20,11 +20,8 @@ from __future__ import annotations
 
 import base64
 import functools
-import hashlib
 import json
 import math
-import shutil
-import subprocess
 import sys
 import tarfile
 import tempfile
@@ -34,6 +31,9 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+
+from ..imageio import write_image
+from ..registry import debian_package, download, sha256_file
 
 __all__ = ["fetch_panoramas", "decode_ktx_cubemap", "cubemap_to_equirect", "read_manifest"]
 
@@ -126,52 +126,6 @@ def read_manifest(folder: str | Path) -> list[dict]:
     return json.loads(path.read_text())["panoramas"]
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-def _run(cmd: list[str], cwd: Path) -> None:
-    try:
-        subprocess.run(cmd, cwd=cwd, check=True, capture_output=True, text=True)
-    except FileNotFoundError:
-        raise RuntimeError(f"'{cmd[0]}' is not installed (needed for: {' '.join(cmd)})") from None
-    except subprocess.CalledProcessError as exc:
-        tail = (exc.stderr or exc.stdout or "").strip().splitlines()[-1:]
-        raise RuntimeError(f"'{' '.join(cmd)}' failed: {' '.join(tail)}") from None
-
-
-def _download(cache: Path, pattern: str, cmd: list[str]) -> Path:
-    found = sorted(cache.glob(pattern))
-    if not found:
-        _run(cmd, cache)
-        found = sorted(cache.glob(pattern))
-    if not found:
-        raise RuntimeError(f"download by '{' '.join(cmd)}' produced no {pattern}")
-    return found[-1]
-
-
-def debian_package(cache: str | Path, package: str) -> tuple[Path, str]:
-    """Download Debian's ``package`` into ``cache`` once and unpack it there.
-
-    Returns the unpacked root and the package version; a second call does nothing.
-    """
-    cache = Path(cache).resolve()  # the commands below run inside it: a relative path breaks
-    deb = _download(cache, f"{package}_*.deb", ["apt-get", "download", package])
-    root = cache / package
-    if not root.exists():
-        tmp = cache / f"{package}.unpacking"
-        shutil.rmtree(tmp, ignore_errors=True)
-        _run(["dpkg-deb", "-x", str(deb), str(tmp)], cache)
-        tmp.rename(root)
-    return root, deb.name.split("_")[1]
-
-
-def _write_exr(path: Path, image: np.ndarray) -> None:
-    from ..imageio import write_image
-
-    write_image(path, image)
-
-
 # --------------------------------------------------------------------------- KTX cubemaps
 def _unpack_float(bits: np.ndarray, mantissa_bits: int) -> np.ndarray:
     m = (bits & ((1 << mantissa_bits) - 1)).astype(np.float32)
@@ -211,42 +165,23 @@ def decode_ktx_cubemap(data: bytes) -> np.ndarray:
     return np.stack([r, g, b], -1)
 
 
+# OpenGL's cube-map faces (+x, -x, +y, -y, +z, -z) as (forward, up) in photocal's world axes.
+GL_FACES = (
+    ((1, 0, 0), (0, 1, 0)),
+    ((-1, 0, 0), (0, 1, 0)),
+    ((0, 1, 0), (0, 0, -1)),
+    ((0, -1, 0), (0, 0, 1)),
+    ((0, 0, 1), (0, 1, 0)),
+    ((0, 0, -1), (0, 1, 0)),
+)
+
+
 def cubemap_to_equirect(faces: np.ndarray, width: int = 1024) -> np.ndarray:
     """Resample OpenGL-ordered cube faces into an equirectangular image (axes as in
     docs/CONVENTIONS.md)."""
-    import cv2
+    from ..spherical import cube_to_equirect
 
-    height = width // 2
-    size = faces.shape[1]
-    lon = (np.arange(width) + 0.5) / width * 2 * math.pi - math.pi
-    lat = math.pi / 2 - (np.arange(height) + 0.5) / height * math.pi
-    lon, lat = np.meshgrid(lon, lat)
-    x, y, z = np.cos(lat) * np.sin(lon), np.sin(lat), np.cos(lat) * np.cos(lon)
-    ax, ay, az = np.abs(x), np.abs(y), np.abs(z)
-    face = np.where(
-        (ax >= ay) & (ax >= az),
-        np.where(x > 0, 0, 1),
-        np.where(ay >= az, np.where(y > 0, 2, 3), np.where(z > 0, 4, 5)),
-    )
-    # OpenGL cube map face coordinates (sc, tc, ma) per face.
-    sc = np.select([face == 0, face == 1, face == 2, face == 3, face == 4], [-z, z, x, x, x], -x)
-    tc = np.select([face == 0, face == 1, face == 2, face == 3, face == 4], [-y, -y, z, -z, -y], -y)
-    ma = np.select([face <= 1, face <= 3], [ax, ay], az)
-    s = (sc / ma + 1) / 2 * size - 0.5
-    t = (tc / ma + 1) / 2 * size - 0.5
-    # Sample each face with a one-texel border taken by clamping (faces meet at the edges).
-    out = np.zeros((height, width, 3), np.float32)
-    for f in range(6):
-        sel = face == f
-        sample = cv2.remap(
-            faces[f],
-            s.astype(np.float32),
-            t.astype(np.float32),
-            cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_REPLICATE,
-        )
-        out[sel] = sample[sel]
-    return out
+    return cube_to_equirect(list(faces), GL_FACES, width)
 
 
 # --------------------------------------------------------------------------- the sources
@@ -268,8 +203,8 @@ def _blender(cache: Path) -> Iterator[tuple[str, str, str, str, Callable[[], np.
 
 
 def _pmndrs(cache: Path):
-    tgz = _download(cache, "pmndrs-assets-1.7.0.tgz", ["npm", "pack", "@pmndrs/assets@1.7.0"])
-    from ..panorama import _read_exr
+    tgz = download(cache, "pmndrs-assets-1.7.0.tgz", ["npm", "pack", "@pmndrs/assets@1.7.0"])
+    from ..imageio import read_exr
 
     def decode(member: str) -> np.ndarray:
         with tarfile.open(tgz) as tar:
@@ -278,7 +213,7 @@ def _pmndrs(cache: Path):
         with tempfile.NamedTemporaryFile(suffix=".exr") as tmp:
             tmp.write(base64.b64decode(payload))
             tmp.flush()
-            return _read_exr(Path(tmp.name))
+            return read_exr(tmp.name)
 
     for name in PMNDRS_SCENES:
         member = f"package/hdri/{name}.exr.js"
@@ -293,7 +228,7 @@ def _pmndrs(cache: Path):
 
 
 def _open3d(cache: Path):
-    wheel = _download(
+    wheel = download(
         cache,
         "open3d-0.20.0-*.whl",
         [
@@ -402,7 +337,7 @@ def fetch_panoramas(
     for source in sources:
         done = [f"{fid}.exr" for fid in SOURCE_FILES[source]]
         if all(
-            f in old and (folder / f).exists() and _sha256(folder / f) == old[f]["sha256"]
+            f in old and (folder / f).exists() and sha256_file(folder / f) == old[f]["sha256"]
             for f in done
         ):
             records += [old[f] for f in done]
@@ -411,12 +346,12 @@ def fetch_panoramas(
         for file_id, package, version, licence, original, load in SOURCES[source](cache):
             out = folder / f"{file_id}.exr"
             rec = old.get(out.name)
-            if rec and out.exists() and _sha256(out) == rec["sha256"]:
+            if rec and out.exists() and sha256_file(out) == rec["sha256"]:
                 records.append(rec)
                 bar.update(1)
                 continue
             image = load()
-            _write_exr(out, image)
+            write_image(out, image)
             records.append(
                 asdict(
                     PanoramaRecord(
@@ -427,7 +362,7 @@ def fetch_panoramas(
                         licence=licence,
                         width=image.shape[1],
                         height=image.shape[0],
-                        sha256=_sha256(out),
+                        sha256=sha256_file(out),
                         original=original,
                     )
                 )

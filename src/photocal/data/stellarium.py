@@ -26,7 +26,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .augment import display_decode
+from ..colour import display_decode
+from ..spherical import equirect_grid, equirect_pixel
 
 __all__ = ["read_landscape_ini", "landscape_rgba", "composite_sky", "native_width"]
 
@@ -77,10 +78,7 @@ def _sample(tex: np.ndarray, u: np.ndarray, v: np.ndarray, wrap_u: bool = False)
 
 def _directions(width: int) -> tuple[np.ndarray, np.ndarray]:
     """Longitude (positive to the right) and latitude of every pixel centre, in radians."""
-    height = width // 2
-    lon = (np.arange(width) + 0.5) / width * 2 * math.pi - math.pi
-    lat = math.pi / 2 - (np.arange(height) + 0.5) / height * math.pi
-    return np.meshgrid(lon, lat)
+    return equirect_grid(width, width // 2)
 
 
 def native_width(folder: str | Path, cap: int = 2048) -> int:
@@ -204,8 +202,8 @@ def composite_sky(
         70.0 / 100.0
     )
     sh, sw = sky.shape[:2]
-    x = (np.mod((lon + yaw + math.pi) / (2 * math.pi), 1.0) * sw - 0.5).astype(np.float32)
-    y = ((math.pi / 2 - lat_src) / math.pi * sh - 0.5).astype(np.float32)
+    x, y = equirect_pixel(np.mod(lon + yaw + math.pi, 2 * math.pi) - math.pi, lat_src, sw, sh)
+    x, y = x.astype(np.float32), y.astype(np.float32)
     filled = cv2.remap(
         np.ascontiguousarray(sky[..., :3], np.float32),
         x,

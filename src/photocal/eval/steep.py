@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..camera import Camera
-from ..data.augment import display_encode
+from ..colour import display_encode
 from ..panorama import crop_from_panorama, load_panorama
 
 STEEP_PITCHES_DEG = (-75, -60, -45, 45, 60, 75)

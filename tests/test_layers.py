@@ -1,0 +1,60 @@
+"""The package's layers point one way, and no module reaches into another's private names.
+
+Layers, each importing only itself and those before it: core (geometry, image I/O, the model,
+the line refinement, the calibrator, shared backends) <- data and training <- evaluation <- apps
+<- study <- command line (``photocal.cli``, ``calibrate_cli`` and each package's ``cli``).
+"""
+
+import ast
+from pathlib import Path
+
+import pytest
+
+PACKAGE = Path(__file__).resolve().parents[1] / "src" / "photocal"
+LAYERS = ("core", "data", "eval", "apps", "study", "cli")
+
+
+def layer(module: str) -> str:
+    parts = module.split(".")[1:] or [""]
+    if module in ("photocal.cli", "photocal.calibrate_cli") or parts[-1] == "cli":
+        return "cli"
+    if parts[0] in ("data", "train"):
+        return "data"
+    return {"eval": "eval", "apps": "apps", "study": "study"}.get(parts[0], "core")
+
+
+def _imports():
+    """(importing module, imported module, names) for every relative import in the package."""
+    for path in sorted(PACKAGE.rglob("*.py")):
+        parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
+        module = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+        package = parts[:-1]
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.level > 0:
+                base = package[: len(package) - node.level + 1]
+                target = ".".join(base + ((node.module,) if node.module else ()))
+                yield module, target, [a.name for a in node.names]
+
+
+def test_the_layer_rule_itself():
+    assert layer("photocal.camera") == "core" and layer("photocal.train") == "data"
+    assert layer("photocal.apps.insert") == "apps" and layer("photocal.apps.cli") == "cli"
+    assert len(list(_imports())) > 50
+
+
+@pytest.mark.parametrize("rule", ["one way", "no private names"])
+def test_imports_keep_the_layers(rule):
+    bad = []
+    for module, target, names in _imports():
+        if rule == "one way":
+            for name in names:  # "from . import x" imports the module photocal.x
+                full = f"{target}.{name}" if target == "photocal" else target
+                if LAYERS.index(layer(full)) > LAYERS.index(layer(module)):
+                    bad.append(f"{module} ({layer(module)}) imports {full} ({layer(full)})")
+        else:
+            bad += [
+                f"{module} imports {target}.{n}"
+                for n in names
+                if n.startswith("_") and not n.startswith("__")
+            ]
+    assert not bad, "\n".join(bad)
