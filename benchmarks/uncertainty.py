@@ -1,19 +1,14 @@
-"""Calibrate the reported uncertainties: ±1 sigma should hold the truth for 68 % of images.
+"""How well the reported uncertainties hold: +-1 sigma should hold the truth for 68 % of images.
 
     python benchmarks/uncertainty.py --fit valset/ --test testset/ \
-        [--steep panoramas/VAL_SCENE.exr ...] [--write-model M] [--plot P]
+        [--steep panoramas/VAL_SCENE.exr ...] [--plot P] [--json J]
 
-Fits one scale per parameter (roll, pitch, vFoV) for the network's distributions on the
-validation scenes — the quantile 0.683 of |error| / sigma over every image, refinement off — and
-one floor per parameter, added in quadrature, for the line refinement's posterior, per kind of
-refinement (with vertical lines; on the horizon line alone), fitted on the validation images
-each kind changes; and reports the coverage of ±1 sigma before and after
-on the test scenes, which neither training nor early stopping saw: per source, and for the
-default pipeline over all images. With ``--steep`` (the validation panoramas), also the
-"low confidence in pitch" threshold: the calibrated network pitch sigma that 80 % of steep
-crops (pitch +-45-75 deg, ``photocal.eval.steep``) of those panoramas exceed.
-``--write-model`` stores scales, floors and threshold in the checkpoint's metadata (the
-calibrator applies them), ``--plot`` draws the reliability diagram.
+Fits the network's sigma scales, the per-model floors of the line fusion and (with ``--steep``)
+the low-confidence threshold on the validation folder exactly as ``photocal model
+fit-uncertainty`` does (``photocal.eval.uncertainty``), then reports the coverage of +-1 sigma
+before and after on the test scenes, which neither training nor early stopping saw: per source,
+for the default pipeline over all images, and per quartile of the reported sigma. To write the
+fitted values into a checkpoint, use ``photocal model fit-uncertainty``.
 """
 
 from __future__ import annotations
@@ -24,73 +19,17 @@ import math
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from photocal import Calibrator
-from photocal.eval.labels import load_labels
-from photocal.eval.steep import STEEP_CROPS, steep_crops
-from photocal.imageio import read_rgb
-from photocal.refine import MODELS
-
-KEYS = ("roll", "pitch", "vfov")
-MIN_FIT = 200
-MIN_FIT_FLOOR = 50  # one additive floor is steadier than a scale on few images
-# The fusion's models of the lines (the network alone is the "network" source).
-REFINED = tuple(m for m in MODELS if m != "network")
-# Share of steep validation crops the low-confidence threshold flags: on run 10, 0.8 -> 9.5 deg,
-# 14 % of the Table 1 validation crops flagged; 0.9 -> 8.0 deg, 26 % of them.
-STEEP_FLAGGED = 0.8
-
-
-def collect(calib: Calibrator, folder: Path, refine: bool = True) -> dict:
-    """(error, sigma) pairs in degrees per source and parameter."""
-    out = {s: {k: [] for k in KEYS} for s in ("network", *REFINED)}
-    for lab in tqdm(load_labels(folder), desc=folder.name, unit="img"):
-        est = calib.calibrate(read_rgb(folder / lab["file"]), refine=refine)
-        if est.pitch is None:
-            continue
-        src = est.refined_by or "network"
-        for k in KEYS:
-            sd = getattr(est, f"{k}_std")
-            err = math.degrees(getattr(est, k)) - lab[f"{k}_deg"]
-            if sd and sd > 0:
-                out[src][k].append((err, math.degrees(sd)))
-    return out
-
-
-def zs(pairs, floor: float = 0.0) -> np.ndarray:
-    """|error| / sigma, the sigma widened by a floor (degrees) in quadrature."""
-    a = np.asarray(pairs, float).reshape(-1, 2)
-    return np.abs(a[:, 0]) / np.hypot(a[:, 1], floor)
-
-
-def fit_floor(pairs) -> float:
-    """The floor (degrees) that makes +-1 sigma cover 68.3 % of ``pairs`` (0 if already)."""
-    if len(pairs) < MIN_FIT_FLOOR or (zs(pairs) <= 1).mean() >= 0.6827:
-        return 0.0
-    lo, hi = 0.0, 30.0
-    for _ in range(40):
-        mid = (lo + hi) / 2
-        lo, hi = (mid, hi) if (zs(pairs, mid) <= 1).mean() < 0.6827 else (lo, mid)
-    return hi
-
-
-def fit_low_confidence(calib: Calibrator, panoramas: list[Path]) -> tuple[float, int]:
-    """The pitch sigma (degrees, calibrated) that ``STEEP_FLAGGED`` of the steep crops of
-    ``panoramas`` exceed (a horizon placed outside the image counts as exceeding any), and the
-    number of crops."""
-    sigmas = []
-    for pano in panoramas:
-        crops = steep_crops(pano)
-        for img in tqdm(crops, desc=f"steep {pano.stem}", unit="img", total=STEEP_CROPS):
-            est = calib.calibrate(img, refine=False)
-            sigmas.append(math.inf if est.pitch is None else math.degrees(est.pitch_std))
-    return float(np.quantile(sigmas, 1 - STEEP_FLAGGED)), len(sigmas)
-
-
-def coverage(z, scale=1.0) -> float:
-    z = np.abs(np.asarray(z)) / scale
-    return float((z <= 1.0).mean() * 100) if len(z) else float("nan")
+from photocal.eval.uncertainty import (
+    KEYS,
+    REFINED,
+    STEEP_FLAGGED,
+    collect,
+    coverage,
+    fit_uncertainty,
+    zs,
+)
 
 
 def main() -> None:
@@ -106,55 +45,24 @@ def main() -> None:
         metavar="PANORAMA",
         help="a validation panorama to fit the low-confidence threshold on (repeatable)",
     )
-    ap.add_argument("--write-model", type=Path)
     ap.add_argument("--plot", type=Path)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     calib = Calibrator.load(args.model)
 
-    def fitted(z):
-        # A scale from fewer than MIN_FIT images would be noise: keep those sigmas as they are.
-        return {
-            k: float(np.quantile(zs(z[k]), 0.6827)) if len(z[k]) >= MIN_FIT else 1.0 for k in KEYS
-        }
-
-    # The network's sigmas first, on every image with the refinement off (what the network
-    # says does not depend on whether lines follow); the refinement's prior is the scaled
-    # network, so its own posterior sigmas are fitted in a second pass with those scales on.
-    calib.std_scale, calib.std_floor = {}, {}
-    first = collect(calib, args.fit, refine=False)["network"]
-    network = fitted(first)
-    calib.std_scale = {"network": network}
-    threshold = None
-    if args.steep:
-        threshold, n_steep = fit_low_confidence(calib, args.steep)
-        sd = np.asarray(first["pitch"], float).reshape(-1, 2)[:, 1] * network["pitch"]
+    fitted = fit_uncertainty(calib, args.fit, args.steep)
+    scales, floors = fitted["uncertainty_scale"], fitted["uncertainty_floor_deg"]
+    threshold = fitted.get("low_confidence_pitch_std_deg")
+    if threshold is not None:
         print(
             f"low-confidence threshold: pitch sigma {threshold:.2f} deg flags "
-            f"{100 * STEEP_FLAGGED:.0f} % of {n_steep} steep validation crops and "
-            f"{100 * (sd > threshold).mean():.1f} % of the {len(sd)} validation images"
-        )
-    second = collect(calib, args.fit)
-    # The lines' posterior sigma misses systematic errors (lens, imperfect lines, a focal
-    # length only the prior knows): a floor added in quadrature, not a scale, which would blow
-    # up the tiny sigmas of line-rich images; one per kind of refinement, since the horizon
-    # line alone is looser than a vertical vanishing point.
-    # A model with fewer than MIN_FIT_FLOOR images takes the floors of all fused images pooled
-    # (stored as "refined", which the calibrator falls back to).
-    pooled = {k: sum((second[s][k] for s in REFINED), []) for k in KEYS}
-    floors = {"refined": {k: fit_floor(pooled[k]) for k in KEYS}}
-    for s in REFINED:
-        floors[s] = (
-            {k: fit_floor(second[s][k]) for k in KEYS}
-            if len(second[s]["roll"]) >= MIN_FIT_FLOOR
-            else dict(floors["refined"])
+            f"{100 * STEEP_FLAGGED:.0f} % of {fitted['n_steep']} steep validation crops"
         )
     for s in REFINED:
         print(
-            f"fitted on {args.fit}: {len(second[s]['roll'])} images {s}; floors (deg) "
+            f"fitted on {args.fit}: {fitted['n_fit'][s]} images {s}; floors (deg) "
             + ", ".join(f"{k} {v:.2f}" for k, v in floors[s].items())
         )
-    scales = {"network": network, **{s: {k: 1.0 for k in KEYS} for s in REFINED}}
     calib.std_floor = {}  # test coverage before (the refinement's raw sigma) and after
     pipe = collect(calib, args.test)  # the default pipeline: refined where lines allow
     test = {
@@ -176,7 +84,7 @@ def main() -> None:
         "refined_floor_deg": floors,
         "test": {},
         "low_confidence_pitch_std_deg": threshold,
-        "n_fit": {s: len(second[s]["roll"]) for s in REFINED},
+        "n_fit": fitted["n_fit"],
     }
     print("| source | parameter | n (test) | ±1σ coverage before | after |")
     print("|---|---|---|---|---|")
@@ -246,20 +154,6 @@ def main() -> None:
         ax.grid(alpha=0.3)
         fig.tight_layout()
         fig.savefig(args.plot, dpi=110)
-    if args.write_model:
-        from safetensors import safe_open
-        from safetensors.torch import save_file
-
-        with safe_open(str(args.write_model), framework="pt") as f:
-            meta, tensors = f.metadata(), {k: f.get_tensor(k) for k in f.keys()}
-        info = json.loads(meta["info"])
-        info["uncertainty_scale"] = scales
-        info["uncertainty_floor_deg"] = floors
-        if threshold is not None:
-            info["low_confidence_pitch_std_deg"] = threshold
-        meta["info"] = json.dumps(info)
-        save_file(tensors, str(args.write_model), metadata=meta)
-        print(f"scales written into {args.write_model}")
     if args.json:
         args.json.write_text(json.dumps(result, indent=1) + "\n")
 

@@ -13,6 +13,7 @@ import pytest
 
 from photocal import Calibrator
 from photocal.bins import default_bins
+from photocal.calibrator import LoadedImage
 from photocal.camera import Camera, pitch_to_rho
 from photocal.data.augment import tonemap
 from photocal.panorama import crop_from_panorama, load_panorama
@@ -142,7 +143,7 @@ def test_saturated_horizon_is_low_confidence_not_a_wrong_pitch(calib):
         "rho": np.zeros((1, n)),
     }
     probs["rho"][0, -1] = 1.0  # all mass in the last offset bin: horizon far above the image
-    est = calib._estimate(probs, 400, 300, None, "network", None, [])
+    est = calib._estimate(probs, LoadedImage(np.zeros((300, 400, 3), np.uint8), 400, 300))
     assert est.pitch is None and est.horizon_offset is None
     assert any("far down" in w for w in est.warnings)
     js = est.to_json()
@@ -202,3 +203,16 @@ def test_the_low_confidence_threshold_comes_from_the_checkpoint(calib, crops):
 
     sigma = math.degrees(calib.calibrate(img, refine=False).pitch_std)
     assert warned(sigma * 0.9) and not warned(sigma * 1.1)
+
+
+def test_an_estimate_is_a_value(calib):
+    import dataclasses
+
+    est = calib.calibrate(np.full((240, 320, 3), 128, np.uint8), refine=False)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        est.vfov = 1.0
+    wider = est.replace(vfov=est.vfov * 1.2)
+    assert wider is not est and wider.vfov > est.vfov and est.focal_px > wider.focal_px
+    assert est.warned("x").warnings == (*est.warnings, "x") and "x" not in est.warnings
+    cam = est.camera
+    assert cam.focal_px == est.focal_px and cam.horizon_offset == est.horizon_offset

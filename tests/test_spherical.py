@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 
+from photocal.data.render import FACES
 from photocal.spherical import (
     cube_to_equirect,
     direction,
@@ -40,14 +41,7 @@ def test_yaw_turns_longitude_and_keeps_latitude(yaw):
 
 def test_cube_faces_land_where_they_look():
     """Each face painted its own value appears around its forward direction."""
-    frames = [
-        ((0, 0, 1), (0, 1, 0)),
-        ((1, 0, 0), (0, 1, 0)),
-        ((0, 0, -1), (0, 1, 0)),
-        ((-1, 0, 0), (0, 1, 0)),
-        ((0, 1, 0), (0, 0, -1)),
-        ((0, -1, 0), (0, 0, 1)),
-    ]
+    frames = FACES  # the renderer's six faces
     faces = [np.full((16, 16, 1), float(i), np.float32) for i in range(6)]
     eq = cube_to_equirect(faces, frames, 128)
     for i, (forward, _) in enumerate(frames):

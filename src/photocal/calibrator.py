@@ -9,8 +9,9 @@ True
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,7 +23,6 @@ from .camera import (
     Camera,
     check_given,
     focal_to_vfov,
-    horizon_endpoints,
     rho_to_pitch,
     vfov_to_focal,
 )
@@ -31,7 +31,13 @@ from .exif import EXIF_FOCAL_REL_STD, exif_prior
 from .imageio import open_photo
 from .model import HEADS, load_checkpoint
 
-__all__ = ["Calibrator", "CameraEstimate", "default_model_path", "example_photo_path"]
+__all__ = [
+    "Calibrator",
+    "CameraEstimate",
+    "LoadedImage",
+    "default_model_path",
+    "example_photo_path",
+]
 
 # The network's (calibrated) pitch sigma above which the pitch is flagged, for a checkpoint
 # that does not carry its own (``low_confidence_pitch_std_deg``, fitted by
@@ -54,12 +60,15 @@ def example_photo_path() -> Path:
     return Path(__file__).parent / "assets" / "example.jpg"
 
 
-@dataclass
+@dataclass(frozen=True)
 class CameraEstimate:
-    """A camera estimated from one image; angles in radians, lengths in pixels of the image.
+    """A camera estimated from one image, with its uncertainty and where it came from; a value.
 
-    ``pitch`` (and the horizon) are ``None`` when the horizon lies beyond what the network can
-    express (camera pointing far up or down); ``warnings`` says why.
+    Angles in radians, lengths in pixels of the image (its original size). ``pitch`` (and the
+    horizon) are ``None`` when the horizon lies beyond what the network can express (camera
+    pointing far up or down); ``warnings`` says why. Each stage of the calibrator (network,
+    priors, refinement) returns a new estimate (:meth:`replace`); the geometry (focal length,
+    K, R, horizon) is :class:`photocal.Camera`'s.
     """
 
     width: int
@@ -71,8 +80,8 @@ class CameraEstimate:
     pitch_std: float | None
     roll_std: float
     rho: float
-    warnings: list[str] = field(default_factory=list)
-    distributions: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
+    warnings: tuple[str, ...] = ()
+    distributions: Mapping[str, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
     path: str | None = None
     vfov_source: str = "network"
     # The model of the lines that changed the network's answer (``photocal.refine.MODELS``:
@@ -80,7 +89,15 @@ class CameraEstimate:
     refined_by: str | None = field(default=None, repr=False)
     # The fusion's choice and its support: {"model": ..., "inliers": segments on its vanishing
     # points}; "network" and 0 when the lines lost or were not looked at.
-    fusion: dict = field(default_factory=lambda: {"model": "network", "inliers": 0})
+    fusion: Mapping = field(default_factory=lambda: {"model": "network", "inliers": 0})
+
+    def replace(self, **changes) -> CameraEstimate:
+        """A copy with ``changes`` (field names as above)."""
+        return dataclasses.replace(self, **changes)
+
+    def warned(self, *messages: str) -> CameraEstimate:
+        """A copy with ``messages`` added to its warnings."""
+        return self.replace(warnings=(*self.warnings, *messages))
 
     @property
     def refined(self) -> bool:
@@ -104,6 +121,7 @@ class CameraEstimate:
 
     @property
     def camera(self) -> Camera | None:
+        """The estimate as a :class:`photocal.Camera` (None without a pitch)."""
         if self.pitch is None:
             return None
         return Camera(self.width, self.height, self.focal_px, self.pitch, self.roll)
@@ -111,15 +129,15 @@ class CameraEstimate:
     @property
     def horizon_offset(self) -> float | None:
         """Signed distance of the horizon from the centre in image heights, > 0 above."""
-        return None if self.pitch is None else -self.focal_px * math.tan(self.pitch) / self.height
+        cam = self.camera
+        return None if cam is None else cam.horizon_offset
 
     def horizon_endpoints(self):
         """``((0, v_left), (width, v_right))`` in pixels, or None."""
-        if self.pitch is None or abs(math.cos(self.roll)) < 1e-6:
+        cam = self.camera
+        if cam is None or abs(math.cos(self.roll)) < 1e-6:
             return None
-        (x0, y0), (x1, y1) = horizon_endpoints(
-            self.pitch, self.roll, self.focal_px, self.width, self.height
-        )
+        (x0, y0), (x1, y1) = cam.horizon_endpoints()
         return (float(x0), float(y0)), (float(x1), float(y1))
 
     def to_json(self) -> dict:
@@ -128,7 +146,7 @@ class CameraEstimate:
         cam = self.camera
         f = self.focal_px
         k = [[f, 0.0, self.width / 2.0], [0.0, f, self.height / 2.0], [0.0, 0.0, 1.0]]
-        out = {
+        return {
             "path": self.path,
             "width": self.width,
             "height": self.height,
@@ -136,7 +154,7 @@ class CameraEstimate:
             "pitch_deg": None if self.pitch is None else round(self.pitch_deg, 4),
             "roll_deg": round(self.roll_deg, 4),
             "focal_px": round(f, 3),
-            "horizon_offset": None if self.pitch is None else round(self.horizon_offset, 5),
+            "horizon_offset": None if cam is None else round(cam.horizon_offset, 5),
             "horizon_left_px": None if ends is None else [round(v, 2) for v in ends[0]],
             "horizon_right_px": None if ends is None else [round(v, 2) for v in ends[1]],
             "K": k,
@@ -151,7 +169,19 @@ class CameraEstimate:
             "fusion": dict(self.fusion),
             "warnings": list(self.warnings),
         }
-        return out
+
+
+@dataclass(frozen=True)
+class LoadedImage:
+    """An input ready for the network: its pixels (uint8 RGB, possibly decoded smaller than the
+    file), the file's own size, the EXIF field of view where usable, and what loading noted."""
+
+    pixels: np.ndarray
+    width: int
+    height: int
+    exif_vfov: float | None = None
+    path: str | None = None
+    notes: tuple[str, ...] = ()
 
 
 def _gaussian_on_bins(bins: Bins, mean: float, sigma: float) -> np.ndarray:
@@ -207,33 +237,32 @@ class Calibrator:
         return cls(model, bins, pre, info, device, flip_tta, refine)
 
     # ------------------------------------------------------------------ inputs
-    def _load(self, image):
-        """-> (uint8 image, original width, height, EXIF vfov or None, path or None, warnings)."""
+    def _load(self, image) -> LoadedImage:
+        """A path, PIL image or uint8 RGB array -> :class:`LoadedImage` (too small: ValueError)."""
         loaded = self._read(image)
-        w, h = loaded[1], loaded[2]
-        if min(w, h) < MIN_SIDE:
+        if min(loaded.width, loaded.height) < MIN_SIDE:
             raise ValueError(
-                f"{loaded[4] or 'image'}: {w}x{h} px is too small to calibrate (the short side "
-                f"needs at least {MIN_SIDE} px)"
+                f"{loaded.path or 'image'}: {loaded.width}x{loaded.height} px is too small to "
+                f"calibrate (the short side needs at least {MIN_SIDE} px)"
             )
         return loaded
 
-    def _read(self, image):
+    def _read(self, image) -> LoadedImage:
         if isinstance(image, np.ndarray):
             if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
                 raise ValueError(
                     f"expected an (H, W, 3) uint8 RGB array, got {image.shape} {image.dtype}"
                 )
-            return image, image.shape[1], image.shape[0], None, None, []
+            return LoadedImage(image, image.shape[1], image.shape[0])
         if hasattr(image, "convert") and hasattr(image, "size"):  # a PIL image
             arr = np.asarray(image.convert("RGB"))
-            return arr, arr.shape[1], arr.shape[0], None, None, []
+            return LoadedImage(arr, arr.shape[1], arr.shape[0])
         path = Path(image)
         # The network needs little resolution; line refinement wants a few hundred pixels.
         target = REFINE_HEIGHT if self.refine else 4 * self.preprocess.effective_height
         pil, (w, h), exif = open_photo(path, draft_height=target, with_exif=True)
         exif_v, note = exif_prior(exif, w, h)
-        return np.asarray(pil), w, h, exif_v, str(path), [note] if note else []
+        return LoadedImage(np.asarray(pil), w, h, exif_v, str(path), (note,) if note else ())
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
@@ -303,59 +332,67 @@ class Calibrator:
         loaded = [self._load(im) for im in images]
         if not loaded:
             return []
-        probs = self.predict_distributions([x[0] for x in loaded])
+        probs = self.predict_distributions([x.pixels for x in loaded])
         out = []
-        for i, (arr, w, h, exif_v, path, notes) in enumerate(loaded):
+        for i, image in enumerate(loaded):
             p = {k: v[i : i + 1] for k, v in probs.items()}
-            prior, prior_std, source = None, 0.0, "network"
-            if focal_px is not None:
-                prior, source = float(focal_to_vfov(focal_px, h)), "given"
-            elif vfov is not None:
-                prior, source = vfov, "given"
-            elif use_exif and exif_v is not None:
-                # sigma of the focal length 2 %: d vfov = sin(vfov) d log f
-                prior, prior_std, source = exif_v, EXIF_FOCAL_REL_STD * math.sin(exif_v), "exif"
-                net = self._estimate(p, w, h, None, "network", path, [])
-                if abs(net.vfov - exif_v) > 3 * net.vfov_std:
-                    notes = [
-                        *notes,
-                        f"the EXIF field of view ({math.degrees(exif_v):.1f}°) is "
-                        f"beyond 3σ of what the photo shows ({net.vfov_deg:.0f}° ± "
-                        f"{math.degrees(net.vfov_std):.0f}°): the photo may be cropped",
-                    ]
-            est = self._estimate(p, w, h, prior, source, path, notes, prior_std)
+            est = self._estimate(p, image)  # the network alone
+            prior = self._vfov_prior(est, image, use_exif, vfov, focal_px)
+            if prior is not None:  # decoded again with the field of view known
+                value, sigma, source, notes = prior
+                est = self._estimate(p, image, value, sigma, source, notes)
             if roll is not None:
-                est.roll, est.roll_std = float(roll), 0.0
-            if pitch is not None:
-                est.pitch, est.pitch_std = float(pitch), 0.0
+                est = est.replace(roll=float(roll), roll_std=0.0)
+            if pitch is not None:  # a given pitch stands even where the horizon cannot
+                est = est.replace(pitch=float(pitch), pitch_std=0.0)
             if refine and est.pitch is not None:
-                self._refine(
+                est = self._refined(
                     est,
-                    arr,
-                    fixed_vfov=source == "given",
+                    image.pixels,
+                    fixed_vfov=est.vfov_source == "given",
                     fixed_roll=roll is not None,
                     fixed_pitch=pitch is not None,
                 )
             if math.degrees(est.vfov_std) > UNCERTAIN_VFOV_DEG:
-                est.warnings.append(f"field of view uncertain: ±{math.degrees(est.vfov_std):.0f}°")
+                est = est.warned(f"field of view uncertain: ±{math.degrees(est.vfov_std):.0f}°")
             out.append(est)
         return out
 
-    def _scale_std(self, est: CameraEstimate, source: str) -> None:
-        scale = self.std_scale.get(source, {})
-        for k in ("roll", "pitch", "vfov"):
-            sd = getattr(est, f"{k}_std")
-            if sd is not None:
-                setattr(est, f"{k}_std", sd * scale.get(k, 1.0))
+    def _vfov_prior(self, net: CameraEstimate, image: LoadedImage, use_exif, vfov, focal_px):
+        """(vfov, sigma, source, notes) of a given or EXIF field of view, or None."""
+        if focal_px is not None:
+            return float(focal_to_vfov(focal_px, image.height)), 0.0, "given", ()
+        if vfov is not None:
+            return float(vfov), 0.0, "given", ()
+        if not (use_exif and image.exif_vfov is not None):
+            return None
+        exif_v = image.exif_vfov
+        notes = ()
+        if abs(net.vfov - exif_v) > 3 * net.vfov_std:
+            notes = (
+                f"the EXIF field of view ({math.degrees(exif_v):.1f}°) is beyond 3σ of what "
+                f"the photo shows ({net.vfov_deg:.0f}° ± {math.degrees(net.vfov_std):.0f}°): "
+                "the photo may be cropped",
+            )
+        # sigma of the focal length 2 %: d vfov = sin(vfov) d log f
+        return exif_v, EXIF_FOCAL_REL_STD * math.sin(exif_v), "exif", notes
 
-    def _refine(
+    def _scaled_std(self, source: str, **stds) -> dict:
+        """``{name_std: sigma}`` scaled by the checkpoint's factors for ``source``."""
+        scale = self.std_scale.get(source, {})
+        return {
+            f"{k}_std": None if sd is None else sd * scale.get(k, 1.0) for k, sd in stds.items()
+        }
+
+    def _refined(
         self,
         est: CameraEstimate,
         image: np.ndarray,
         fixed_vfov: bool,
         fixed_roll: bool,
         fixed_pitch: bool,
-    ) -> None:
+    ) -> CameraEstimate:
+        """The estimate fused with the image's lines (``photocal.refine``)."""
         from .refine import Belief, refine_camera
 
         belief = Belief.from_distributions(est.distributions, self.bins)
@@ -371,27 +408,43 @@ class Calibrator:
             fix_roll=fixed_roll,
             fix_pitch=fixed_pitch,
         )
-        est.fusion = {"model": r.model, "inliers": r.inliers}
+        fusion = {"model": r.model, "inliers": r.inliers}
         if not r.refined:
-            return
-        est.roll, est.pitch, est.vfov = r.roll, r.pitch, r.vfov
-        est.roll_std, est.pitch_std, est.vfov_std = r.roll_std, r.pitch_std, r.vfov_std
-        est.refined_by = r.model
-        self._scale_std(est, "refined")
+            return est.replace(fusion=fusion)
+        stds = self._scaled_std("refined", roll=r.roll_std, pitch=r.pitch_std, vfov=r.vfov_std)
         floors = self.std_floor.get(r.model, self.std_floor.get("refined", {}))
         for k, floor in floors.items():
-            sd = getattr(est, f"{k}_std")
+            sd = stds[f"{k}_std"]
             if k == "vfov" and est.vfov_source == "exif":
                 continue  # the floor is the lines' focal error; this focal length is EXIF's
             if sd:  # a given (fixed) parameter keeps its zero
-                setattr(est, f"{k}_std", math.hypot(sd, math.radians(floor)))
-        if r.focal_from_lines and est.vfov_source == "network":
-            est.vfov_source = "lines"
+                stds[f"{k}_std"] = math.hypot(sd, math.radians(floor))
+        source = est.vfov_source
+        if r.focal_from_lines and source == "network":
+            source = "lines"
+        return est.replace(
+            roll=r.roll,
+            pitch=r.pitch,
+            vfov=r.vfov,
+            refined_by=r.model,
+            fusion=fusion,
+            vfov_source=source,
+            **stds,
+        )
 
     def _estimate(
-        self, probs, w, h, prior, source, path, notes, prior_std: float = 0.0
+        self,
+        probs,
+        image: LoadedImage,
+        prior: float | None = None,
+        prior_std: float = 0.0,
+        source: str = "network",
+        notes: tuple[str, ...] = (),
     ) -> CameraEstimate:
-        warnings = list(notes)
+        """The camera the distributions say (with ``prior``, a known field of view, in place of
+        the network's), its calibrated sigmas and the warnings they earn."""
+        w, h = image.width, image.height
+        warnings = [*image.notes, *notes]
         if prior is not None:
             if not 0 < prior < math.pi:
                 raise ValueError(f"field of view prior {math.degrees(prior):g} deg is impossible")
@@ -419,28 +472,30 @@ class Calibrator:
                 f"unusual aspect ratio {aspect:.2f}: the photo looks cropped or "
                 "stitched, so its principal point may not be at the centre"
             )
-        est = CameraEstimate(
+        stds = self._scaled_std(
+            "network",
+            roll=float(d["roll_std"][0]),
+            pitch=pitch_std,
+            vfov=float(d["vfov_std"][0]),
+        )
+        if prior is not None:  # given or EXIF: its own sigma, not the network's
+            stds["vfov_std"] = prior_std
+        if stds["pitch_std"] is not None and stds["pitch_std"] > self.low_confidence_pitch_std:
+            warnings.append(
+                f"low confidence in pitch (±{math.degrees(stds['pitch_std']):.0f}°): the "
+                "camera may point far up or down, beyond what the horizon model can "
+                "express"
+            )
+        return CameraEstimate(
             width=w,
             height=h,
             vfov=vfov,
             pitch=pitch,
             roll=float(d["roll"][0]),
-            vfov_std=prior_std if prior is not None else float(d["vfov_std"][0]),
-            pitch_std=pitch_std,
-            roll_std=float(d["roll_std"][0]),
             rho=float(d["rho"][0]),
-            warnings=warnings,
+            warnings=tuple(warnings),
             distributions={k: v[0] for k, v in probs.items()},
-            path=path,
+            path=image.path,
             vfov_source=source,
+            **stds,
         )
-        self._scale_std(est, "network")
-        if prior is not None:  # given or EXIF: its own sigma, not the network's
-            est.vfov_std = prior_std
-        if est.pitch_std is not None and est.pitch_std > self.low_confidence_pitch_std:
-            warnings.append(
-                f"low confidence in pitch (±{math.degrees(est.pitch_std):.0f}°): the "
-                "camera may point far up or down, beyond what the horizon model can "
-                "express"
-            )
-        return est

@@ -31,6 +31,7 @@ __all__ = [
     "save_checkpoint",
     "load_checkpoint",
     "read_checkpoint_info",
+    "update_checkpoint_info",
     "HEADS",
 ]
 
@@ -250,6 +251,17 @@ def read_checkpoint_info(path: str | Path) -> dict:
             return json.loads((f.metadata() or {}).get("info", "{}"))
     except Exception as exc:
         raise ValueError(f"{path}: not a photocal checkpoint ({exc})") from None
+
+
+def update_checkpoint_info(src: str | Path, dst: str | Path, updates: dict) -> None:
+    """Copy a checkpoint to ``dst`` with ``updates`` merged into its ``info`` metadata, through
+    :func:`save_checkpoint` (weights kept in the precision they were stored in)."""
+    from safetensors import safe_open
+
+    with safe_open(str(src), framework="pt", device="cpu") as f:
+        half = any(f.get_slice(k).get_dtype() == "F16" for k in f.keys())
+    model, bins, pre, info = load_checkpoint(src)
+    save_checkpoint(dst, model, bins, pre, {**info, **updates}, half=half)
 
 
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu"):

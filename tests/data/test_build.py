@@ -93,6 +93,19 @@ def test_splits_keep_duplicate_files_of_a_scene_together():
         assign_splits(records, 3, 3, seed=0)
 
 
+def test_a_panorama_too_coarse_for_any_crop_is_an_error_not_a_hang(pano_folder, tmp_path):
+    from photocal.imageio import write_image
+
+    coarse = tmp_path / "coarse"
+    coarse.mkdir()
+    records = read_manifest(pano_folder)
+    for r in records:  # every panorama 64 px wide: 10 px per radian, no crop 56 px tall fits
+        write_image(coarse / r["file"], np.full((32, 64, 3), 0.5, np.float32))
+    (coarse / "manifest.json").write_text(json.dumps({"panoramas": records}))
+    with pytest.raises(ValueError, match="64 px wide cannot resolve crops 56 px tall"):
+        build_dataset(coarse, tmp_path / "out", _cfg(), progress=False)
+
+
 def test_missing_manifest(tmp_path):
     with pytest.raises(ValueError, match="manifest"):
         build_dataset(tmp_path, tmp_path / "out", _cfg(), progress=False)

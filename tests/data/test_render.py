@@ -72,23 +72,18 @@ def _skies(pano_folder):
     return sorted(pano_folder.glob("synth-*.exr"))
 
 
-MODEL_DOCS = Path(__file__).parents[2] / "docs" / "model"
+FIXTURES = Path(__file__).parents[1] / "fixtures"
 
 
-@pytest.mark.parametrize(
-    "manifest, generator",
-    [
-        (MODEL_DOCS / "experiments" / "run10_rendered_manifest.json", 1),  # run 10's scenes
-        (MODEL_DOCS / "rendered_manifest.json", 2),  # the shipped model's (run 16's) scenes
-    ],
-)
-def test_the_generators_still_draw_the_scenes_trained_on(pano_folder, manifest, generator):
+@pytest.mark.parametrize("generator", [1, 2])  # run 10's scenes; the shipped model's (run 16's)
+def test_the_generators_still_draw_the_scenes_trained_on(pano_folder, generator):
     """A change to the renderer must not change a generator's scenes: seed for seed, the kinds
-    that the manifests of the trained models record."""
+    that the manifests of the trained models record (their first 12 scenes, kept as fixtures)."""
     from photocal.data.render import random_scene, random_scene_2
 
     draw = {1: random_scene, 2: random_scene_2}[generator]
-    recorded = json.loads(manifest.read_text())["panoramas"][:12]
+    manifest = FIXTURES / f"rendered_scenes_generator{generator}.json"
+    recorded = json.loads(manifest.read_text())["panoramas"]
     assert {r["version"] for r in recorded} == {f"photocal-render-{generator}"}
     assert [draw(r["seed"], _skies(pano_folder))[2] for r in recorded] == [
         r["kind"] for r in recorded

@@ -11,29 +11,6 @@ from photocal.eval.evaluate import evaluate, horizon_error
 from photocal.eval.methods import ConstantMethod, Method, make_method
 from photocal.imageio import write_image
 
-CAMS = [(50, 5, -3), (70, -15, 10), (40, 20, 2), (60, 0, 0), (45, -8, 4), (65, 10, -6)]
-
-
-@pytest.fixture(scope="module")
-def folder(tmp_path_factory):
-    d = tmp_path_factory.mktemp("labelled")
-    labels = []
-    for i, (v, p, r) in enumerate(CAMS):
-        cam = Camera.from_vfov(480, 360, math.radians(v), math.radians(p), math.radians(r))
-        name = f"img{i}.png"
-        write_image(d / name, manhattan_image(cam, seed=i, yaw_deg=30 + 3 * i))
-        labels.append(
-            {
-                "file": name,
-                "vfov_deg": v,
-                "pitch_deg": p,
-                "roll_deg": r,
-                "scene": "a" if i < 3 else "b",
-            }
-        )
-    (d / "labels.json").write_text(json.dumps(labels))
-    return d
-
 
 def test_horizon_error_is_hlw():
     t = {"vfov_deg": 60.0, "pitch_deg": 0.0, "roll_deg": 0.0}
@@ -52,7 +29,8 @@ def test_constant_method_scores_match_an_independent_computation(folder, tmp_pat
     const = ConstantMethod(constant=(53.3, 1.7, 0.4))
     summary = evaluate(folder, [const], tmp_path / "rep", plots=False, progress=False)
     s = summary["methods"]["constant"]
-    truth = np.array(CAMS, float)
+    labels = json.loads((folder / "labels.json").read_text())
+    truth = np.array([[r["vfov_deg"], r["pitch_deg"], r["roll_deg"]] for r in labels], float)
     for col, key in enumerate(("vfov", "pitch", "roll")):
         e = np.abs(truth[:, col] - (53.3, 1.7, 0.4)[col])
         assert s[key]["median"] == pytest.approx(np.median(e))

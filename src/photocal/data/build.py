@@ -107,8 +107,12 @@ def _supported(cam_vfov: float, pano: Panorama, max_height: int) -> bool:
     return focal <= pano.pixels_per_radian()
 
 
+MAX_UNRESOLVED = 2000  # cameras in a row a panorama cannot resolve before the build gives up
+
+
 def _make_crop(pano: Panorama, rng: np.random.Generator, cfg: BuildConfig, cameras, stats):
     lo, hi = cfg.effective_heights
+    unresolved = 0
     while True:
         c = next(cameras)
         stats["drawn"] += 1
@@ -120,6 +124,14 @@ def _make_crop(pano: Panorama, rng: np.random.Generator, cfg: BuildConfig, camer
             continue
         if not _supported(c.vfov, pano, hi):
             stats["rejected_resolution"] += 1
+            unresolved += 1
+            if unresolved >= MAX_UNRESOLVED:
+                need = 2 * math.pi * float(vfov_to_focal(c.vfov, hi))
+                raise ValueError(
+                    f"{pano.name}: {pano.width} px wide cannot resolve crops {hi} px tall for "
+                    f"{MAX_UNRESOLVED} cameras in a row (about {need:.0f} px wide would): give "
+                    "a finer panorama or lower --effective-heights"
+                )
             continue
         break
     height = int(round(math.exp(rng.uniform(math.log(lo), math.log(hi)))))

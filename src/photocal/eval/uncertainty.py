@@ -1,0 +1,150 @@
+"""Calibrating the reported uncertainties: +-1 sigma should hold the truth for 68 % of images.
+
+One scale per parameter (roll, pitch, vFoV) for the network's distributions, fitted on labelled
+validation images with the refinement off (the quantile 0.683 of |error| / sigma), and one floor
+per parameter, added in quadrature to the line refinement's posterior sigma, per model of the
+lines (``photocal.refine.MODELS``), fitted on the validation images each model changes. With
+steep validation crops (pitch 45-75 degrees, ``photocal.eval.steep``) also the "low confidence
+in pitch" threshold. ``photocal model fit-uncertainty`` writes them into a checkpoint, where the
+calibrator reads them.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from ..imageio import read_rgb
+from ..refine import MODELS
+from .labels import load_labels
+from .steep import STEEP_CROPS, steep_crops
+
+__all__ = [
+    "KEYS",
+    "REFINED",
+    "collect",
+    "zs",
+    "fit_floor",
+    "fit_scales",
+    "fit_low_confidence",
+    "coverage",
+    "fit_uncertainty",
+]
+
+KEYS = ("roll", "pitch", "vfov")
+MIN_FIT = 200  # images below which a scale would be noise: the sigmas stay as they are
+MIN_FIT_FLOOR = 50  # one additive floor is steadier than a scale on few images
+# The fusion's models of the lines (the network alone is the "network" source).
+REFINED = tuple(m for m in MODELS if m != "network")
+# Share of steep validation crops the low-confidence threshold flags (docs/BENCHMARKS.md).
+STEEP_FLAGGED = 0.8
+
+
+def collect(calib, folder: Path, refine: bool = True, progress: bool = True) -> dict:
+    """(error, sigma) pairs in degrees, ``{source: {parameter: [...]}}``, over a labelled folder;
+    the source is the model of the lines that changed the answer, or "network"."""
+    folder = Path(folder)
+    out = {s: {k: [] for k in KEYS} for s in ("network", *REFINED)}
+    for lab in tqdm(load_labels(folder), desc=folder.name, unit="img", disable=not progress):
+        est = calib.calibrate(read_rgb(folder / lab["file"]), refine=refine)
+        if est.pitch is None:
+            continue
+        src = est.refined_by or "network"
+        for k in KEYS:
+            sd = getattr(est, f"{k}_std")
+            err = math.degrees(getattr(est, k)) - lab[f"{k}_deg"]
+            if sd and sd > 0:
+                out[src][k].append((err, math.degrees(sd)))
+    return out
+
+
+def zs(pairs, floor: float = 0.0) -> np.ndarray:
+    """|error| / sigma, the sigma widened by a floor (degrees) in quadrature."""
+    a = np.asarray(pairs, float).reshape(-1, 2)
+    return np.abs(a[:, 0]) / np.hypot(a[:, 1], floor)
+
+
+def fit_floor(pairs) -> float:
+    """The floor (degrees) that makes +-1 sigma cover 68.3 % of ``pairs`` (0 if already)."""
+    if len(pairs) < MIN_FIT_FLOOR or (zs(pairs) <= 1).mean() >= 0.6827:
+        return 0.0
+    lo, hi = 0.0, 30.0
+    for _ in range(40):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if (zs(pairs, mid) <= 1).mean() < 0.6827 else (lo, mid)
+    return hi
+
+
+def fit_scales(pairs: dict) -> dict:
+    """One factor per parameter making +-1 sigma hold 68.3 % of ``pairs[parameter]``."""
+    return {
+        k: float(np.quantile(zs(pairs[k]), 0.6827)) if len(pairs[k]) >= MIN_FIT else 1.0
+        for k in KEYS
+    }
+
+
+def fit_low_confidence(calib, panoramas: list[Path], progress: bool = True) -> tuple[float, int]:
+    """The pitch sigma (degrees, calibrated) that ``STEEP_FLAGGED`` of the steep crops of
+    ``panoramas`` exceed (a horizon placed outside the image counts as exceeding any), and the
+    number of crops."""
+    sigmas = []
+    for pano in panoramas:
+        crops = steep_crops(pano)
+        bar = tqdm(crops, desc=f"steep {Path(pano).stem}", unit="img", total=STEEP_CROPS,
+                   disable=not progress)  # fmt: skip
+        for img in bar:
+            est = calib.calibrate(img, refine=False)
+            sigmas.append(math.inf if est.pitch is None else math.degrees(est.pitch_std))
+    return float(np.quantile(sigmas, 1 - STEEP_FLAGGED)), len(sigmas)
+
+
+def coverage(z, scale=1.0) -> float:
+    """Percent of ``|z| / scale`` within 1."""
+    z = np.abs(np.asarray(z)) / scale
+    return float((z <= 1.0).mean() * 100) if len(z) else float("nan")
+
+
+def fit_uncertainty(calib, folder: Path, steep: list[Path] = (), progress: bool = True) -> dict:
+    """Fit the scales, floors and (with ``steep`` panoramas) the low-confidence threshold on a
+    labelled validation folder; returns the checkpoint metadata the calibrator reads
+    (``uncertainty_scale``, ``uncertainty_floor_deg``, ``low_confidence_pitch_std_deg``) and
+    ``n_fit`` (images per model of the lines). ``calib`` ends up calibrated with them."""
+    # The network's sigmas first, on every image with the refinement off (what the network
+    # says does not depend on whether lines follow); the refinement's prior is the scaled
+    # network, so its own posterior sigmas are fitted in a second pass with those scales on.
+    calib.std_scale, calib.std_floor = {}, {}
+    network = fit_scales(collect(calib, folder, refine=False, progress=progress)["network"])
+    calib.std_scale = {"network": network}
+    fitted = {}
+    if steep:
+        fitted["low_confidence_pitch_std_deg"], fitted["n_steep"] = fit_low_confidence(
+            calib, list(steep), progress
+        )
+    second = collect(calib, folder, progress=progress)
+    # The lines' posterior sigma misses systematic errors (lens, imperfect lines, a focal
+    # length only the prior knows): a floor added in quadrature, not a scale, which would blow
+    # up the tiny sigmas of line-rich images; one per model of the lines. A model with fewer
+    # than MIN_FIT_FLOOR images takes the floors of all fused images pooled (stored as
+    # "refined", which the calibrator falls back to).
+    pooled = {k: sum((second[s][k] for s in REFINED), []) for k in KEYS}
+    floors = {"refined": {k: fit_floor(pooled[k]) for k in KEYS}}
+    for s in REFINED:
+        floors[s] = (
+            {k: fit_floor(second[s][k]) for k in KEYS}
+            if len(second[s]["roll"]) >= MIN_FIT_FLOOR
+            else dict(floors["refined"])
+        )
+    scales = {"network": network, **{s: {k: 1.0 for k in KEYS} for s in REFINED}}
+    calib.std_scale, calib.std_floor = scales, floors
+    if "low_confidence_pitch_std_deg" in fitted:
+        calib.low_confidence_pitch_std = math.radians(fitted["low_confidence_pitch_std_deg"])
+    return {
+        "uncertainty_scale": scales,
+        "uncertainty_floor_deg": floors,
+        **fitted,
+        "n_fit": {s: len(second[s]["roll"]) for s in REFINED},
+        "n_network": len(second["network"]["roll"]),
+    }
