@@ -33,7 +33,7 @@ from torch.utils.data import DataLoader
 from photocal.data.build import iter_shard
 from photocal.data.dataset import ShardStream, collate
 from photocal.model import load_checkpoint
-from photocal.train import split_errors, summarise_errors
+from photocal.train import split_errors, validation_metrics
 
 
 def _train_scene_batches(data: Path, pre, per_scene: int, batch: int = 64):
@@ -131,10 +131,10 @@ def score_run(path: Path, data: Path, per_scene: int) -> tuple[dict, np.ndarray,
             num_workers=0,
         )
         passes[split] = split_errors(model, _noting_scenes(loader, scenes), bins)
-        out[split] = _summary(summarise_errors(*passes[split]))
+        out[split] = _summary(validation_metrics(*passes[split]))
     (ev, lv), (et, lt) = passes["val"], passes["test"]
     held = {k: np.concatenate([ev[k], et[k]]) for k in ev}
-    out["held_out"] = _summary(summarise_errors(held, lv + lt))
+    out["held_out"] = _summary(validation_metrics(held, lv + lt))
     scenes = np.array(scenes)
     sums = scene_bootstrap(held, scenes)
     out["held_out_sum_90"] = _range_90(sums)
@@ -144,7 +144,7 @@ def score_run(path: Path, data: Path, per_scene: int) -> tuple[dict, np.ndarray,
         for s in sorted(set(scenes))
     }
     out["train_scenes"] = _summary(
-        summarise_errors(*split_errors(model, _train_scene_batches(data, pre, per_scene), bins))
+        validation_metrics(*split_errors(model, _train_scene_batches(data, pre, per_scene), bins))
     )
     out["gap"] = {
         k: round(out["held_out"][k] - out["train_scenes"][k], 3)

@@ -243,3 +243,27 @@ def test_train_with_the_perspective_field_as_an_auxiliary_loss(tiny_dataset, tmp
     assert 0 < metrics["train_field_l1"] < 3
     calib = Calibrator.load(run / "best.safetensors")  # the saved model has no field head
     assert not any("field" in k for k in calib.model.state_dict())
+
+
+def test_train_only_one_head_leaves_the_rest_bit_identical(tiny_dataset, tmp_path):
+    """Fine-tuning the field of view's head alone: the other heads, the backbone and its
+    batch-norm statistics come out exactly as they went in."""
+    import torch
+    from safetensors.torch import load_file
+
+    first = tmp_path / "a"
+    base = ["pretrained=false", "input_size=64", "batch_size=4", "workers=0", "epochs=1"]
+    train(resolve_config(base, data=str(tiny_dataset), out=str(first)), progress=False)
+    init = first / "best.safetensors"
+    args = base + [f"init={init}", "train_only=heads.vfov", "lr=0.01"]
+    train(resolve_config(args, data=str(tiny_dataset), out=str(tmp_path / "b")), progress=False)
+    before, after = load_file(init), load_file(tmp_path / "b" / "best.safetensors")
+    changed = {k for k in before if k.startswith("model.") and not torch.equal(before[k], after[k])}
+    assert changed == {"model.heads.vfov.weight", "model.heads.vfov.bias"}
+    with pytest.raises(ValueError, match="names no parameter"):
+        train(
+            resolve_config(
+                base + ["train_only=heads.nope"], data=str(tiny_dataset), out=str(tmp_path / "c")
+            ),
+            progress=False,
+        )

@@ -46,16 +46,17 @@ def expand_inputs(paths: list[str]) -> tuple[list[Path], list[tuple[str, str]]]:
     return files, errors
 
 
-def _fmt(v, digits=1) -> str:
-    return "-" if v is None else f"{v:.{digits}f}"
-
-
 def _table_row(d: dict) -> str:
+    from .metrics import number_or_dash
+
+    def _num(v, digits=1):
+        return number_or_dash(v, digits, "-")
+
     return (
-        f"{d['path']}  {d['width']}x{d['height']}  vfov {_fmt(d['vfov_deg'])}"
-        f"±{_fmt(d['vfov_std_deg'])}°  pitch {_fmt(d['pitch_deg'])}"
-        f"±{_fmt(d['pitch_std_deg'])}°  roll {_fmt(d['roll_deg'])}±{_fmt(d['roll_std_deg'])}°"
-        f"  focal {_fmt(d['focal_px'], 0)} px  horizon {_fmt(d['horizon_offset'], 3)} h"
+        f"{d['path']}  {d['width']}x{d['height']}  vfov {_num(d['vfov_deg'])}"
+        f"±{_num(d['vfov_std_deg'])}°  pitch {_num(d['pitch_deg'])}"
+        f"±{_num(d['pitch_std_deg'])}°  roll {_num(d['roll_deg'])}±{_num(d['roll_std_deg'])}°"
+        f"  focal {_num(d['focal_px'], 0)} px  horizon {_num(d['horizon_offset'], 3)} h"
         + "".join(f"  ({w})" for w in d["warnings"] if w.startswith("field of view uncertain"))
     )
 

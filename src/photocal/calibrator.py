@@ -40,9 +40,9 @@ __all__ = [
 ]
 
 # The network's (calibrated) pitch sigma above which the pitch is flagged, for a checkpoint
-# that does not carry its own (``low_confidence_pitch_std_deg``, fitted by
-# benchmarks/uncertainty.py on steep crops of the validation panoramas): run 10's, read off by
-# hand. Each model's sigmas differ, so a threshold belongs to its checkpoint.
+# that does not carry its own (``low_confidence_pitch_std_deg``, fitted by ``photocal model
+# fit-uncertainty`` on steep crops of the validation panoramas). Each model's sigmas differ,
+# so a threshold belongs to its checkpoint.
 LOW_CONFIDENCE_PITCH_STD_DEG = 9.0
 REFINE_HEIGHT = 480  # pixels of height the line refinement decodes (JPEG draft)
 WIDE_VFOV = math.radians(95.0)
@@ -271,8 +271,7 @@ class Calibrator:
 
         With ``flip_tta`` (default) each image is also seen mirrored; the mirrored slope
         distribution is reversed (the psi bins are symmetric, a mirror negates the roll) and the
-        two predictions are averaged (on held-out validation scenes: median roll error 2.42 ->
-        2.27 deg, vFoV 8.82 -> 8.21, pitch 4.42 -> 4.19).
+        two predictions are averaged (what it gains: docs/BENCHMARKS.md, "Speed and memory").
         """
         batch = torch.from_numpy(np.stack([self.preprocess(im) for im in images]))
         batch = batch.to(self.device)

@@ -6,12 +6,9 @@ deviation, and for pitch the spread of the pitch implied by the rho and vfov dis
 Carlo over both).
 
 The point estimate of roll is its distribution's median (the estimate of least expected
-absolute error): the slope distributions carry part of their mass far from the peak (on held-out
-crops over 10 deg from the median: 3 % in half the crops, over 35 % in a tenth), which pulls the
-expectation off it. On the 8 held-out real scenes the median lowered the median roll error by
-14-15 % for the mixed-data models (1.79 -> 1.52 deg for the shipped one) and 3 % for the
-real-only one, while for rho and vFoV it moved the errors by under 3 % either way and not in one
-direction, so they keep the expectation (docs/BENCHMARKS.md, "Decoding").
+absolute error): the slope distributions carry part of their mass far from the peak, which pulls
+the expectation off it. For rho and vFoV the median did not help, so they keep the expectation
+(the measurements: docs/BENCHMARKS.md, "Decoding").
 """
 
 from __future__ import annotations

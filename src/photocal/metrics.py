@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["recall_auc", "angle_errors", "summarise_errors"]
+__all__ = ["recall_auc", "angle_errors", "summarise_errors", "number_or_dash"]
 
 
 def recall_auc(errors, thresholds=(1.0, 5.0, 10.0)) -> list[float]:
@@ -47,3 +47,12 @@ def summarise_errors(errors) -> dict:
         "median": float(np.median(ok)) if len(ok) else None,
         "auc": [round(a, 2) for a in recall_auc(e)],
     }
+
+
+def number_or_dash(value: float | None, digits: int = 2, dash: str = "–") -> str:
+    """A figure for a table: ``value`` to ``digits`` decimals, or ``dash`` where there is none.
+
+    >>> number_or_dash(1.2345), number_or_dash(None), number_or_dash(7.0, 0, "-")
+    ('1.23', '–', '7')
+    """
+    return dash if value is None else f"{value:.{digits}f}"

@@ -70,6 +70,9 @@ class TrainConfig:
     # > 0: also regress the perspective field (latitude, up vector) of each of the spatial
     # head's 3x3 cells from that cell's features, this weight times its L1 loss (radians)
     field_weight: float = 0.0
+    # comma-separated parameter-name prefixes to train (e.g. "heads.vfov"); the rest stays as
+    # ``init`` left it, batch-norm statistics included; empty = train everything
+    train_only: str = ""
 
     def __post_init__(self):
         check_architecture(self.backbone, self.head)
@@ -173,7 +176,7 @@ def split_errors(model: CalibrationNet, loader, bins) -> tuple[dict[str, np.ndar
     return {k: np.concatenate(v) if v else np.zeros(0) for k, v in errs.items()}, loss_sum
 
 
-def summarise_errors(errs: dict[str, np.ndarray], loss_sum: float) -> dict:
+def validation_metrics(errs: dict[str, np.ndarray], loss_sum: float) -> dict:
     """Loss, medians and means in degrees, and the validation score (sum of the medians)."""
     n = len(errs["roll"])
     out = {"loss": loss_sum / max(n, 1), "n": n}
@@ -186,7 +189,35 @@ def summarise_errors(errs: dict[str, np.ndarray], loss_sum: float) -> dict:
 
 def evaluate_split(model: CalibrationNet, loader, bins) -> dict:
     """Loss and errors in degrees over a loader of ``(images, labels)``."""
-    return summarise_errors(*split_errors(model, loader, bins))
+    return validation_metrics(*split_errors(model, loader, bins))
+
+
+def _freeze_all_but(model: torch.nn.Module, train_only: str) -> tuple[str, ...]:
+    """Freeze every parameter not under one of ``train_only``'s comma-separated prefixes;
+    returns the prefixes (empty: nothing frozen). A prefix that names nothing is an error."""
+    prefixes = tuple(p.strip() for p in train_only.split(",") if p.strip())
+    if not prefixes:
+        return ()
+    names = [n for n, _ in model.named_parameters()]
+    for prefix in prefixes:
+        if not any(n.startswith(prefix) for n in names):
+            raise ValueError(f"train_only: {prefix!r} names no parameter of the model")
+    for name, param in model.named_parameters():
+        param.requires_grad_(name.startswith(prefixes))
+    return prefixes
+
+
+def _train_mode(model: torch.nn.Module, prefixes: tuple[str, ...]) -> None:
+    """Training mode, except for frozen parts: their batch norm keeps its statistics."""
+    model.train()
+    if prefixes:
+        for name, module in model.named_modules():
+            if (
+                name
+                and not name.startswith(prefixes)
+                and not any(p.requires_grad for p in module.parameters(recurse=False))
+            ):
+                module.training = False  # this module only: a trained child keeps training
 
 
 def train(cfg: TrainConfig, progress: bool = True) -> dict:
@@ -233,11 +264,19 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
                 f"cannot start a {cfg.backbone}/{cfg.head} run"
             )
         model.load_state_dict(start.state_dict())
+    prefixes = _freeze_all_but(model, cfg.train_only)
     opt = torch.optim.Adam(
         [
-            {"params": model.backbone.parameters(), "lr": cfg.lr * cfg.backbone_lr_scale},
             {
-                "params": [p for n, p in model.named_parameters() if not n.startswith("backbone.")]
+                "params": [p for p in model.backbone.parameters() if p.requires_grad],
+                "lr": cfg.lr * cfg.backbone_lr_scale,
+            },
+            {
+                "params": [
+                    p
+                    for n, p in model.named_parameters()
+                    if not n.startswith("backbone.") and p.requires_grad
+                ]
                 + (list(field_head.parameters()) if field_head is not None else []),
                 "lr": cfg.lr,
             },
@@ -345,7 +384,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             f"{metrics['vfov_median_deg']:.2f} deg (median){' *' if improved else ''}",
             file=sys.stderr,
         )
-        model.train()
+        _train_mode(model, prefixes)
 
     t_start = time.perf_counter()
     seconds_at_start = state["seconds"]
@@ -364,7 +403,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             num_workers=cfg.workers,
             persistent_workers=False,
         )
-        model.train()
+        _train_mode(model, prefixes)
         bar = tqdm(
             total=steps_per_epoch,
             initial=state["seen_in_epoch"] // cfg.batch_size,

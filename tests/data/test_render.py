@@ -79,9 +79,9 @@ FIXTURES = Path(__file__).parents[1] / "fixtures"
 def test_the_generators_still_draw_the_scenes_trained_on(pano_folder, generator):
     """A change to the renderer must not change a generator's scenes: seed for seed, the kinds
     that the manifests of the trained models record (their first 12 scenes, kept as fixtures)."""
-    from photocal.data.render import random_scene, random_scene_2
+    from photocal.data.render import random_scene, random_scene_with_terrain
 
-    draw = {1: random_scene, 2: random_scene_2}[generator]
+    draw = {1: random_scene, 2: random_scene_with_terrain}[generator]
     manifest = FIXTURES / f"rendered_scenes_generator{generator}.json"
     recorded = json.loads(manifest.read_text())["panoramas"]
     assert {r["version"] for r in recorded} == {f"photocal-render-{generator}"}
@@ -94,14 +94,15 @@ def test_the_generators_still_draw_the_scenes_trained_on(pano_folder, generator)
 def test_second_generator_kinds_stand_the_camera_on_lit_ground(pano_folder, kind):
     """The new outdoor kinds: ground faces up under the eye (a one-sided surface seen from
     behind renders black), sky above, and the eye height within the generator's range."""
-    from photocal.data.render import KINDS_2, random_scene_2
+    from photocal.data.render import KINDS_WITH_TERRAIN, random_scene_with_terrain
 
     seed = next(
         s
         for s in range(500)
-        if KINDS_2[int(np.random.default_rng([s, 8]).integers(len(KINDS_2)))] == kind
+        if KINDS_WITH_TERRAIN[int(np.random.default_rng([s, 8]).integers(len(KINDS_WITH_TERRAIN)))]
+        == kind
     )
-    scene, eye, got, sky = random_scene_2(seed, _skies(pano_folder))
+    scene, eye, got, sky = random_scene_with_terrain(seed, _skies(pano_folder))
     assert got == kind and 0.5 <= eye[1] <= 8.0 and sky.startswith("synth-")
     pano = render_panorama(scene, eye, width=64, spp=4)
     below, above = pano[26:], pano[:6]  # latitudes under -56 and over 56 degrees
@@ -109,12 +110,14 @@ def test_second_generator_kinds_stand_the_camera_on_lit_ground(pano_folder, kind
 
 
 def test_second_generator_is_named_and_versioned_apart(pano_folder, tmp_path):
-    from photocal.data.render import KINDS_2
+    from photocal.data.render import KINDS_WITH_TERRAIN
 
     recs = render_scenes(
         tmp_path / "r", pano_folder, n=2, width=32, spp=1, progress=False, generator=2, **SPLIT
     )
     assert [r["scene"] for r in recs] == ["render2-000-00000", "render2-000-00001"]
-    assert all(r["version"] == "photocal-render-2" and r["kind"] in KINDS_2 for r in recs)
+    assert all(
+        r["version"] == "photocal-render-2" and r["kind"] in KINDS_WITH_TERRAIN for r in recs
+    )
     with pytest.raises(ValueError, match="no scene generator 3"):
         render_scenes(tmp_path / "r", pano_folder, n=1, generator=3, progress=False, **SPLIT)

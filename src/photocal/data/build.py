@@ -165,7 +165,7 @@ def _png_bytes(image: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-def _add(tar: tarfile.TarFile, name: str, data: bytes) -> None:
+def _add_member(tar: tarfile.TarFile, name: str, data: bytes) -> None:
     info = tarfile.TarInfo(name)
     info.size = len(data)
     info.mtime = 0
@@ -230,8 +230,8 @@ def _write_shard(
             image, label = _make_crop(panos(rec["file"]), rng, cfg, cameras, stats)
             label.update({"file": rec["file"], "scene": rec["scene"], "crop": k})
             key = f"{n:07d}"
-            _add(tar, key + ".png", _png_bytes(image))
-            _add(tar, key + ".json", json.dumps(label).encode())
+            _add_member(tar, key + ".png", _png_bytes(image))
+            _add_member(tar, key + ".json", json.dumps(label).encode())
     os.replace(tmp, path)
     return len(items)
 

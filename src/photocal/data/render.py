@@ -11,10 +11,10 @@ The panorama is rendered as six 90° cube faces from an eye height of 1.4-1.8 m 
     photocal data render OUT --panoramas PANOS --n 300 [--width 1024 --spp 16 --seed 0]
                          [--generator 2]
 
-A second generator (``--generator 2``, ``random_scene_2``) adds squares, sloped streets and
-hills, people, photographed ground and eye heights of 0.5-8 m; the shipped model (run 16) was
-trained on its scenes. The first stays as it was, so run 10's rendered scenes are redrawn seed for
-seed (both checked against their manifests in ``docs/model``).
+A second generator (``--generator 2``, ``random_scene_with_terrain``) adds squares, sloped
+streets and hills, people, photographed ground and eye heights of 0.5-8 m. Each generator draws
+the same scene from the same seed for good (a test checks recorded seeds), so the scenes a model
+was trained on can be rendered again.
 
 OUT/manifest.json lists the panoramas like ``photocal data fetch`` does (scene ``render-NNNNN``,
 source ``render``, the seed and kind, licence CC0-1.0) so ``photocal data build --extra OUT``
@@ -37,11 +37,11 @@ from ..spherical import cube_to_equirect
 __all__ = [
     "render_panorama",
     "random_scene",
-    "random_scene_2",
+    "random_scene_with_terrain",
     "render_scenes",
     "GENERATORS",
     "KINDS",
-    "KINDS_2",
+    "KINDS_WITH_TERRAIN",
     "FACES",
 ]
 
@@ -384,7 +384,7 @@ def random_scene(
 # and, in every outdoor kind, people of human height (a scale cue for the field of view),
 # photographed ground (patches of the training panoramas' own ground), buildings off the grid,
 # and eye heights from a child's to a first-floor window.
-KINDS_2 = KINDS + ("square", "slope", "hills")
+KINDS_WITH_TERRAIN = KINDS + ("square", "slope", "hills")
 
 
 def _obox(mi, centre, size, bsdf, yaw=0.0) -> dict:
@@ -566,16 +566,16 @@ def _terrain(mi, rng, bsdf: dict, size: float = 800.0, cells: int = 128):
     return mesh, lambda x, z: float(height(x, z))
 
 
-def random_scene_2(
+def random_scene_with_terrain(
     seed: int, skies: list[Path]
 ) -> tuple[dict, tuple[float, float, float], str, str]:
-    """The second generator (``photocal-render-2``): ``KINDS_2``; as ``random_scene``."""
+    """The second generator (``photocal-render-2``): ``KINDS_WITH_TERRAIN``; as ``random_scene``."""
     from ..panorama import read_image_file
     from ..rendering import mitsuba
 
     mi = mitsuba("rendering training scenes")
     rng = np.random.default_rng([seed, 8])
-    kind = KINDS_2[int(rng.integers(len(KINDS_2)))]
+    kind = KINDS_WITH_TERRAIN[int(rng.integers(len(KINDS_WITH_TERRAIN)))]
     # Eye heights: mostly standing, a quarter from 0.5 m (a child, a low tripod) to 8 m (a
     # window, a wall); interiors stay under their ceilings (the first generator's rule).
     eye_h = float(rng.uniform(1.4, 1.8) if rng.random() < 0.75 else rng.uniform(0.5, 8.0))
@@ -703,7 +703,7 @@ def random_scene_2(
     return scene, (0.0, eye_h, 0.0), kind, sky_path.name
 
 
-GENERATORS = {1: random_scene, 2: random_scene_2}
+GENERATORS = {1: random_scene, 2: random_scene_with_terrain}
 
 
 def render_scenes(
@@ -721,9 +721,8 @@ def render_scenes(
 ) -> list[dict]:
     """Render (or finish rendering) ``n`` panoramas; returns the manifest records.
 
-    ``generator`` picks the scene generator (``GENERATORS``; 2 draws the shipped model's
-    rendered scenes, 1 run 10's, seed for seed); its panoramas are named ``render-`` (1) or
-    ``render2-``.
+    ``generator`` picks the scene generator (``GENERATORS``; each redraws its scenes seed for
+    seed); its panoramas are named ``render-`` (1) or ``render2-``.
 
     The skies come from the training split of ``panoramas`` as ``photocal data build`` with the
     same ``val_scenes``, ``test_scenes`` and seed (``split_seed``) assigns it.

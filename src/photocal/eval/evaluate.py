@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from ..camera import horizon_endpoints, vfov_to_focal
-from ..metrics import angle_errors, recall_auc, summarise_errors
+from ..metrics import angle_errors, number_or_dash, recall_auc, summarise_errors
 from .labels import load_labels
 from .methods import Method
 
@@ -154,16 +154,12 @@ def score(
     return summary
 
 
-def _f(v, digits=2) -> str:
-    return "–" if v is None else f"{v:.{digits}f}"
-
-
 def _scene_cell(result: dict) -> str:
     """Medians of one method on one scene, with its failure count where it has any."""
     n, failed = result["n"], result["failures"]
     if failed == n:
         return f"all {n} failed"
-    cell = " / ".join(_f(result[k]["median"], 1) for k in PARAMS)
+    cell = " / ".join(number_or_dash(result[k]["median"], 1) for k in PARAMS)
     return cell + (f" ({failed} failed)" if failed else "")
 
 
@@ -189,8 +185,10 @@ def report_markdown(summary: dict, folder: str) -> str:
         for key in PARAMS:
             r = s[key]
             lines.append(
-                f"| {m} | {key} | {r['n']} | {r['failures']} | {_f(r['mean'])} | "
-                f"{_f(r['median'])} | " + " | ".join(_f(a, 1) for a in r["auc"]) + " |"
+                f"| {m} | {key} | {r['n']} | {r['failures']} | {number_or_dash(r['mean'])} | "
+                f"{number_or_dash(r['median'])} | "
+                + " | ".join(number_or_dash(a, 1) for a in r["auc"])
+                + " |"
             )
     lines += [
         "",
@@ -200,8 +198,9 @@ def report_markdown(summary: dict, folder: str) -> str:
     for m, s in summary["methods"].items():
         h = s["horizon"]
         lines.append(
-            f"| {m} | {_f(h['mean'], 3)} | {_f(h['median'], 3)} | {_f(h['auc'][0], 1)}"
-            f" | {h['failures']} | {_f(s['seconds_per_image'], 3)} |"
+            f"| {m} | {number_or_dash(h['mean'], 3)} | {number_or_dash(h['median'], 3)} | "
+            f"{number_or_dash(h['auc'][0], 1)}"
+            f" | {h['failures']} | {number_or_dash(s['seconds_per_image'], 3)} |"
         )
     if all("perceptual" in s for s in summary["methods"].values()):
         lines += [
@@ -216,8 +215,8 @@ def report_markdown(summary: dict, folder: str) -> str:
         for m, s in summary["methods"].items():
             p = s["perceptual"]
             lines.append(
-                f"| {m} | {_f(p['median'], 1)} | {_f(p['mean'], 1)} | "
-                f"{_f(p['q75'], 1)} | {_f(p['share_above_50'], 1)} |"
+                f"| {m} | {number_or_dash(p['median'], 1)} | {number_or_dash(p['mean'], 1)} | "
+                f"{number_or_dash(p['q75'], 1)} | {number_or_dash(p['share_above_50'], 1)} |"
             )
     if summary.get("scenes"):
         methods = list(summary["methods"])
