@@ -2,7 +2,7 @@
 
 Layers, each importing only itself and those before it: core (geometry, image I/O, the model,
 the line refinement, the calibrator, shared backends) <- data and training <- evaluation <- apps
-<- study <- command line (``photocal.cli``, ``calibrate_cli`` and each package's ``cli``).
+<- study <- the command line (the ``photocal.cli`` package).
 """
 
 import ast
@@ -16,7 +16,7 @@ LAYERS = ("core", "data", "eval", "apps", "study", "cli")
 
 def layer(module: str) -> str:
     parts = module.split(".")[1:] or [""]
-    if module in ("photocal.cli", "photocal.calibrate_cli") or parts[-1] == "cli":
+    if parts[0] == "cli":
         return "cli"
     if parts[0] in ("data", "train"):
         return "data"
@@ -38,7 +38,7 @@ def _imports():
 
 def test_the_layer_rule_itself():
     assert layer("photocal.camera") == "core" and layer("photocal.train") == "data"
-    assert layer("photocal.apps.insert") == "apps" and layer("photocal.apps.cli") == "cli"
+    assert layer("photocal.apps.insert") == "apps" and layer("photocal.cli.apps") == "cli"
     assert len(list(_imports())) > 50
 
 

@@ -267,3 +267,31 @@ def test_train_only_one_head_leaves_the_rest_bit_identical(tiny_dataset, tmp_pat
             ),
             progress=False,
         )
+
+
+def test_distillation_keeps_the_named_heads_near_the_start(tiny_dataset, tmp_path):
+    """Learning without forgetting: with the start as its teacher, the model's slope head moves
+    less from the start's than without; the loss is zero where model and teacher agree."""
+    import torch
+
+    from photocal.model import load_checkpoint
+    from photocal.train import distill_loss
+
+    first = tmp_path / "a"
+    base = ["pretrained=false", "input_size=64", "batch_size=4", "workers=0", "epochs=1"]
+    train(resolve_config(base, data=str(tiny_dataset), out=str(first)), progress=False)
+    init = first / "best.safetensors"
+    start = load_checkpoint(init)[0]
+    images = torch.rand(3, 3, 64, 64)
+    with torch.no_grad():
+        assert abs(distill_loss(start(images), start, images, "psi,rho").item()) < 1e-6
+    moved = {}
+    for w in (0, 50):
+        args = base + [f"init={init}", "lr=0.01", f"distill_weight={w}", "distill_heads=psi"]
+        train(resolve_config(args, data=str(tiny_dataset), out=str(tmp_path / f"w{w}")), False)
+        model = load_checkpoint(tmp_path / f"w{w}" / "best.safetensors")[0]
+        with torch.no_grad():
+            moved[w] = distill_loss(model(images), start, images, "psi").item()
+    assert moved[50] < moved[0]
+    with pytest.raises(ValueError, match="needs init"):
+        resolve_config(base + ["distill_weight=1"], data=str(tiny_dataset))

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch.nn import functional as F
 
 from .bins import default_bins
 from .decode import decode_distributions
@@ -73,11 +74,24 @@ class TrainConfig:
     # comma-separated parameter-name prefixes to train (e.g. "heads.vfov"); the rest stays as
     # ``init`` left it, batch-norm statistics included; empty = train everything
     train_only: str = ""
+    # > 0: keep the heads named in distill_heads close to what the ``init`` checkpoint says on
+    # each training crop (learning without forgetting): this weight times the KL divergence
+    # from its distributions to the model's, beside the loss on the labels
+    distill_weight: float = 0.0
+    distill_heads: str = "psi,rho"
 
     def __post_init__(self):
         check_architecture(self.backbone, self.head)
         if not 0.0 <= self.zoom <= 1.0:
             raise ValueError(f"zoom is a share of the training crops, 0 to 1; got {self.zoom}")
+        if self.distill_weight < 0 or (self.distill_weight > 0 and not self.init):
+            raise ValueError(
+                "distill_weight must be >= 0, and > 0 needs init= (the checkpoint to stay "
+                f"close to); got {self.distill_weight}"
+            )
+        bad = [h for h in self.distill_heads.split(",") if h.strip() not in HEADS]
+        if bad:
+            raise ValueError(f"distill_heads: unknown head {bad[0]!r} (heads: {', '.join(HEADS)})")
         if self.field_weight < 0 or (self.field_weight > 0 and self.head != "spatial"):
             raise ValueError(
                 "field_weight must be >= 0, and > 0 needs head=spatial (its cells "
@@ -192,6 +206,19 @@ def evaluate_split(model: CalibrationNet, loader, bins) -> dict:
     return validation_metrics(*split_errors(model, loader, bins))
 
 
+def distill_loss(logits: dict, teacher: torch.nn.Module, images, heads: str) -> torch.Tensor:
+    """Sum over ``heads`` (comma-separated) of KL(teacher || model) on the same images,
+    averaged over the batch; the teacher sees them without gradients."""
+    with torch.no_grad():
+        target = teacher(images)
+    return sum(
+        F.kl_div(
+            F.log_softmax(logits[h], -1), F.softmax(target[h].float(), -1), reduction="batchmean"
+        )
+        for h in (h.strip() for h in heads.split(","))
+    )
+
+
 def _freeze_all_but(model: torch.nn.Module, train_only: str) -> tuple[str, ...]:
     """Freeze every parameter not under one of ``train_only``'s comma-separated prefixes;
     returns the prefixes (empty: nothing frozen). A prefix that names nothing is an error."""
@@ -264,6 +291,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
                 f"cannot start a {cfg.backbone}/{cfg.head} run"
             )
         model.load_state_dict(start.state_dict())
+    teacher = start if cfg.init and cfg.distill_weight > 0 else None  # stays in eval mode
     prefixes = _freeze_all_but(model, cfg.train_only)
     opt = torch.optim.Adam(
         [
@@ -423,6 +451,11 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             loss, parts = kl_loss(
                 logits, encode_targets(labels, bins, cfg.label_smoothing), weights
             )
+            if teacher is not None:
+                d_loss = distill_loss(logits, teacher, images, cfg.distill_heads)
+                loss = loss + cfg.distill_weight * d_loss
+                d_now = d_loss.item()
+                state["distill_loss"] = 0.98 * state.get("distill_loss", d_now) + 0.02 * d_now
             if field_head is not None:
                 f_loss = field_loss(field_head(features), labels)
                 loss = loss + cfg.field_weight * f_loss

@@ -7,8 +7,9 @@ import sys
 from pathlib import Path
 
 from ..extras import needs
+from .common import Parser, size
 
-__all__ = ["add_study_parser"]
+__all__ = ["register"]
 
 
 def _read_manifest(pairs: str) -> list[dict]:
@@ -21,7 +22,7 @@ def _read_manifest(pairs: str) -> list[dict]:
 
 
 def _cmd_pairs(args) -> int:
-    from .pairs import PairConfig, make_pairs
+    from ..study.pairs import PairConfig, make_pairs
 
     cfg = PairConfig(
         n=args.n,
@@ -44,7 +45,7 @@ def _cmd_pairs(args) -> int:
 def _cmd_serve(args) -> int:
     import uvicorn
 
-    from .app import create_app
+    from ..study.app import create_app
 
     app = create_app(args.pairs, args.db, args.admin_token)
     print(f"study on http://{args.host}:{args.port}/ (admin: /admin?token=...)", file=sys.stderr)
@@ -53,7 +54,7 @@ def _cmd_serve(args) -> int:
 
 
 def _cmd_analyse(args) -> int:
-    from .analysis import pair_records, write_analysis
+    from ..study.analysis import pair_records, write_analysis
 
     records = pair_records(args.db, _read_manifest(args.pairs))
     written = write_analysis(records, args.out)
@@ -65,16 +66,16 @@ def _cmd_analyse(args) -> int:
     return 0
 
 
-def add_study_parser(sub, parser_class, size_type) -> None:
+def register(sub) -> None:
     s = sub.add_parser("study", help="the human perception study (pairs, web app, analysis)")
-    ssub = s.add_subparsers(dest="study_command", required=True, parser_class=parser_class)
+    ssub = s.add_subparsers(dest="study_command", required=True, parser_class=Parser)
 
     p = ssub.add_parser("pairs", help="render truth/distorted image pairs from a labelled folder")
     p.add_argument("folder", help="labelled folder (images + labels.json)")
     p.add_argument("--out", required=True)
     p.add_argument("--n", type=int, default=200, help="number of pairs (200)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--size", type=size_type, default=(480, 360), help="WIDTHxHEIGHT (480x360)")
+    p.add_argument("--size", type=size, default=(480, 360), help="WIDTHxHEIGHT (480x360)")
     p.add_argument("--spp", type=int, default=24, help="samples per pixel (24)")
     p.add_argument("--objects-per-image", type=int, default=2)
     p.add_argument(

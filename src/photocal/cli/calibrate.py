@@ -15,12 +15,12 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-__all__ = ["add_calibrate_parser", "expand_inputs"]
+__all__ = ["register", "expand_inputs", "overlay_paths"]
 
 
 def expand_inputs(paths: list[str]) -> tuple[list[Path], list[tuple[str, str]]]:
     """Files, folders (searched recursively for images) and globs -> (images, errors)."""
-    from .imageio import IMAGE_SUFFIXES
+    from ..imageio import IMAGE_SUFFIXES
 
     files, errors = [], []
     for raw in paths:
@@ -47,7 +47,7 @@ def expand_inputs(paths: list[str]) -> tuple[list[Path], list[tuple[str, str]]]:
 
 
 def _table_row(d: dict) -> str:
-    from .metrics import number_or_dash
+    from ..metrics import number_or_dash
 
     def _num(v, digits=1):
         return number_or_dash(v, digits, "-")
@@ -63,7 +63,7 @@ def _table_row(d: dict) -> str:
 
 def _check_arguments(args) -> None:
     """Usage errors (``ValueError``, exit status 2) before any work or model load."""
-    from .camera import check_given
+    from ..camera import check_given
 
     if args.threads < 0:
         raise ValueError(f"--threads {args.threads} is impossible: give 0 (all) or more")
@@ -116,7 +116,7 @@ def _cmd_calibrate(args) -> int:
     paths = list(args.paths)
     example = None
     if args.example:
-        from .calibrator import example_photo_path
+        from ..calibrator import example_photo_path
 
         example = example_photo_path()
         paths.insert(0, str(example))
@@ -129,8 +129,8 @@ def _cmd_calibrate(args) -> int:
     import torch
     from tqdm import tqdm
 
-    from .calibrator import Calibrator
-    from .overlay import write_overlay
+    from ..calibrator import Calibrator
+    from ..overlay import write_overlay
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -252,7 +252,7 @@ def _finished_paths(path: Path) -> set[str]:
     return done
 
 
-def add_calibrate_parser(sub) -> None:
+def register(sub) -> None:
     c = sub.add_parser(
         "calibrate",
         help="estimate field of view, pitch, roll and horizon",

@@ -7,8 +7,9 @@ import math
 import sys
 
 from ..extras import needs
+from .common import Parser
 
-__all__ = ["add_app_parsers"]
+__all__ = ["register"]
 
 
 def _point(text: str) -> tuple[float, float]:
@@ -20,10 +21,10 @@ def _point(text: str) -> tuple[float, float]:
 
 
 def _cmd_insert(args) -> int:
+    from ..apps.insert import insert_object
+    from ..apps.meshes import load_mesh
     from ..camera import Camera
     from ..imageio import read_rgb, write_image
-    from .insert import insert_object
-    from .meshes import load_mesh
 
     angles = (args.vfov_deg, args.pitch_deg, args.roll_deg)
     if any(a is not None for a in angles) and any(a is None for a in angles):
@@ -82,7 +83,7 @@ def _cmd_insert(args) -> int:
 
 
 def _cmd_meshes_fetch(args) -> int:
-    from .meshes import fetch_meshes
+    from ..apps.meshes import fetch_meshes
 
     dest = fetch_meshes(args.dir, cache=args.cache, progress=not args.quiet)
     print(f"meshes in {dest}", file=sys.stderr)
@@ -90,7 +91,7 @@ def _cmd_meshes_fetch(args) -> int:
 
 
 def _cmd_meshes_list(args) -> int:
-    from .meshes import FETCHED, PRIMITIVES, mesh_dir
+    from ..apps.meshes import FETCHED, PRIMITIVES, mesh_dir
 
     for name, height in PRIMITIVES.items():
         print(f"{name:<10} built in, {height} m")
@@ -100,7 +101,7 @@ def _cmd_meshes_list(args) -> int:
     return 0
 
 
-def add_app_parsers(sub, parser_class) -> None:
+def register(sub) -> None:
     i = sub.add_parser("insert", help="insert a 3D object into a photo (physically based)")
     i.add_argument("image")
     i.add_argument(
@@ -137,7 +138,7 @@ def add_app_parsers(sub, parser_class) -> None:
     needs(i, "render")
 
     m = sub.add_parser("meshes", help="the objects photocal insert knows")
-    msub = m.add_subparsers(dest="meshes_command", required=True, parser_class=parser_class)
+    msub = m.add_subparsers(dest="meshes_command", required=True, parser_class=Parser)
     f = msub.add_parser("fetch", help="fetch the scanned meshes from Debian's libcgal-demo")
     f.add_argument(
         "dir",

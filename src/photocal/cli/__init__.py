@@ -1,0 +1,58 @@
+"""The ``photocal`` command line.
+
+Exit status: 0 success, 1 some input failed, 2 usage error. Errors are one line on stderr.
+Each module of this package registers its subcommands the same way, ``register(sub)``; a
+subcommand that needs an optional side declares it (``photocal.extras.needs``) and is checked
+before it does any work.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ..extras import check_needs
+from . import apps, calibrate, data, evaluate, model, study, train
+from .common import Parser, UsageError
+
+__all__ = ["main", "build_parser"]
+
+# In the order ``photocal --help`` lists them.
+COMMANDS = (calibrate, evaluate, apps, study, data, model, train)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = Parser(prog="photocal", description="Single-image camera calibration.")
+    p.add_argument("--version", action="version", version=_version())
+    sub = p.add_subparsers(dest="command", parser_class=Parser, required=True)
+    for module in COMMANDS:
+        module.register(sub)
+    return p
+
+
+def _version() -> str:
+    from .. import __version__
+
+    return f"photocal {__version__}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        check_needs(args)
+        return int(args.func(args) or 0)
+    except UsageError as exc:
+        print(f"photocal: error: {exc}", file=sys.stderr)
+        return 2
+    except (ValueError, RuntimeError, OSError) as exc:
+        print(f"photocal: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("photocal: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

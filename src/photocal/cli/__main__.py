@@ -1,0 +1,7 @@
+"""``python -m photocal.cli``."""
+
+import sys
+
+from . import main
+
+sys.exit(main())

@@ -1,0 +1,72 @@
+"""``photocal model info | fit-uncertainty``."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from ..extras import require
+from .common import Parser
+
+__all__ = ["register"]
+
+
+def _cmd_model_info(args) -> int:
+    import json
+
+    from ..calibrator import default_model_path
+    from ..model import read_checkpoint_info
+
+    path = Path(args.model) if args.model else default_model_path()
+    if not path.exists():
+        raise ValueError(f"{path}: no such checkpoint")
+    print(json.dumps(read_checkpoint_info(path), indent=1))
+    return 0
+
+
+def _cmd_model_fit_uncertainty(args) -> int:
+    import json
+
+    from ..calibrator import Calibrator, default_model_path
+    from ..eval.labels import load_labels
+    from ..eval.uncertainty import fit_uncertainty
+    from ..model import update_checkpoint_info
+
+    src = Path(args.model) if args.model else default_model_path()
+    load_labels(args.fit)  # a bad folder fails before the model loads
+    if args.steep:
+        require("data", "reading the --steep panoramas")
+    calib = Calibrator.load(src)
+    fitted = fit_uncertainty(calib, Path(args.fit), args.steep or [], progress=not args.quiet)
+    keys = ("uncertainty_scale", "uncertainty_floor_deg", "low_confidence_pitch_std_deg")
+    update_checkpoint_info(src, args.out, {k: fitted[k] for k in keys if k in fitted})
+    print(json.dumps(fitted, indent=1))
+    print(f"uncertainty calibration written into {args.out}", file=sys.stderr)
+    return 0
+
+
+def register(sub) -> None:
+    mo = sub.add_parser("model", help="inspect a checkpoint or calibrate its uncertainties")
+    msub = mo.add_subparsers(dest="model_command", parser_class=Parser, required=True)
+    mi = msub.add_parser("info", help="print a checkpoint's metadata (training, metrics, sigmas)")
+    mi.add_argument("model", nargs="?", help="a .safetensors checkpoint (default: the shipped one)")
+    mi.set_defaults(func=_cmd_model_info)
+    mf = msub.add_parser(
+        "fit-uncertainty",
+        help="fit the sigma scales, floors and low-confidence threshold on validation images",
+        description="Fit the factors that make +-1 sigma hold the truth for 68 %% of images "
+        "(network scales, per-model floors of the line fusion, and with --steep the low-"
+        "confidence pitch threshold) on a labelled validation folder, and write a checkpoint "
+        "carrying them.",
+    )
+    mf.add_argument("--fit", required=True, help="labelled validation folder (data export)")
+    mf.add_argument("--model", help="checkpoint to calibrate (default: the shipped one)")
+    mf.add_argument("-o", "--out", required=True, help="the calibrated checkpoint to write")
+    mf.add_argument(
+        "--steep",
+        action="append",
+        metavar="PANORAMA",
+        help="a validation panorama for the low-confidence threshold (repeatable)",
+    )
+    mf.add_argument("-q", "--quiet", action="store_true")
+    mf.set_defaults(func=_cmd_model_fit_uncertainty)
