@@ -247,13 +247,9 @@ def _train_mode(model: torch.nn.Module, prefixes: tuple[str, ...]) -> None:
                 module.training = False  # this module only: a trained child keeps training
 
 
-def train(cfg: TrainConfig, progress: bool = True) -> dict:
-    """Train (or resume) a run; returns the best validation metrics."""
-    from torch.utils.data import DataLoader
-    from tqdm import tqdm
-
-    from .data.dataset import ShardStream, collate, encode_targets
-
+def _run_folders(cfg: TrainConfig) -> tuple[Path, Path]:
+    """The dataset and run folders, checked; the run's config written (a run folder holding
+    another architecture or dataset is refused)."""
     if not cfg.data or not cfg.out:
         raise ValueError("training needs a dataset folder (--data) and a run folder (--out)")
     data, out = Path(cfg.data), Path(cfg.out)
@@ -274,42 +270,94 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
                 "choose a new --out folder"
             )
     cfg_path.write_text(json.dumps(asdict(cfg), indent=1) + "\n")
+    return data, out
+
+
+def _starting_model(cfg: TrainConfig):
+    """The model to train (ImageNet, random or ``init``'s weights) and, with distillation, its
+    teacher (``init``'s model, in eval mode)."""
+    model = CalibrationNet(cfg.backbone, pretrained=cfg.pretrained and not cfg.init, head=cfg.head)
+    if not cfg.init:
+        return model, None
+    start = load_checkpoint(cfg.init)[0]
+    if start.head_type != cfg.head or start.backbone_name != cfg.backbone:
+        raise ValueError(
+            f"{cfg.init}: a {start.backbone_name}/{start.head_type} checkpoint "
+            f"cannot start a {cfg.backbone}/{cfg.head} run"
+        )
+    model.load_state_dict(start.state_dict())
+    return model, start if cfg.distill_weight > 0 else None
+
+
+def _optimizer(model, field_head, cfg: TrainConfig) -> torch.optim.Optimizer:
+    """Adam over the trainable parameters, the backbone's at ``backbone_lr_scale`` times lr."""
+    head_params = [
+        p for n, p in model.named_parameters() if not n.startswith("backbone.") and p.requires_grad
+    ]
+    if field_head is not None:
+        head_params += list(field_head.parameters())
+    return torch.optim.Adam(
+        [
+            {
+                "params": [p for p in model.backbone.parameters() if p.requires_grad],
+                "lr": cfg.lr * cfg.backbone_lr_scale,
+            },
+            {"params": head_params, "lr": cfg.lr},
+        ]
+    )
+
+
+def _step_loss(model, field_head, teacher, images, labels, bins, cfg: TrainConfig, state: dict):
+    """One batch's training loss: the KL to the labels' distributions (perceptually weighted if
+    asked), plus distillation and the perspective field where configured; their running means
+    go into ``state``."""
+    from .data.dataset import encode_targets
+
+    features = model.feature_map(images)
+    logits = model.heads_from(features)
+    weights = (
+        perceptual_weights(logits, labels, bins, cfg.perceptual_weight)
+        if cfg.perceptual_weight > 0
+        else None
+    )
+    loss, _ = kl_loss(logits, encode_targets(labels, bins, cfg.label_smoothing), weights)
+    extras = []
+    if teacher is not None:
+        extras.append(
+            (
+                "distill_loss",
+                cfg.distill_weight,
+                distill_loss(logits, teacher, images, cfg.distill_heads),
+            )
+        )
+    if field_head is not None:
+        extras.append(("field_loss", cfg.field_weight, field_loss(field_head(features), labels)))
+    for key, weight, extra in extras:
+        loss = loss + weight * extra
+        now = extra.item()
+        state[key] = 0.98 * state.get(key, now) + 0.02 * now
+    return loss
+
+
+def train(cfg: TrainConfig, progress: bool = True) -> dict:
+    """Train (or resume) a run; returns the best validation metrics."""
+    from torch.utils.data import DataLoader
+    from tqdm import tqdm
+
+    from .data.dataset import ShardStream, collate
+
+    data, out = _run_folders(cfg)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
 
     bins = default_bins()
     pre = Preprocess(input_size=cfg.input_size, effective_height=cfg.effective_height)
-    model = CalibrationNet(cfg.backbone, pretrained=cfg.pretrained and not cfg.init, head=cfg.head)
+    model, teacher = _starting_model(cfg)
     # the field's 1x1 convolution is a training aid: kept in last.pt, not in best.safetensors
     field_head = make_field_head() if cfg.field_weight > 0 else None
-    if cfg.init:
-        start, start_bins, _, _ = load_checkpoint(cfg.init)
-        if start.head_type != cfg.head or start.backbone_name != cfg.backbone:
-            raise ValueError(
-                f"{cfg.init}: a {start.backbone_name}/{start.head_type} checkpoint "
-                f"cannot start a {cfg.backbone}/{cfg.head} run"
-            )
-        model.load_state_dict(start.state_dict())
-    teacher = start if cfg.init and cfg.distill_weight > 0 else None  # stays in eval mode
     prefixes = _freeze_all_but(model, cfg.train_only)
-    opt = torch.optim.Adam(
-        [
-            {
-                "params": [p for p in model.backbone.parameters() if p.requires_grad],
-                "lr": cfg.lr * cfg.backbone_lr_scale,
-            },
-            {
-                "params": [
-                    p
-                    for n, p in model.named_parameters()
-                    if not n.startswith("backbone.") and p.requires_grad
-                ]
-                + (list(field_head.parameters()) if field_head is not None else []),
-                "lr": cfg.lr,
-            },
-        ]
-    )
+    opt = _optimizer(model, field_head, cfg)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(cfg.lr_decay))
     ema = None
     if cfg.ema_decay > 0:
@@ -441,26 +489,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             file=sys.stderr,
         )
         for images, labels in loader:
-            features = model.feature_map(images)
-            logits = model.heads_from(features)
-            weights = (
-                perceptual_weights(logits, labels, bins, cfg.perceptual_weight)
-                if cfg.perceptual_weight > 0
-                else None
-            )
-            loss, parts = kl_loss(
-                logits, encode_targets(labels, bins, cfg.label_smoothing), weights
-            )
-            if teacher is not None:
-                d_loss = distill_loss(logits, teacher, images, cfg.distill_heads)
-                loss = loss + cfg.distill_weight * d_loss
-                d_now = d_loss.item()
-                state["distill_loss"] = 0.98 * state.get("distill_loss", d_now) + 0.02 * d_now
-            if field_head is not None:
-                f_loss = field_loss(field_head(features), labels)
-                loss = loss + cfg.field_weight * f_loss
-                f_now = f_loss.item()
-                state["field_loss"] = 0.98 * state.get("field_loss", f_now) + 0.02 * f_now
+            loss = _step_loss(model, field_head, teacher, images, labels, bins, cfg, state)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
