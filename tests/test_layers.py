@@ -2,7 +2,8 @@
 
 Layers, each importing only itself and those before it: core (geometry, image I/O, the model,
 the line refinement, the calibrator, shared backends) <- data and training <- evaluation <- apps
-<- study <- the command line (the ``photocal.cli`` package).
+<- study <- the command line (the ``photocal.cli`` package). The package itself
+(``photocal/__init__.py``) is the facade of the public names and may name any layer.
 """
 
 import ast
@@ -47,6 +48,8 @@ def test_imports_keep_the_layers(rule):
     bad = []
     for module, target, names in _imports():
         if rule == "one way":
+            if module == "photocal":  # the package's facade re-exports public names, lazily
+                continue
             for name in names:  # "from . import x" imports the module photocal.x
                 full = f"{target}.{name}" if target == "photocal" else target
                 if LAYERS.index(layer(full)) > LAYERS.index(layer(module)):

@@ -105,6 +105,7 @@ def _workspace(folder: Path) -> None:
     (folder / "photos" / "trip").mkdir(parents=True)
     for name in ("canon-6d.jpg", "olympus-sp720uz.jpg"):
         shutil.copy(ROOT / "tests" / "fixtures" / name, folder / "photos" / "trip" / name)
+    shutil.copy(example_photo_path(), folder / "photos" / "beach.jpg")
     (folder / "shots" / "day").mkdir(parents=True)
     pillow_heif.register_heif_opener()
     Image.open(example_photo_path()).save(folder / "shots" / "day" / "a.heic")
@@ -168,9 +169,10 @@ def workspace(tmp_path_factory, download_cache):
 MADE = {
     1: ["cams.jsonl", "out/a.heic.jpg"],
     2: ["report/report.md"],
-    3: ["out.png", "meshes/bunny.off"],
-    4: ["pairs/manifest.jsonl", "analysis"],
-    5: ["crop.png", "runs/mine/best.safetensors", "runs/shipped/best.safetensors"],
+    3: ["catalog.sqlite", "similar.jpg"],
+    4: ["out.png", "meshes/bunny.off"],
+    5: ["pairs/manifest.jsonl", "analysis"],
+    6: ["crop.png", "runs/mine/best.safetensors", "runs/shipped/best.safetensors"],
 }
 
 
@@ -196,6 +198,6 @@ def test_every_readme_command_runs(workspace, block):
             assert json.loads(out.stdout)["sensitivity"] == 93.68
         if "--json > cams.jsonl" in cmd:
             rows = [json.loads(x) for x in (workspace / "cams.jsonl").read_text().splitlines()]
-            assert len(rows) == 2 and all("vfov_deg" in r for r in rows)
+            assert len(rows) == 3 and all("vfov_deg" in r for r in rows)
     for made in MADE[block]:
         assert (workspace / made).exists(), made

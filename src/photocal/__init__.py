@@ -11,6 +11,7 @@ from .camera import Camera, focal_to_vfov, vfov_to_focal
 __all__ = [
     "Calibrator",
     "CameraEstimate",
+    "Catalog",
     "Camera",
     "focal_to_vfov",
     "vfov_to_focal",
@@ -24,4 +25,8 @@ def __getattr__(name: str):
         from . import calibrator
 
         return getattr(calibrator, name)
+    if name == "Catalog":
+        from .apps.catalog import Catalog
+
+        return Catalog
     raise AttributeError(f"module 'photocal' has no attribute {name!r}")

@@ -19,6 +19,7 @@ __all__ = [
     "image_size",
     "MAX_PIXELS",
     "IMAGE_SUFFIXES",
+    "find_images",
 ]
 
 MAX_PIXELS = 400_000_000
@@ -47,6 +48,15 @@ def _register_heif() -> None:
         except ImportError:  # optional: HEIC then fails with a clear message
             pass
         _heif_registered = True
+
+
+def find_images(folder: str | Path) -> list[Path]:
+    """The image files under ``folder``, recursively (by suffix; hidden files left out), sorted."""
+    return sorted(
+        q
+        for q in Path(folder).rglob("*")
+        if q.is_file() and q.suffix.lower() in IMAGE_SUFFIXES and not q.name.startswith(".")
+    )
 
 
 def check_image_file(path: Path) -> None:

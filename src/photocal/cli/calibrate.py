@@ -20,17 +20,13 @@ __all__ = ["register", "expand_inputs", "overlay_paths"]
 
 def expand_inputs(paths: list[str]) -> tuple[list[Path], list[tuple[str, str]]]:
     """Files, folders (searched recursively for images) and globs -> (images, errors)."""
-    from ..imageio import IMAGE_SUFFIXES
+    from ..imageio import find_images
 
     files, errors = [], []
     for raw in paths:
         p = Path(raw)
         if p.is_dir():
-            found = sorted(
-                q
-                for q in p.rglob("*")
-                if q.is_file() and q.suffix.lower() in IMAGE_SUFFIXES and not q.name.startswith(".")
-            )
+            found = find_images(p)
             if not found:
                 errors.append((raw, f"{raw}: no images found in this folder"))
             files += found
