@@ -19,6 +19,9 @@ pytestmark = pytest.mark.install
 SUBCOMMANDS = [
     [],
     ["calibrate"],
+    ["index"],
+    ["search"],
+    ["transfer"],
     ["evaluate"],
     ["perceptual"],
     ["insert"],
@@ -35,6 +38,9 @@ SUBCOMMANDS = [
     ["data", "build"],
     ["data", "render"],
     ["data", "export"],
+    ["model"],
+    ["model", "info"],
+    ["model", "fit-uncertainty"],
     ["train"],
 ]
 

@@ -7,7 +7,7 @@ import math
 import sys
 
 from ..extras import needs
-from .common import Parser
+from .common import Parser, UsageError
 
 __all__ = ["register"]
 
@@ -82,6 +82,83 @@ def _cmd_insert(args) -> int:
     return 0
 
 
+def _box(text: str) -> tuple[int, int, int, int]:
+    try:
+        x0, y0, x1, y1 = (int(round(float(v))) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X0,Y0,X1,Y1 in pixels, got {text!r}") from None
+    return x0, y0, x1, y1
+
+
+def _calibrated(calib, path):
+    est = calib.calibrate(path)
+    if est.camera is None:
+        raise ValueError(
+            f"{path}: the calibrator cannot tell the pitch ({'; '.join(est.warnings)})"
+        )
+    print(
+        f"{path}: vfov {est.vfov_deg:.1f}, pitch {est.pitch_deg:.1f}, roll {est.roll_deg:.1f} deg",
+        file=sys.stderr,
+    )
+    return est.camera
+
+
+def _cmd_transfer(args) -> int:
+    import numpy as np
+
+    from ..apps.transfer import mask_from_box, mismatch, transfer_object
+    from ..calibrator import Calibrator
+    from ..imageio import read_rgb, write_image
+
+    if args.camera_height is not None and (
+        args.source_camera_height is not None or args.target_camera_height is not None
+    ):
+        raise UsageError("give --camera-height, or --source/--target-camera-height, not both")
+    for name in ("camera_height", "source_camera_height", "target_camera_height"):
+        v = getattr(args, name)
+        if v is not None and not v > 0:
+            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {v:g}")
+    source, target = read_rgb(args.source), read_rgb(args.to)
+    if args.mask:
+        mask = read_rgb(args.mask)[..., 0].astype(np.float32) / 255.0
+        if mask.shape != source.shape[:2]:
+            raise ValueError(
+                f"{args.mask}: the mask is {mask.shape[1]}x{mask.shape[0]}, the source "
+                f"{source.shape[1]}x{source.shape[0]}"
+            )
+    else:
+        mask = mask_from_box(source, args.box)
+    calib = Calibrator.load(args.model)
+    src_cam, dst_cam = _calibrated(calib, args.source), _calibrated(calib, args.to)
+    noticed = mismatch(src_cam, dst_cam)
+    if noticed > 50 and not args.force:
+        raise ValueError(
+            f"the two photos' cameras differ so much that {noticed:.0f} % of people would notice "
+            "the pasted object's perspective: find a better target with 'photocal search --like "
+            f"{args.source}', or --force"
+        )
+    default = args.camera_height if args.camera_height is not None else 1.6
+    res = transfer_object(
+        source,
+        src_cam,
+        mask,
+        target,
+        dst_cam,
+        at=args.at,
+        source_camera_height=args.source_camera_height or default,
+        target_camera_height=args.target_camera_height or default,
+        blend=args.blend,
+    )
+    write_image(args.output, res.image)
+    print(
+        f"{args.output}: object {res.height_m:.2f} m tall, {res.height_px:.0f} px at "
+        f"({res.contact_px[0]:.0f}, {res.contact_px[1]:.0f}), {res.distance_m:.1f} m away "
+        f"(perspective mismatch {noticed:.0f} %)",
+        file=sys.stderr,
+    )
+    return 0
+
+
 def _cmd_meshes_fetch(args) -> int:
     from ..apps.meshes import fetch_meshes
 
@@ -136,6 +213,29 @@ def register(sub) -> None:
     i.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     i.set_defaults(func=_cmd_insert)
     needs(i, "render")
+
+    t = sub.add_parser(
+        "transfer",
+        help="paste an object from one photo into another at the right perspective size",
+        description="Cut an object out of SOURCE (a mask, or a box refined by GrabCut) and "
+        "paste it into TARGET standing at --at, scaled for both calibrated cameras at their "
+        "heights above a flat ground. Refused when the cameras differ so much that most people "
+        "would notice (the perceptual measure), unless --force.",
+    )
+    t.add_argument("source", metavar="SOURCE")
+    which = t.add_mutually_exclusive_group(required=True)
+    which.add_argument("--mask", help="the object's mask (white on black, SOURCE's size)")
+    which.add_argument("--box", type=_box, metavar="X0,Y0,X1,Y1", help="a box around it")
+    t.add_argument("--to", required=True, metavar="TARGET", help="the photo to paste into")
+    t.add_argument("--at", type=_point, metavar="X,Y", help="where it stands in TARGET (pixels)")
+    t.add_argument("--camera-height", type=float, help="both cameras' height, metres (1.6)")
+    t.add_argument("--source-camera-height", type=float, help="metres above the ground")
+    t.add_argument("--target-camera-height", type=float, help="metres above the ground")
+    t.add_argument("--blend", choices=("alpha", "poisson"), default="alpha")
+    t.add_argument("--force", action="store_true", help="paste even into a mismatched photo")
+    t.add_argument("--model", help="checkpoint for calibrating the photos")
+    t.add_argument("-o", "--output", required=True)
+    t.set_defaults(func=_cmd_transfer)
 
     m = sub.add_parser("meshes", help="the objects photocal insert knows")
     msub = m.add_subparsers(dest="meshes_command", required=True, parser_class=Parser)
