@@ -106,6 +106,10 @@ def _workspace(folder: Path) -> None:
     for name in ("canon-6d.jpg", "olympus-sp720uz.jpg"):
         shutil.copy(ROOT / "tests" / "fixtures" / name, folder / "photos" / "trip" / name)
     shutil.copy(example_photo_path(), folder / "photos" / "beach.jpg")
+    # transfer: a tower photo and a street photo seen by much the same camera
+    shutil.copy(example_photo_path(), folder / "tower.jpg")
+    with Image.open(example_photo_path()) as im:
+        im.crop((40, 30, im.width - 40, im.height - 30)).resize(im.size).save(folder / "street.jpg")
     (folder / "shots" / "day").mkdir(parents=True)
     pillow_heif.register_heif_opener()
     Image.open(example_photo_path()).save(folder / "shots" / "day" / "a.heic")
@@ -170,9 +174,10 @@ MADE = {
     1: ["cams.jsonl", "out/a.heic.jpg"],
     2: ["report/report.md"],
     3: ["catalog.sqlite", "similar.jpg"],
-    4: ["out.png", "meshes/bunny.off"],
-    5: ["pairs/manifest.jsonl", "analysis"],
-    6: ["crop.png", "runs/mine/best.safetensors", "runs/shipped/best.safetensors"],
+    4: ["pasted.png"],
+    5: ["out.png", "meshes/bunny.off"],
+    6: ["pairs/manifest.jsonl", "analysis"],
+    7: ["crop.png", "runs/mine/best.safetensors", "runs/shipped/best.safetensors"],
 }
 
 
