@@ -1,0 +1,57 @@
+"""Smoothed guided backpropagation: the guided rule checked by hand, and what it shows."""
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from manhattan import manhattan_image
+from torch import nn
+
+from photocal import Calibrator
+from photocal.camera import Camera
+from photocal.cli import main
+from photocal.eval.explain import focus_map, guided
+
+
+def test_guided_backprop_matches_a_hand_computed_gradient():
+    net = nn.Sequential(nn.Linear(3, 4), nn.ReLU(), nn.Linear(4, 1))
+    with torch.no_grad():
+        net[0].weight.copy_(torch.tensor([[1.0, -2, 0.5], [0.3, 1, -1], [-1, 0.5, 2], [2, 1, 1]]))
+        net[0].bias.copy_(torch.tensor([0.1, -0.2, 0.0, -5.0]))
+        net[2].weight.copy_(torch.tensor([[1.5, -2.0, -0.7, 3.0]]))
+    x = torch.tensor([[0.5, -0.3, 0.8]], requires_grad=True)
+    guided(net)(x).sum().backward()
+    w1, w2 = net[0].weight.detach(), net[2].weight.detach()[0]
+    h = w1 @ x.detach()[0] + net[0].bias.detach()  # [1.6, -1.15, 0.95, -3.2]
+    g = w2 * (h > 0) * (w2 > 0)  # through the ReLU: active units, positive gradients only
+    assert torch.allclose(x.grad[0], w1.T @ g)
+    assert not torch.allclose(x.grad[0], w1.T @ (w2 * (h > 0)))  # plain backprop differs here
+
+
+@pytest.fixture(scope="module")
+def calib():
+    return Calibrator.load()
+
+
+def test_the_roll_head_looks_at_the_lines_of_a_line_drawing(calib):
+    cam = Camera.from_vfov(480, 360, math.radians(55), math.radians(5), math.radians(8))
+    img = manhattan_image(cam, seed=1, n=20)
+    near = cv2.dilate((img.min(-1) < 150).astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+    focus = focus_map(calib, img, "roll", samples=25)
+    assert focus.shape == img.shape[:2] and 0 <= focus.min() and focus.max() == 1.0
+    share_of_mass, share_of_pixels = focus[near].sum() / focus.sum(), near.mean()
+    assert share_of_mass > 1.5 * share_of_pixels, (share_of_mass, share_of_pixels)
+
+
+def test_cli_explain_writes_the_overlay_and_the_maps(calib, tmp_path):
+    from photocal.calibrator import example_photo_path
+    from photocal.imageio import read_rgb
+
+    out, npy = tmp_path / "focus.png", tmp_path / "focus.npy"
+    args = ["explain", str(example_photo_path()), "--samples", "4", "-o", str(out)]
+    assert main(args + ["--npy", str(npy)]) == 0
+    maps = np.load(npy)
+    assert maps.shape == (3, 600, 800) and read_rgb(out).shape == (600, 3 * 800 + 16, 3)
+    assert main(args + ["--param", "vfov", "--samples", "0"]) == 2
