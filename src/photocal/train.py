@@ -17,7 +17,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -339,6 +339,97 @@ def _step_loss(model, field_head, teacher, images, labels, bins, cfg: TrainConfi
     return loss
 
 
+@dataclass
+class _Run:
+    """A run's moving parts and its state on disk: ``last.pt`` (resumable) and, at each
+    validation that improves, ``best.safetensors`` and a line of ``metrics.jsonl``."""
+
+    out: Path
+    model: torch.nn.Module
+    opt: torch.optim.Optimizer
+    sched: object
+    ema: object | None
+    field_head: torch.nn.Module | None
+    state: dict = field(
+        default_factory=lambda: {
+            "step": 0,
+            "epoch": 0,
+            "seen_in_epoch": 0,
+            "best": math.inf,
+            "best_metrics": None,
+            "bad_validations": 0,
+            "seconds": 0.0,
+        }
+    )
+    last_metrics: dict | None = None
+
+    def resume(self) -> dict:
+        """Load ``last.pt`` if the run folder holds one; returns the run's state."""
+        last = self.out / "last.pt"
+        if last.exists():
+            ck = torch.load(last, map_location="cpu", weights_only=False)
+            self.model.load_state_dict(ck["model"])
+            self.opt.load_state_dict(ck["optimizer"])
+            self.sched.load_state_dict(ck["scheduler"])
+            if self.ema is not None and "ema" in ck:
+                self.ema.load_state_dict(ck["ema"])
+            if self.field_head is not None:
+                self.field_head.load_state_dict(ck["field_head"])
+            self.state = ck["state"]
+            s = self.state
+            print(f"resuming {self.out} at step {s['step']} (epoch {s['epoch']})", file=sys.stderr)
+        return self.state
+
+    def save_last(self) -> None:
+        extra = {"ema": self.ema.state_dict()} if self.ema is not None else {}
+        if self.field_head is not None:
+            extra["field_head"] = self.field_head.state_dict()
+        torch.save(
+            {
+                "model": self.model.state_dict(),
+                "optimizer": self.opt.state_dict(),
+                "scheduler": self.sched.state_dict(),
+                "state": self.state,
+                **extra,
+            },
+            self.out / "last.tmp",
+        )
+        (self.out / "last.tmp").replace(self.out / "last.pt")
+
+    def validate(self, loader, bins, pre, cfg: TrainConfig, train_mean_camera) -> bool:
+        """Score the saved weights (the EMA's, if any) on validation; keep them if better."""
+        state = self.state
+        judged = self.ema.module if self.ema is not None else self.model
+        metrics = evaluate_split(judged, loader, bins)
+        metrics.update(
+            step=state["step"],
+            epoch=state["epoch"],
+            lr=self.sched.get_last_lr()[-1],
+            train_minutes=round(state["seconds"] / 60, 2),
+        )
+        if "field_loss" in state:  # running mean over recent training steps (radians)
+            metrics["train_field_l1"] = state["field_loss"]
+        improved = metrics["score"] < state["best"]
+        if improved:
+            state["best"], state["best_metrics"], state["bad_validations"] = (
+                metrics["score"],
+                metrics,
+                0,
+            )
+            info = {
+                "train_config": asdict(cfg),
+                "validation": metrics,
+                "train_mean_camera": train_mean_camera,
+            }
+            save_checkpoint(self.out / "best.safetensors", judged, bins, pre, info=info)
+        else:
+            state["bad_validations"] += 1
+        with open(self.out / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(metrics) + "\n")
+        self.last_metrics = metrics
+        return improved
+
+
 def train(cfg: TrainConfig, progress: bool = True) -> dict:
     """Train (or resume) a run; returns the best validation metrics."""
     from torch.utils.data import DataLoader
@@ -366,27 +457,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         ema = AveragedModel(
             model, multi_avg_fn=get_ema_multi_avg_fn(cfg.ema_decay), use_buffers=True
         )
-    state = {
-        "step": 0,
-        "epoch": 0,
-        "seen_in_epoch": 0,
-        "best": math.inf,
-        "best_metrics": None,
-        "bad_validations": 0,
-        "seconds": 0.0,
-    }
-    last = out / "last.pt"
-    if last.exists():
-        ck = torch.load(last, map_location="cpu", weights_only=False)
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        sched.load_state_dict(ck["scheduler"])
-        if ema is not None and "ema" in ck:
-            ema.load_state_dict(ck["ema"])
-        if field_head is not None:
-            field_head.load_state_dict(ck["field_head"])
-        state = ck["state"]
-        print(f"resuming {out} at step {state['step']} (epoch {state['epoch']})", file=sys.stderr)
+    run = _Run(out, model, opt, sched, ema, field_head)
+    state = run.resume()
 
     train_ds = ShardStream(
         data,
@@ -405,55 +477,11 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     steps_per_epoch = math.ceil(n_train / cfg.batch_size)
     val_every = cfg.val_every or steps_per_epoch
 
-    def save_last():
-        extra = {"ema": ema.state_dict()} if ema is not None else {}
-        if field_head is not None:
-            extra["field_head"] = field_head.state_dict()
-        torch.save(
-            {
-                "model": model.state_dict(),
-                "optimizer": opt.state_dict(),
-                "scheduler": sched.state_dict(),
-                "state": state,
-                **extra,
-            },
-            out / "last.tmp",
-        )
-        (out / "last.tmp").replace(last)
+    save_last = run.save_last
 
     def validate():
-        judged = ema.module if ema is not None else model  # the weights that get saved
-        metrics = evaluate_split(judged, val_loader, bins)
-        metrics.update(
-            step=state["step"],
-            epoch=state["epoch"],
-            lr=sched.get_last_lr()[-1],
-            train_minutes=round(state["seconds"] / 60, 2),
-        )
-        if "field_loss" in state:  # running mean over recent training steps (radians)
-            metrics["train_field_l1"] = state["field_loss"]
-        improved = metrics["score"] < state["best"]
-        if improved:
-            state["best"], state["best_metrics"], state["bad_validations"] = (
-                metrics["score"],
-                metrics,
-                0,
-            )
-            save_checkpoint(
-                out / "best.safetensors",
-                judged,
-                bins,
-                pre,
-                info={
-                    "train_config": asdict(cfg),
-                    "validation": metrics,
-                    "train_mean_camera": summary.get("train_mean_camera"),
-                },
-            )
-        else:
-            state["bad_validations"] += 1
-        with open(out / "metrics.jsonl", "a") as f:
-            f.write(json.dumps(metrics) + "\n")
+        improved = run.validate(val_loader, bins, pre, cfg, summary.get("train_mean_camera"))
+        metrics = run.last_metrics
         print(
             f"step {state['step']} epoch {state['epoch']}: val roll "
             f"{metrics['roll_median_deg']:.2f} pitch {metrics['pitch_median_deg']:.2f} vfov "
