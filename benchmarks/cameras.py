@@ -34,7 +34,7 @@ WIDE = {"wide_prob": 1.0, "wide_vfov_deg": (25.0, 100.0), "wide_angles": False}
 
 def build_wide(panoramas: Path, out: Path, split: str = "val") -> None:
     from photocal.data.build import BuildConfig, build_dataset, export_labelled_folder
-    from photocal.sampling import SamplerConfig
+    from photocal.data.sampling import SamplerConfig
 
     shards = out.with_name(out.name + "-shards")
     cfg = BuildConfig(

@@ -33,7 +33,7 @@ from torch.utils.data import DataLoader
 from photocal.data.build import iter_shard
 from photocal.data.dataset import ShardStream, collate
 from photocal.model import load_checkpoint
-from photocal.train import split_errors, validation_metrics
+from photocal.training.train import split_errors, validation_metrics
 
 
 def _train_scene_batches(data: Path, pre, per_scene: int, batch: int = 64):

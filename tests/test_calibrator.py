@@ -16,8 +16,8 @@ from photocal.bins import default_bins
 from photocal.calibrator import LoadedImage
 from photocal.camera import Camera, pitch_to_rho
 from photocal.data.augment import tonemap
+from photocal.data.sampling import sample_cameras
 from photocal.panorama import crop_from_panorama, load_panorama
-from photocal.sampling import sample_cameras
 
 FIXTURE = Path(__file__).parent / "fixtures" / "courtyard.exr"
 

@@ -21,7 +21,7 @@ def test_calibrating_does_not_import_training_side():
         "Calibrator.load().calibrate(example_photo_path())"
     )
     for heavy in (
-        "photocal.train",
+        "photocal.training",
         "photocal.data.build",
         "photocal.data.sources",
         "OpenEXR",

@@ -19,7 +19,7 @@ def layer(module: str) -> str:
     parts = module.split(".")[1:] or [""]
     if parts[0] == "cli":
         return "cli"
-    if parts[0] in ("data", "train"):
+    if parts[0] in ("data", "training"):
         return "data"
     return {"eval": "eval", "apps": "apps", "study": "study"}.get(parts[0], "core")
 
@@ -38,7 +38,7 @@ def _imports():
 
 
 def test_the_layer_rule_itself():
-    assert layer("photocal.camera") == "core" and layer("photocal.train") == "data"
+    assert layer("photocal.camera") == "core" and layer("photocal.training.train") == "data"
     assert layer("photocal.apps.insert") == "apps" and layer("photocal.cli.apps") == "cli"
     assert len(list(_imports())) > 50
 

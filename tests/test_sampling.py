@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from photocal.camera import pitch_to_rho
-from photocal.sampling import sample_cameras, vfov_to_focal_mm
+from photocal.data.sampling import sample_cameras, vfov_to_focal_mm
 
 N = 100_000
 
@@ -68,7 +68,7 @@ def test_reproducible_from_seed():
 
 
 def test_extreme_pitch_share_puts_horizons_outside():
-    from photocal.sampling import SamplerConfig
+    from photocal.data.sampling import SamplerConfig
 
     d = sample_cameras(20000, np.random.default_rng(3), SamplerConfig(extreme_pitch_prob=0.1))
     steep = np.abs(np.degrees(d["pitch"])) > 35
@@ -80,7 +80,7 @@ def test_extreme_pitch_share_puts_horizons_outside():
 def test_camera_presets_for_todays_photos():
     from dataclasses import replace
 
-    from photocal.sampling import CAMERAS, SamplerConfig, camera_preset
+    from photocal.data.sampling import CAMERAS, SamplerConfig, camera_preset
 
     # Table 1 stays exactly the paper's: the preset draws what the default config draws.
     a = sample_cameras(1000, np.random.default_rng(7), CAMERAS["table1"])

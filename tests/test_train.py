@@ -4,7 +4,7 @@ import math
 import pytest
 
 from photocal.data.build import BuildConfig, build_dataset
-from photocal.train import resolve_config, train
+from photocal.training.train import resolve_config, train
 
 
 @pytest.fixture(scope="module")
@@ -107,7 +107,7 @@ def test_perceptual_weights_favour_noticeable_errors():
     import torch
 
     from photocal.bins import default_bins
-    from photocal.train import perceptual_weights
+    from photocal.training.train import perceptual_weights
 
     bins = default_bins()
     truth = {"vfov": math.radians(60), "pitch": 0.0, "roll": 0.0}
@@ -275,7 +275,7 @@ def test_distillation_keeps_the_named_heads_near_the_start(tiny_dataset, tmp_pat
     import torch
 
     from photocal.model import load_checkpoint
-    from photocal.train import distill_loss
+    from photocal.training.train import distill_loss
 
     first = tmp_path / "a"
     base = ["pretrained=false", "input_size=64", "batch_size=4", "workers=0", "epochs=1"]

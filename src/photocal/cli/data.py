@@ -69,7 +69,7 @@ def _cmd_data_crop(args) -> int:
 
 def _cmd_data_build(args) -> int:
     from ..data.build import BuildConfig, build_dataset
-    from ..sampling import camera_preset
+    from ..data.sampling import camera_preset
 
     cfg = BuildConfig(
         seed=args.seed,

@@ -11,7 +11,7 @@ __all__ = ["register"]
 
 
 def _cmd_train(args) -> int:
-    from ..train import resolve_config, train
+    from ..training.train import resolve_config, train
 
     try:  # a bad key, value, backbone or head on the command line is a usage error
         cfg = resolve_config(

@@ -35,8 +35,8 @@ import numpy as np
 
 from ..camera import Camera, pitch_to_rho, vfov_to_focal
 from ..panorama import Panorama, crop_from_panorama, load_panorama
-from ..sampling import SamplerConfig, iter_cameras, sample_cameras
 from .augment import tonemap
+from .sampling import SamplerConfig, iter_cameras, sample_cameras
 from .sources import read_manifest
 
 __all__ = [

@@ -24,9 +24,9 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from .bins import default_bins
-from .decode import decode_distributions
-from .model import (
+from ..bins import default_bins
+from ..decode import decode_distributions
+from ..model import (
     HEADS,
     CalibrationNet,
     check_architecture,
@@ -35,7 +35,7 @@ from .model import (
     make_field_head,
     save_checkpoint,
 )
-from .preprocess import Preprocess
+from ..preprocess import Preprocess
 
 __all__ = ["TrainConfig", "train", "evaluate_split", "resolve_config"]
 
@@ -139,8 +139,8 @@ def resolve_config(overrides: list[str], config_file: str | None = None, **given
 def perceptual_weights(logits, labels, bins, strength: float) -> torch.Tensor:
     """``1 + strength * s / 100`` per sample, ``s`` the perceptual sensitivity (percent) of the
     error the network currently makes on it: noticeable errors weigh more."""
-    from .camera import rho_to_pitch
-    from .perceptual import perceptual_sensitivity
+    from ..camera import rho_to_pitch
+    from ..perceptual import perceptual_sensitivity
 
     # Expectations only, in torch: the full decoding's Monte Carlo spread is too slow per step,
     # and numpy's BLAS threads would spin against torch's (measured: 1.5 -> 7 s a step).
@@ -174,7 +174,7 @@ def _lr_lambda(decay: float):
 @torch.no_grad()
 def split_errors(model: CalibrationNet, loader, bins) -> tuple[dict[str, np.ndarray], float]:
     """Per-sample absolute errors in degrees (roll, pitch, vfov) and the summed KL loss."""
-    from .data.dataset import encode_targets
+    from ..data.dataset import encode_targets
 
     model.eval()
     loss_sum, errs = 0.0, {"roll": [], "pitch": [], "vfov": []}
@@ -311,7 +311,7 @@ def _step_loss(model, field_head, teacher, images, labels, bins, cfg: TrainConfi
     """One batch's training loss: the KL to the labels' distributions (perceptually weighted if
     asked), plus distillation and the perspective field where configured; their running means
     go into ``state``."""
-    from .data.dataset import encode_targets
+    from ..data.dataset import encode_targets
 
     features = model.feature_map(images)
     logits = model.heads_from(features)
@@ -435,7 +435,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     from torch.utils.data import DataLoader
     from tqdm import tqdm
 
-    from .data.dataset import ShardStream, collate
+    from ..data.dataset import ShardStream, collate
 
     data, out = _run_folders(cfg)
     if cfg.threads:

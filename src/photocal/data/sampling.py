@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .camera import pitch_to_rho, rho_to_pitch
+from ..camera import pitch_to_rho, rho_to_pitch
 
 __all__ = [
     "CameraSample",
