@@ -203,6 +203,147 @@ def _tree(
     }
 
 
+def _street(mi, rng, shapes: dict, rot, yaw: float) -> None:
+    """A street: two rows of facades along the layout's z; poles, kiosks and cars."""
+    width = rng.uniform(8, 30)
+    for side in (-1, 1):
+        z = -rng.uniform(0, 40)
+        while z < 160:
+            bw, depth, height = rng.uniform(6, 25), rng.uniform(8, 16), rng.uniform(5, 45)
+            x = side * (width / 2 + rng.uniform(0, 3) + depth / 2)
+            fx, fz = rot(x, z + bw / 2)
+            tex = _facade(rng, max(1, int(height / 3.3)), max(1, int(bw / 3)))
+            shapes[f"b{side}_{len(shapes)}"] = _box(
+                mi, (fx, height / 2, fz), (depth, height, bw), _diffuse(_texture(mi, tex)), -yaw
+            )
+            z += bw + rng.uniform(0, 4)
+    for k in range(int(rng.integers(0, 14))):  # poles, kiosks, cars
+        x = rng.uniform(-width / 2, width / 2)
+        fx, fz = rot(x, rng.uniform(-20, 80))
+        if abs(fx) < 1.5 and abs(fz) < 1.5:
+            continue
+        if rng.random() < 0.5:
+            shapes[f"pole{k}"] = _box(
+                mi, (fx, 2.5, fz), (0.15, 5.0, 0.15), _diffuse(rng.uniform(0.1, 0.5, 3)), -yaw
+            )
+        else:
+            shapes[f"car{k}"] = _box(
+                mi, (fx, 0.75, fz), (1.8, 1.5, 4.2), _diffuse(rng.uniform(0.05, 0.8, 3)), -yaw
+            )
+
+
+def _field(mi, rng, shapes: dict) -> None:
+    """A field: trees, barns and walls scattered around the camera."""
+    for k in range(int(rng.integers(5, 40))):
+        r, a = rng.uniform(4, 120), rng.uniform(0, 2 * math.pi)
+        x, z = r * math.cos(a), r * math.sin(a)
+        if rng.random() < 0.6:
+            _tree(shapes, k, rng, x, z)
+        else:  # a barn or a wall
+            size = (rng.uniform(3, 20), rng.uniform(2.5, 9), rng.uniform(3, 15))
+            tex = _facade(rng, max(1, int(size[1] / 3)), max(1, int(size[2] / 4)))
+            shapes[f"house{k}"] = _box(
+                mi, (x, size[1] / 2, z), size, _diffuse(_texture(mi, tex)), rng.uniform(0, 6.3)
+            )
+
+
+def _interior(mi, rng, shapes: dict, kind: str, eye_h: float, yaw: float, rot, env) -> float:
+    """A room, corridor or hall (an inside-out box with ceiling lights, furniture and, in a
+    hall, columns); returns the eye height, kept under the ceiling."""
+    if kind == "room":
+        dims = (rng.uniform(3, 12), rng.uniform(2.4, 4.0), rng.uniform(3, 12))
+    elif kind == "corridor":
+        dims = (rng.uniform(1.8, 3.5), rng.uniform(2.4, 3.5), rng.uniform(15, 60))
+    else:
+        dims = (rng.uniform(15, 40), rng.uniform(5, 14), rng.uniform(15, 50))
+    w, h, d = dims
+    eye_h = min(eye_h, h - 0.3)
+    off = (rng.uniform(-0.3, 0.3) * w, rng.uniform(-0.3, 0.3) * d)
+    wall_tex = _tiles(rng, 12) if rng.random() < 0.3 else _noise(rng, rng.uniform(0.3, 0.9, 3), 0.1)
+    walls = _diffuse(_texture(mi, wall_tex, (max(1, w / 2), max(1, h / 2))))
+    tr = mi.ScalarTransform4f
+    # An inside-out box: six rectangles facing in.
+    for name, t in (
+        (
+            "floor",
+            tr().translate([0, 0, 0]) @ tr().rotate([1, 0, 0], -90) @ tr().scale([w / 2, d / 2, 1]),
+        ),
+        (
+            "ceil",
+            tr().translate([0, h, 0]) @ tr().rotate([1, 0, 0], 90) @ tr().scale([w / 2, d / 2, 1]),
+        ),
+        (
+            "n",
+            tr().translate([0, h / 2, d / 2])
+            @ tr().rotate([0, 1, 0], 180)
+            @ tr().scale([w / 2, h / 2, 1]),
+        ),
+        ("s", tr().translate([0, h / 2, -d / 2]) @ tr().scale([w / 2, h / 2, 1])),
+        (
+            "e",
+            tr().translate([w / 2, h / 2, 0])
+            @ tr().rotate([0, 1, 0], -90)
+            @ tr().scale([d / 2, h / 2, 1]),
+        ),
+        (
+            "w",
+            tr().translate([-w / 2, h / 2, 0])
+            @ tr().rotate([0, 1, 0], 90)
+            @ tr().scale([d / 2, h / 2, 1]),
+        ),
+    ):
+        bsdf = (
+            _diffuse(_texture(mi, _tiles(rng, 10), (w / 1.5, d / 1.5)))
+            if name == "floor"
+            else walls
+        )
+        shapes[f"wall_{name}"] = {
+            "type": "rectangle",
+            "to_world": tr().rotate([0, 1, 0], math.degrees(yaw))
+            @ tr().translate([-off[0], 0, -off[1]])
+            @ t,
+            "bsdf": bsdf,
+        }
+    n_lights = max(1, int(w * d / 30))
+    for k in range(min(n_lights, 12)):
+        lx, lz = rng.uniform(-w / 2 + 0.5, w / 2 - 0.5), rng.uniform(-d / 2 + 0.5, d / 2 - 0.5)
+        shapes[f"light{k}"] = {
+            "type": "rectangle",
+            "to_world": tr().rotate([0, 1, 0], math.degrees(yaw))
+            @ tr().translate([lx - off[0], h - 0.01, lz - off[1]])
+            @ tr().rotate([1, 0, 0], 90)
+            @ tr().scale([1.0, 1.0, 1]),
+            "emitter": {
+                "type": "area",
+                "radiance": {
+                    "type": "rgb",
+                    "value": (rng.uniform(2, 6) * np.array([1, 0.95, 0.85])).tolist(),
+                },
+            },
+        }
+    for k in range(int(rng.integers(0, 10 if kind != "corridor" else 3))):  # furniture
+        size = (rng.uniform(0.4, 2.5), rng.uniform(0.4, 2.0), rng.uniform(0.4, 2.5))
+        px, pz = rng.uniform(-w / 2, w / 2) * 0.8, rng.uniform(-d / 2, d / 2) * 0.8
+        if abs(px - off[0]) < size[0] / 2 + 0.5 and abs(pz - off[1]) < size[2] / 2 + 0.5:
+            continue  # not around the camera
+        fx, fz = rot(px - off[0], pz - off[1])
+        shapes[f"box{k}"] = _box(
+            mi, (fx, size[1] / 2, fz), size, _diffuse(rng.uniform(0.05, 0.8, 3)), -yaw
+        )
+    if kind == "hall":
+        step = rng.uniform(4, 8)
+        for i, x in enumerate(np.arange(-w / 2 + step / 2, w / 2, step)):
+            for j, z in enumerate(np.arange(-d / 2 + step / 2, d / 2, step)):
+                if abs(x - off[0]) < 1 and abs(z - off[1]) < 1:
+                    continue
+                fx, fz = rot(x - off[0], z - off[1])
+                shapes[f"col{i}_{j}"] = _box(
+                    mi, (fx, h / 2, fz), (0.6, h, 0.6), _diffuse([0.6, 0.58, 0.55]), -yaw
+                )
+    shapes["env"] = {**env, "scale": 0.05}  # a little light through the walls' seams
+    return eye_h
+
+
 def random_scene(
     seed: int, skies: list[Path], kind: str | None = None
 ) -> tuple[dict, tuple[float, float, float], str, str]:
@@ -238,148 +379,18 @@ def random_scene(
         shapes["ground"] = _plane(mi, 0.0, 600.0, _diffuse(_texture(mi, ground, (150, 150))))
         shapes["env"] = env
     if kind == "street":
-        width = rng.uniform(8, 30)
-        for side in (-1, 1):
-            z = -rng.uniform(0, 40)
-            while z < 160:
-                bw, depth, height = rng.uniform(6, 25), rng.uniform(8, 16), rng.uniform(5, 45)
-                x = side * (width / 2 + rng.uniform(0, 3) + depth / 2)
-                fx, fz = rot(x, z + bw / 2)
-                tex = _facade(rng, max(1, int(height / 3.3)), max(1, int(bw / 3)))
-                shapes[f"b{side}_{len(shapes)}"] = _box(
-                    mi, (fx, height / 2, fz), (depth, height, bw), _diffuse(_texture(mi, tex)), -yaw
-                )
-                z += bw + rng.uniform(0, 4)
-        for k in range(int(rng.integers(0, 14))):  # poles, kiosks, cars
-            x = rng.uniform(-width / 2, width / 2)
-            fx, fz = rot(x, rng.uniform(-20, 80))
-            if abs(fx) < 1.5 and abs(fz) < 1.5:
-                continue
-            if rng.random() < 0.5:
-                shapes[f"pole{k}"] = _box(
-                    mi, (fx, 2.5, fz), (0.15, 5.0, 0.15), _diffuse(rng.uniform(0.1, 0.5, 3)), -yaw
-                )
-            else:
-                shapes[f"car{k}"] = _box(
-                    mi, (fx, 0.75, fz), (1.8, 1.5, 4.2), _diffuse(rng.uniform(0.05, 0.8, 3)), -yaw
-                )
+        _street(mi, rng, shapes, rot, yaw)
     elif kind == "field":
-        for k in range(int(rng.integers(5, 40))):
-            r, a = rng.uniform(4, 120), rng.uniform(0, 2 * math.pi)
-            x, z = r * math.cos(a), r * math.sin(a)
-            if rng.random() < 0.6:
-                _tree(shapes, k, rng, x, z)
-            else:  # a barn or a wall
-                size = (rng.uniform(3, 20), rng.uniform(2.5, 9), rng.uniform(3, 15))
-                tex = _facade(rng, max(1, int(size[1] / 3)), max(1, int(size[2] / 4)))
-                shapes[f"house{k}"] = _box(
-                    mi, (x, size[1] / 2, z), size, _diffuse(_texture(mi, tex)), rng.uniform(0, 6.3)
-                )
-    else:  # interiors
-        if kind == "room":
-            dims = (rng.uniform(3, 12), rng.uniform(2.4, 4.0), rng.uniform(3, 12))
-        elif kind == "corridor":
-            dims = (rng.uniform(1.8, 3.5), rng.uniform(2.4, 3.5), rng.uniform(15, 60))
-        else:
-            dims = (rng.uniform(15, 40), rng.uniform(5, 14), rng.uniform(15, 50))
-        w, h, d = dims
-        eye_h = min(eye_h, h - 0.3)
-        off = (rng.uniform(-0.3, 0.3) * w, rng.uniform(-0.3, 0.3) * d)
-        wall_tex = (
-            _tiles(rng, 12) if rng.random() < 0.3 else _noise(rng, rng.uniform(0.3, 0.9, 3), 0.1)
-        )
-        walls = _diffuse(_texture(mi, wall_tex, (max(1, w / 2), max(1, h / 2))))
-        tr = mi.ScalarTransform4f
-        # An inside-out box: six rectangles facing in.
-        for name, t in (
-            (
-                "floor",
-                tr().translate([0, 0, 0])
-                @ tr().rotate([1, 0, 0], -90)
-                @ tr().scale([w / 2, d / 2, 1]),
-            ),
-            (
-                "ceil",
-                tr().translate([0, h, 0])
-                @ tr().rotate([1, 0, 0], 90)
-                @ tr().scale([w / 2, d / 2, 1]),
-            ),
-            (
-                "n",
-                tr().translate([0, h / 2, d / 2])
-                @ tr().rotate([0, 1, 0], 180)
-                @ tr().scale([w / 2, h / 2, 1]),
-            ),
-            ("s", tr().translate([0, h / 2, -d / 2]) @ tr().scale([w / 2, h / 2, 1])),
-            (
-                "e",
-                tr().translate([w / 2, h / 2, 0])
-                @ tr().rotate([0, 1, 0], -90)
-                @ tr().scale([d / 2, h / 2, 1]),
-            ),
-            (
-                "w",
-                tr().translate([-w / 2, h / 2, 0])
-                @ tr().rotate([0, 1, 0], 90)
-                @ tr().scale([d / 2, h / 2, 1]),
-            ),
-        ):
-            bsdf = (
-                _diffuse(_texture(mi, _tiles(rng, 10), (w / 1.5, d / 1.5)))
-                if name == "floor"
-                else walls
-            )
-            shapes[f"wall_{name}"] = {
-                "type": "rectangle",
-                "to_world": tr().rotate([0, 1, 0], math.degrees(yaw))
-                @ tr().translate([-off[0], 0, -off[1]])
-                @ t,
-                "bsdf": bsdf,
-            }
-        n_lights = max(1, int(w * d / 30))
-        for k in range(min(n_lights, 12)):
-            lx, lz = rng.uniform(-w / 2 + 0.5, w / 2 - 0.5), rng.uniform(-d / 2 + 0.5, d / 2 - 0.5)
-            shapes[f"light{k}"] = {
-                "type": "rectangle",
-                "to_world": tr().rotate([0, 1, 0], math.degrees(yaw))
-                @ tr().translate([lx - off[0], h - 0.01, lz - off[1]])
-                @ tr().rotate([1, 0, 0], 90)
-                @ tr().scale([1.0, 1.0, 1]),
-                "emitter": {
-                    "type": "area",
-                    "radiance": {
-                        "type": "rgb",
-                        "value": (rng.uniform(2, 6) * np.array([1, 0.95, 0.85])).tolist(),
-                    },
-                },
-            }
-        for k in range(int(rng.integers(0, 10 if kind != "corridor" else 3))):  # furniture
-            size = (rng.uniform(0.4, 2.5), rng.uniform(0.4, 2.0), rng.uniform(0.4, 2.5))
-            px, pz = rng.uniform(-w / 2, w / 2) * 0.8, rng.uniform(-d / 2, d / 2) * 0.8
-            if abs(px - off[0]) < size[0] / 2 + 0.5 and abs(pz - off[1]) < size[2] / 2 + 0.5:
-                continue  # not around the camera
-            fx, fz = rot(px - off[0], pz - off[1])
-            shapes[f"box{k}"] = _box(
-                mi, (fx, size[1] / 2, fz), size, _diffuse(rng.uniform(0.05, 0.8, 3)), -yaw
-            )
-        if kind == "hall":
-            step = rng.uniform(4, 8)
-            for i, x in enumerate(np.arange(-w / 2 + step / 2, w / 2, step)):
-                for j, z in enumerate(np.arange(-d / 2 + step / 2, d / 2, step)):
-                    if abs(x - off[0]) < 1 and abs(z - off[1]) < 1:
-                        continue
-                    fx, fz = rot(x - off[0], z - off[1])
-                    shapes[f"col{i}_{j}"] = _box(
-                        mi, (fx, h / 2, fz), (0.6, h, 0.6), _diffuse([0.6, 0.58, 0.55]), -yaw
-                    )
-        shapes["env"] = {**env, "scale": 0.05}  # a little light through the walls' seams
+        _field(mi, rng, shapes)
+    else:
+        eye_h = _interior(mi, rng, shapes, kind, eye_h, yaw, rot, env)
     scene = {"type": "scene", "integrator": {"type": "path", "max_depth": 4}, **shapes}
     return scene, (0.0, eye_h, 0.0), kind, sky_path.name
 
 
 # --------------------------------------------------------------------------- generator 2
-# Scenes unlike the first generator's five kinds (issue 8: more crops of those stopped helping on
-# real scenes): squares and crossings (several vanishing directions at once), streets on a slope
+# Scenes unlike the first generator's five kinds (more crops of those stopped helping on real
+# scenes): squares and crossings (several vanishing directions at once), streets on a slope
 # (the ground's vanishing line is not the horizon), rolling hills (a skyline off the horizon),
 # and, in every outdoor kind, people of human height (a scale cue for the field of view),
 # photographed ground (patches of the training panoramas' own ground), buildings off the grid,
@@ -566,11 +577,136 @@ def _terrain(mi, rng, bsdf: dict, size: float = 800.0, cells: int = 128):
     return mesh, lambda x, z: float(height(x, z))
 
 
+def _first_kind(mi, rng, skies, kind: str, eye_h: float):
+    """One of the first generator's kinds, drawn again, with photographed ground sometimes, this
+    generator's eye height outdoors and people."""
+    from ..panorama import read_image_file
+
+    scene, eye, kind, sky_name = random_scene(int(rng.integers(2**31)), skies, kind)
+    if kind in ("street", "field"):
+        if rng.random() < 0.35:  # the sky the first generator drew, its ground this time
+            sky, _ = read_image_file(next(p for p in map(Path, skies) if p.name == sky_name))
+            scene["ground"]["bsdf"] = _diffuse(_texture(mi, _photo_ground(rng, sky), (150, 150)))
+        eye = (0.0, eye_h, 0.0)
+    if kind in ("street", "field", "hall"):
+        span = 30.0 if kind == "hall" else 60.0
+        _street_things(
+            mi, rng, scene, lambda r: r.uniform(-span / 2, span / 2, 2), n_things=0
+        )  # people only: in a street they may stand in a house
+    return scene, eye, kind, sky_name
+
+
+def _square(mi, rng, shapes: dict, ground: dict, yaw: float) -> None:
+    """A plaza closed by rows of buildings, side streets leaving it."""
+    w, d = rng.uniform(25, 90, 2)
+    ox, oz = rng.uniform(-0.35, 0.35) * w, rng.uniform(-0.35, 0.35) * d
+    c, s_ = math.cos(yaw), math.sin(yaw)
+
+    def world(x, z):  # plaza coordinates (centre 0) -> world, camera at the origin
+        x, z = x - ox, z - oz
+        return (c * x + s_ * z, -s_ * x + c * z)
+
+    # Corners walked so that the outside of the plaza is to the right of each side.
+    corners = [(-w / 2, -d / 2), (w / 2, -d / 2), (w / 2, d / 2), (-w / 2, d / 2)]
+    for k in range(4):
+        (x0, z0), (x1, z1) = corners[k], corners[(k + 1) % 4]
+        start = world(x0, z0)
+        end = world(x1, z1)
+        direction = math.atan2(end[0] - start[0], end[1] - start[1])
+        _building_row(
+            mi,
+            rng,
+            shapes,
+            f"side{k}_",
+            start,
+            direction,
+            math.hypot(x1 - x0, z1 - z0),
+            (6, 35),
+            gaps=0.2,
+        )
+    shapes["ground"] = _plane(mi, 0.0, 600.0, ground)
+    if rng.random() < 0.4:  # a monument or a fountain
+        mx, mz = world(rng.uniform(-0.2, 0.2) * w, rng.uniform(-0.2, 0.2) * d)
+        if math.hypot(mx, mz) > 4:
+            shapes["monument"] = {
+                "type": "cylinder",
+                "radius": float(rng.uniform(0.5, 4)),
+                "p0": [mx, 0, mz],
+                "p1": [mx, float(rng.uniform(1, 12)), mz],
+                "bsdf": _diffuse(rng.uniform(0.2, 0.7, 3)),
+            }
+    _street_things(
+        mi,
+        rng,
+        shapes,
+        lambda r: world(r.uniform(-w / 2, w / 2), r.uniform(-d / 2, d / 2)),
+        yaw=yaw,
+    )
+
+
+def _slope(mi, rng, shapes: dict, ground: dict, yaw: float) -> None:
+    """A street climbing (or falling) at 3-15 degrees."""
+    tr = mi.ScalarTransform4f
+    grade = math.radians(rng.uniform(3, 15)) * (1 if rng.random() < 0.5 else -1)
+    along = np.array([math.sin(yaw), math.cos(yaw)])
+
+    def base(x, z):
+        return math.tan(grade) * (x * along[0] + z * along[1])
+
+    width = rng.uniform(6, 20)
+    across = np.array([along[1], -along[0]])
+    for side in (-1, 1):
+        t0 = -rng.uniform(40, 80)
+        start = across * (side * width / 2) + along * t0
+        direction = yaw if side == 1 else yaw + math.pi
+        if side == -1:  # walk the other way so that the buildings stay on the right
+            start = start + along * 240
+        _building_row(
+            mi, rng, shapes, f"row{side}_", start, direction, 240, (5, 25), base=base, gaps=0.1
+        )
+    shapes["ground"] = {
+        "type": "rectangle",
+        "bsdf": ground,
+        "to_world": tr().rotate([0, 1, 0], math.degrees(yaw))
+        @ tr().rotate([1, 0, 0], -math.degrees(grade))
+        @ tr().rotate([1, 0, 0], -90)
+        @ tr().scale([300, 300, 1]),
+    }
+
+    def on_street(r):
+        p = across * r.uniform(-width / 2, width / 2) + along * r.uniform(-30, 80)
+        return float(p[0]), float(p[1])
+
+    _street_things(mi, rng, shapes, on_street, base=base, yaw=yaw)
+
+
+def _hills(mi, rng, shapes: dict, ground: dict) -> None:
+    """Rolling hills with trees and houses on them: a skyline that is not the horizon."""
+    mesh, base = _terrain(mi, rng, ground)
+    shapes["terrain"] = mesh
+    for k in range(int(rng.integers(5, 40))):
+        r, a = rng.uniform(4, 150), rng.uniform(0, 2 * math.pi)
+        x, z = r * math.cos(a), r * math.sin(a)
+        y0 = base(x, z)
+        if rng.random() < 0.7:
+            _tree(shapes, k, rng, x, z, y0, sunk=1.0)
+        else:
+            size = (rng.uniform(3, 20), rng.uniform(2.5, 9), rng.uniform(3, 15))
+            tex = _facade(rng, max(1, int(size[1] / 3)), max(1, int(size[2] / 4)))
+            shapes[f"house{k}"] = _obox(
+                mi,
+                (x, y0 + size[1] / 2 - 1, z),
+                (size[0], size[1] + 2, size[2]),
+                _diffuse(_texture(mi, tex)),
+                rng.uniform(0, 6.3),
+            )
+    _street_things(mi, rng, shapes, lambda r: tuple(r.uniform(-40, 40, 2)), base=base, n_things=0)
+
+
 def random_scene_with_terrain(
     seed: int, skies: list[Path]
 ) -> tuple[dict, tuple[float, float, float], str, str]:
     """The second generator (``photocal-render-2``): ``KINDS_WITH_TERRAIN``; as ``random_scene``."""
-    from ..panorama import read_image_file
     from ..rendering import mitsuba
 
     mi = mitsuba("rendering training scenes")
@@ -580,125 +716,17 @@ def random_scene_with_terrain(
     # window, a wall); interiors stay under their ceilings (the first generator's rule).
     eye_h = float(rng.uniform(1.4, 1.8) if rng.random() < 0.75 else rng.uniform(0.5, 8.0))
     if kind in KINDS:
-        scene, eye, kind, sky_name = random_scene(int(rng.integers(2**31)), skies, kind)
-        if kind in ("street", "field"):
-            if rng.random() < 0.35:  # the sky the first generator drew, its ground this time
-                sky, _ = read_image_file(next(p for p in map(Path, skies) if p.name == sky_name))
-                scene["ground"]["bsdf"] = _diffuse(
-                    _texture(mi, _photo_ground(rng, sky), (150, 150))
-                )
-            eye = (0.0, eye_h, 0.0)
-        if kind in ("street", "field", "hall"):
-            span = 30.0 if kind == "hall" else 60.0
-            _street_things(
-                mi, rng, scene, lambda r: r.uniform(-span / 2, span / 2, 2), n_things=0
-            )  # people only: in a street they may stand in a house
-        return scene, eye, kind, sky_name
-
+        return _first_kind(mi, rng, skies, kind, eye_h)
     shapes: dict[str, dict] = {}
     shapes["env"], sky_path, sky = _sky_env(mi, rng, skies)
     yaw = rng.uniform(0, 2 * math.pi)
     ground = _ground(mi, rng, sky, kind)
-    tr = mi.ScalarTransform4f
     if kind == "square":  # a plaza closed by rows of buildings, side streets leaving it
-        w, d = rng.uniform(25, 90, 2)
-        ox, oz = rng.uniform(-0.35, 0.35) * w, rng.uniform(-0.35, 0.35) * d
-        c, s_ = math.cos(yaw), math.sin(yaw)
-
-        def world(x, z):  # plaza coordinates (centre 0) -> world, camera at the origin
-            x, z = x - ox, z - oz
-            return (c * x + s_ * z, -s_ * x + c * z)
-
-        # Corners walked so that the outside of the plaza is to the right of each side.
-        corners = [(-w / 2, -d / 2), (w / 2, -d / 2), (w / 2, d / 2), (-w / 2, d / 2)]
-        for k in range(4):
-            (x0, z0), (x1, z1) = corners[k], corners[(k + 1) % 4]
-            start = world(x0, z0)
-            end = world(x1, z1)
-            direction = math.atan2(end[0] - start[0], end[1] - start[1])
-            _building_row(
-                mi,
-                rng,
-                shapes,
-                f"side{k}_",
-                start,
-                direction,
-                math.hypot(x1 - x0, z1 - z0),
-                (6, 35),
-                gaps=0.2,
-            )
-        shapes["ground"] = _plane(mi, 0.0, 600.0, ground)
-        if rng.random() < 0.4:  # a monument or a fountain
-            mx, mz = world(rng.uniform(-0.2, 0.2) * w, rng.uniform(-0.2, 0.2) * d)
-            if math.hypot(mx, mz) > 4:
-                shapes["monument"] = {
-                    "type": "cylinder",
-                    "radius": float(rng.uniform(0.5, 4)),
-                    "p0": [mx, 0, mz],
-                    "p1": [mx, float(rng.uniform(1, 12)), mz],
-                    "bsdf": _diffuse(rng.uniform(0.2, 0.7, 3)),
-                }
-        _street_things(
-            mi,
-            rng,
-            shapes,
-            lambda r: world(r.uniform(-w / 2, w / 2), r.uniform(-d / 2, d / 2)),
-            yaw=yaw,
-        )
+        _square(mi, rng, shapes, ground, yaw)
     elif kind == "slope":  # a street climbing (or falling) at 3-15 degrees
-        grade = math.radians(rng.uniform(3, 15)) * (1 if rng.random() < 0.5 else -1)
-        along = np.array([math.sin(yaw), math.cos(yaw)])
-
-        def base(x, z):
-            return math.tan(grade) * (x * along[0] + z * along[1])
-
-        width = rng.uniform(6, 20)
-        across = np.array([along[1], -along[0]])
-        for side in (-1, 1):
-            t0 = -rng.uniform(40, 80)
-            start = across * (side * width / 2) + along * t0
-            direction = yaw if side == 1 else yaw + math.pi
-            if side == -1:  # walk the other way so that the buildings stay on the right
-                start = start + along * 240
-            _building_row(
-                mi, rng, shapes, f"row{side}_", start, direction, 240, (5, 25), base=base, gaps=0.1
-            )
-        shapes["ground"] = {
-            "type": "rectangle",
-            "bsdf": ground,
-            "to_world": tr().rotate([0, 1, 0], math.degrees(yaw))
-            @ tr().rotate([1, 0, 0], -math.degrees(grade))
-            @ tr().rotate([1, 0, 0], -90)
-            @ tr().scale([300, 300, 1]),
-        }
-
-        def on_street(r):
-            p = across * r.uniform(-width / 2, width / 2) + along * r.uniform(-30, 80)
-            return float(p[0]), float(p[1])
-
-        _street_things(mi, rng, shapes, on_street, base=base, yaw=yaw)
+        _slope(mi, rng, shapes, ground, yaw)
     else:  # hills: a skyline that is not the horizon
-        mesh, base = _terrain(mi, rng, ground)
-        shapes["terrain"] = mesh
-        for k in range(int(rng.integers(5, 40))):
-            r, a = rng.uniform(4, 150), rng.uniform(0, 2 * math.pi)
-            x, z = r * math.cos(a), r * math.sin(a)
-            y0 = base(x, z)
-            if rng.random() < 0.7:
-                _tree(shapes, k, rng, x, z, y0, sunk=1.0)
-            else:
-                size = (rng.uniform(3, 20), rng.uniform(2.5, 9), rng.uniform(3, 15))
-                tex = _facade(rng, max(1, int(size[1] / 3)), max(1, int(size[2] / 4)))
-                shapes[f"house{k}"] = _obox(
-                    mi,
-                    (x, y0 + size[1] / 2 - 1, z),
-                    (size[0], size[1] + 2, size[2]),
-                    _diffuse(_texture(mi, tex)),
-                    rng.uniform(0, 6.3),
-                )
-        _street_things(
-            mi, rng, shapes, lambda r: tuple(r.uniform(-40, 40, 2)), base=base, n_things=0
-        )
+        _hills(mi, rng, shapes, ground)
     scene = {"type": "scene", "integrator": {"type": "path", "max_depth": 4}, **shapes}
     return scene, (0.0, eye_h, 0.0), kind, sky_path.name
 
