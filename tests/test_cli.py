@@ -208,7 +208,7 @@ def test_data_crop_cli(tmp_path, capsys):
         ],
         capsys,
     )
-    assert code == 1 and "field of view" in err
+    assert code == 2 and "--vfov-deg 0 is impossible" in err  # a usage error, before any work
     code, _, err = _run(
         [
             "data",

@@ -164,11 +164,12 @@ def test_cli_insert_and_its_errors(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "rendering" in err and "4/4" in err  # progress over the four renders
     cases = [
-        (["--at", "100,20"], "above the horizon"),
-        (["--at", "100,120", "--mesh", "no-such-mesh"], "no such mesh"),
-        (["--at", "100,120", "--vfov-deg", "50"], "all three"),
+        (["--at", "100,20"], "above the horizon", 1),
+        (["--at", "100,120", "--mesh", "no-such-mesh"], "no such mesh", 1),
+        (["--at", "100,120", "--vfov-deg", "50"], "all three", 2),  # a usage error
+        (["--at", "100,120", "--vfov-deg", "-50"], "strictly between 0 and 180", 2),
     ]
-    for extra, message in cases:
+    for extra, message, code in cases:
         args = [
             "insert",
             str(src),
@@ -186,7 +187,7 @@ def test_cli_insert_and_its_errors(tmp_path, capsys):
         ]
         if "--vfov-deg" in extra:
             args = ["insert", str(src), "--mesh", "cone", "-o", str(out), *extra]
-        assert main(args) == 1
+        assert main(args) == code
         err = capsys.readouterr().err.strip()
         assert message in err and len(err.splitlines()) == 1
     bad = tmp_path / "bad.jpg"

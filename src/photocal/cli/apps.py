@@ -7,7 +7,7 @@ import math
 import sys
 
 from ..extras import needs
-from .common import Parser, UsageError
+from .common import Parser, UsageError, check_camera_flags
 
 __all__ = ["register"]
 
@@ -27,8 +27,9 @@ def _cmd_insert(args) -> int:
     from ..imageio import read_rgb, write_image
 
     angles = (args.vfov_deg, args.pitch_deg, args.roll_deg)
+    check_camera_flags(args)
     if any(a is not None for a in angles) and any(a is None for a in angles):
-        raise ValueError(
+        raise UsageError(
             "give all three of --vfov-deg, --pitch-deg and --roll-deg, or none "
             "(then the calibrator estimates them)"
         )

@@ -15,6 +15,8 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from .common import UsageError, check_camera_flags
+
 __all__ = ["register", "expand_inputs", "overlay_paths"]
 
 
@@ -59,22 +61,9 @@ def _table_row(d: dict) -> str:
 
 def _check_arguments(args) -> None:
     """Usage errors (``ValueError``, exit status 2) before any work or model load."""
-    from ..camera import check_given
-
     if args.threads < 0:
         raise ValueError(f"--threads {args.threads} is impossible: give 0 (all) or more")
-    check_given(
-        vfov=math.radians(args.vfov_deg) if args.vfov_deg is not None else None,
-        focal_px=args.focal_px,
-        roll=math.radians(args.roll_deg) if args.roll_deg is not None else None,
-        pitch=math.radians(args.pitch_deg) if args.pitch_deg is not None else None,
-        names={
-            "vfov": "--vfov-deg",
-            "focal_px": "--focal-px",
-            "roll": "--roll-deg",
-            "pitch": "--pitch-deg",
-        },
-    )
+    check_camera_flags(args)
     if args.overlay:
         try:
             Path(args.overlay).mkdir(parents=True, exist_ok=True)
@@ -106,7 +95,7 @@ def overlay_paths(folder: Path, images: list[Path], example: Path | None = None)
 def _cmd_calibrate(args) -> int:
     try:
         _check_arguments(args)
-    except ValueError as exc:
+    except (ValueError, UsageError) as exc:
         print(f"photocal calibrate: error: {exc}", file=sys.stderr)
         return 2
     paths = list(args.paths)

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import argparse
 
-__all__ = ["Parser", "UsageError", "size", "triple"]
+__all__ = ["Parser", "UsageError", "size", "triple", "check_camera_flags"]
 
 
 class UsageError(Exception):
@@ -37,3 +37,35 @@ def triple(text: str) -> tuple[float, float, float]:
     if len(parts) != 3:
         raise argparse.ArgumentTypeError(f"expected VFOV,PITCH,ROLL in degrees, got {text!r}")
     return parts
+
+
+FLAG_NAMES = {
+    "vfov": "--vfov-deg",
+    "focal_px": "--focal-px",
+    "roll": "--roll-deg",
+    "pitch": "--pitch-deg",
+}
+
+
+def check_camera_flags(args) -> None:
+    """A usage error (exit 2, before any work) for impossible or conflicting camera flags:
+    ``camera.check_given`` on whichever of ``--vfov-deg``, ``--focal-px``, ``--roll-deg`` and
+    ``--pitch-deg`` the command has and was given."""
+    import math
+
+    from ..camera import check_given
+
+    def rad(name):
+        v = getattr(args, name, None)
+        return None if v is None else math.radians(v)
+
+    try:
+        check_given(
+            vfov=rad("vfov_deg"),
+            focal_px=getattr(args, "focal_px", None),
+            roll=rad("roll_deg"),
+            pitch=rad("pitch_deg"),
+            names=FLAG_NAMES,
+        )
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None

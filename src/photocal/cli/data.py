@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from ..extras import needs
-from .common import Parser, UsageError, size
+from .common import Parser, UsageError, check_camera_flags, size
 
 __all__ = ["register"]
 
@@ -48,13 +48,13 @@ def _cmd_data_fetch(args) -> int:
 
 
 def _cmd_data_crop(args) -> int:
-    from ..camera import Camera, check_camera
+    from ..camera import Camera
     from ..colour import display_encode
     from ..imageio import write_image
     from ..panorama import crop_from_panorama, load_panorama
 
+    check_camera_flags(args)
     vfov, pitch, roll = (math.radians(v) for v in (args.vfov_deg, args.pitch_deg, args.roll_deg))
-    check_camera(vfov, pitch, roll)
     out = Path(args.output)
     if out.suffix.lower() not in (".png", ".jpg", ".jpeg", ".exr", ".tif", ".tiff"):
         raise UsageError(f"{out}: unsupported output format (use .png, .jpg or .exr)")
