@@ -95,6 +95,8 @@ def test_the_core_runs_for_real(plain, tmp_path):
     out = _run(plain, "calibrate", "--example", "--json", cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     assert 40 < json.loads(out.stdout)["vfov_deg"] < 70
+    out = _run(plain, "calibrate", "--example", "--json", "--backend", "onnx", cwd=tmp_path)
+    assert out.returncode == 0 and 40 < json.loads(out.stdout)["vfov_deg"] < 70, out.stderr
     out = _run(plain, "perceptual", "--truth", "60,0,0", "--estimate", "60,0,12", cwd=tmp_path)
     assert out.returncode == 0 and json.loads(out.stdout)["sensitivity"] > 50
     folder = _labelled_folder(tmp_path / "labelled")

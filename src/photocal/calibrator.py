@@ -16,7 +16,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from .bins import Bins
 from .camera import (
@@ -29,7 +28,6 @@ from .camera import (
 from .decode import decode_distributions
 from .exif import EXIF_FOCAL_REL_STD, exif_prior
 from .imageio import open_photo
-from .model import HEADS, load_checkpoint
 
 __all__ = [
     "Calibrator",
@@ -50,8 +48,20 @@ UNCERTAIN_VFOV_DEG = 10.0  # a reported vFoV sigma above this is said in words
 MIN_SIDE = 32  # pixels: a smaller image holds no camera to speak of
 
 
-def default_model_path() -> Path:
-    return Path(__file__).parent / "models" / "default.safetensors"
+BACKENDS = ("torch", "onnx")
+
+
+def default_model_path(backend: str = "torch") -> Path:
+    """The shipped model: its safetensors checkpoint, or the same network exported to ONNX."""
+    suffix = {"torch": "safetensors", "onnx": "onnx"}[backend]
+    return Path(__file__).parent / "models" / f"default.{suffix}"
+
+
+def default_backend() -> str:
+    """PyTorch where it is installed, else ONNX Runtime."""
+    import importlib.util
+
+    return "torch" if importlib.util.find_spec("torch") is not None else "onnx"
 
 
 def example_photo_path() -> Path:
@@ -198,12 +208,18 @@ class Calibrator:
         bins: dict[str, Bins],
         preprocess,
         info: dict | None = None,
-        device: str | torch.device = "cpu",
+        device="cpu",
         flip_tta: bool = True,
         refine: bool = True,
     ):
-        self.model, self.bins, self.preprocess = model, bins, preprocess
-        self.info, self.device, self.flip_tta = info or {}, torch.device(device), flip_tta
+        from .runtime import TorchNet
+
+        # ``model``: a CalibrationNet (kept as .model, e.g. for photocal explain) or a runtime
+        # network callable (photocal.runtime.OnnxNet)
+        self.model = model if hasattr(model, "state_dict") else None
+        self.net = TorchNet(model, device) if self.model is not None else model
+        self.bins, self.preprocess = bins, preprocess
+        self.info, self.flip_tta = info or {}, flip_tta
         self.refine = refine
         # Per-source, per-parameter factors making +-1 sigma hold the truth 68 % of the time
         # (fitted on validation scenes by benchmarks/uncertainty.py, stored in the checkpoint).
@@ -226,14 +242,35 @@ class Calibrator:
         device: str = "cpu",
         flip_tta: bool = True,
         refine: bool = True,
+        backend: str | None = None,
     ) -> Calibrator:
-        """The shipped default model, or a ``.safetensors`` checkpoint from ``photocal train``.
+        """The shipped default model, a ``.safetensors`` checkpoint from ``photocal train`` or an
+        ``.onnx`` export (``photocal model export-onnx``).
 
         ``refine`` (default) fits the estimate to the image's lines where it has enough of them
-        (``photocal.refine``); ``False`` gives the network alone.
+        (``photocal.refine``); ``False`` gives the network alone. ``backend`` "torch" or "onnx"
+        (ONNX Runtime, no torch needed); by default an ``.onnx`` path runs on ONNX Runtime and
+        the shipped model on PyTorch where it is installed.
         """
-        path = Path(path) if path else default_model_path()
-        model, bins, pre, info = load_checkpoint(path, device)
+        if backend is not None and backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+        if path is not None and Path(path).suffix == ".onnx":
+            if backend == "torch":
+                raise ValueError(f"{path}: an ONNX model runs on the onnx backend")
+            backend = "onnx"
+        backend = backend or default_backend()
+        if backend == "onnx":
+            from .runtime import load_onnx
+
+            if path is not None and Path(path).suffix != ".onnx":
+                raise ValueError(
+                    f"{path}: the onnx backend runs .onnx models (photocal model export-onnx)"
+                )
+            net, bins, pre, info = load_onnx(path or default_model_path("onnx"))
+            return cls(net, bins, pre, info, device, flip_tta, refine)
+        from .model import load_checkpoint
+
+        model, bins, pre, info = load_checkpoint(path or default_model_path(), device)
         return cls(model, bins, pre, info, device, flip_tta, refine)
 
     # ------------------------------------------------------------------ inputs
@@ -265,7 +302,6 @@ class Calibrator:
         return LoadedImage(np.asarray(pil), w, h, exif_v, str(path), (note,) if note else ())
 
     # ------------------------------------------------------------------ inference
-    @torch.no_grad()
     def predict_distributions(self, images: Sequence[np.ndarray]) -> dict[str, np.ndarray]:
         """uint8 RGB images -> softmax distributions ``{head: (B, n)}``.
 
@@ -273,12 +309,10 @@ class Calibrator:
         distribution is reversed (the psi bins are symmetric, a mirror negates the roll) and the
         two predictions are averaged (what it gains: docs/BENCHMARKS.md, "Speed and memory").
         """
-        batch = torch.from_numpy(np.stack([self.preprocess(im) for im in images]))
-        batch = batch.to(self.device)
+        batch = np.stack([self.preprocess(im) for im in images])
         if self.flip_tta:
-            batch = torch.cat([batch, torch.flip(batch, dims=[3])])
-        logits = self.model(batch)
-        probs = {k: torch.softmax(logits[k].float(), -1).cpu().numpy() for k in HEADS}
+            batch = np.concatenate([batch, batch[..., ::-1]])
+        probs = self.net.probabilities(np.ascontiguousarray(batch))
         if self.flip_tta:
             n = len(images)
             probs = {

@@ -92,6 +92,16 @@ def overlay_paths(folder: Path, images: list[Path], example: Path | None = None)
     return out
 
 
+def _set_threads(n: int) -> None:
+    """Torch's intra-op threads, where torch is there (ONNX Runtime takes its own default)."""
+    import importlib.util
+
+    if importlib.util.find_spec("torch") is not None:
+        import torch
+
+        torch.set_num_threads(n)
+
+
 def _cmd_calibrate(args) -> int:
     try:
         _check_arguments(args)
@@ -111,14 +121,13 @@ def _cmd_calibrate(args) -> int:
             file=sys.stderr,
         )
         return 2
-    import torch
     from tqdm import tqdm
 
     from ..calibrator import Calibrator
     from ..overlay import write_overlay
 
     if args.threads:
-        torch.set_num_threads(args.threads)
+        _set_threads(args.threads)
     files, errors = expand_inputs(paths)
     overlays = (
         dict(zip(files, overlay_paths(Path(args.overlay), files, example))) if args.overlay else {}
@@ -145,7 +154,7 @@ def _cmd_calibrate(args) -> int:
         record = open(args.output, "a")  # noqa: SIM115 - closed below
     calibrated = 0
     if files:
-        calib = Calibrator.load(args.model, refine=not args.no_refine)
+        calib = Calibrator.load(args.model, refine=not args.no_refine, backend=args.backend)
         vfov = math.radians(args.vfov_deg) if args.vfov_deg else None
         roll = math.radians(args.roll_deg) if args.roll_deg is not None else None
         pitch = math.radians(args.pitch_deg) if args.pitch_deg is not None else None
@@ -255,7 +264,13 @@ def register(sub) -> None:
         metavar="FILE.jsonl",
         help="also append JSON Lines to FILE; a rerun skips inputs already done",
     )
-    c.add_argument("--model", help="a .safetensors checkpoint (default: the shipped model)")
+    c.add_argument("--model", help="a .safetensors or .onnx model (default: the shipped model)")
+    c.add_argument(
+        "--backend",
+        choices=("torch", "onnx"),
+        help="run the network on PyTorch or ONNX Runtime (default: torch where installed; "
+        "an .onnx model runs on onnx)",
+    )
     c.add_argument(
         "--no-exif",
         action="store_true",

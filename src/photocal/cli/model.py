@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from ..extras import require
+from ..extras import needs, require
 from .common import Parser
 
 __all__ = ["register"]
@@ -45,6 +45,19 @@ def _cmd_model_fit_uncertainty(args) -> int:
     return 0
 
 
+def _cmd_model_export_onnx(args) -> int:
+    from ..calibrator import default_model_path
+    from ..runtime import OPSET, export_onnx
+
+    src = Path(args.model) if args.model else default_model_path()
+    if not src.exists():
+        raise ValueError(f"{src}: no such checkpoint")
+    out = export_onnx(src, args.out)
+    print(f"{out}: {src.name} as ONNX (opset {OPSET}), {out.stat().st_size / 1e6:.1f} MB",
+          file=sys.stderr)  # fmt: skip
+    return 0
+
+
 def register(sub) -> None:
     mo = sub.add_parser("model", help="inspect a checkpoint or calibrate its uncertainties")
     msub = mo.add_subparsers(dest="model_command", parser_class=Parser, required=True)
@@ -70,3 +83,14 @@ def register(sub) -> None:
     )
     mf.add_argument("-q", "--quiet", action="store_true")
     mf.set_defaults(func=_cmd_model_fit_uncertainty)
+    mx = msub.add_parser(
+        "export-onnx",
+        help="export a checkpoint to ONNX (runs on ONNX Runtime, without torch)",
+        description="Write the network as one ONNX file (dynamic batch) carrying the "
+        "checkpoint's bins, preprocessing and metadata; 'photocal calibrate --model OUT.onnx' "
+        "and Calibrator.load('OUT.onnx') run it on ONNX Runtime.",
+    )
+    mx.add_argument("out", metavar="OUT.onnx")
+    mx.add_argument("--model", help="a .safetensors checkpoint (default: the shipped one)")
+    mx.set_defaults(func=_cmd_model_export_onnx)
+    needs(mx, "export")

@@ -1,0 +1,140 @@
+"""Running the network: PyTorch, or ONNX Runtime without torch.
+
+A network here is a callable from a float32 batch ``(B, 3, S, S)`` (the preprocessed photos) to
+``{head: (B, n) logits}`` as NumPy arrays. ``TorchNet`` wraps a ``CalibrationNet``; ``OnnxNet``
+an ONNX file made by :func:`export_onnx` (``photocal model export-onnx``), which carries the
+checkpoint's bins, preprocessing and metadata (sigma calibration included) in its metadata, so an
+ONNX file alone is a complete model. Its weights are float32 with batch norm folded into the
+convolutions by the exporter (half precision would round the folded weights: up to 0.09 deg of
+pitch), so it computes what the checkpoint does to about 1e-5 deg.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .bins import Bins
+from .preprocess import Preprocess
+
+__all__ = ["HEADS", "TorchNet", "OnnxNet", "load_onnx", "export_onnx", "OPSET"]
+
+HEADS = ("psi", "rho", "vfov")
+OPSET = 18
+
+
+class TorchNet:
+    """A ``CalibrationNet`` as a NumPy-in, NumPy-out callable (no gradients)."""
+
+    def __init__(self, model, device="cpu"):
+        import torch
+
+        self.model, self.device = model, torch.device(device)
+
+    def __call__(self, batch: np.ndarray) -> dict[str, np.ndarray]:
+        import torch
+
+        with torch.no_grad():
+            out = self.model(torch.from_numpy(batch).to(self.device))
+        return {k: out[k].float().cpu().numpy() for k in HEADS}
+
+    def probabilities(self, batch: np.ndarray) -> dict[str, np.ndarray]:
+        """Softmax distributions ``{head: (B, n)}`` (computed by torch, in float32)."""
+        import torch
+
+        with torch.no_grad():
+            out = self.model(torch.from_numpy(batch).to(self.device))
+        return {k: torch.softmax(out[k].float(), -1).cpu().numpy() for k in HEADS}
+
+
+class OnnxNet:
+    """An ONNX Runtime session of an exported network."""
+
+    def __init__(self, path: str | Path, threads: int = 0):
+        import onnxruntime as ort
+
+        so = ort.SessionOptions()
+        if threads:
+            so.intra_op_num_threads = threads
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+
+    def __call__(self, batch: np.ndarray) -> dict[str, np.ndarray]:
+        out = self.session.run(list(HEADS), {"image": np.ascontiguousarray(batch, np.float32)})
+        return dict(zip(HEADS, out))
+
+    def probabilities(self, batch: np.ndarray) -> dict[str, np.ndarray]:
+        """Softmax distributions ``{head: (B, n)}`` (float32)."""
+        out = {}
+        for k, z in self(batch).items():
+            e = np.exp(z - z.max(-1, keepdims=True))
+            out[k] = e / e.sum(-1, keepdims=True)
+        return out
+
+
+def load_onnx(path: str | Path, threads: int = 0):
+    """An exported model -> ``(OnnxNet, bins, preprocess, info)``, as ``load_checkpoint``
+    (ONNX Runtime alone: no torch, no onnx package)."""
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"{path}: no such model")
+    try:
+        net = OnnxNet(path, threads)
+    except Exception as exc:  # onnxruntime raises its own load errors
+        raise ValueError(f"{path}: not an ONNX model ({str(exc).splitlines()[0]})") from None
+    meta = net.session.get_modelmeta().custom_metadata_map
+    if "photocal_bins" not in meta:
+        raise ValueError(f"{path}: not a photocal ONNX model (no bins in its metadata)")
+    bins = {k: Bins(np.asarray(v, float)) for k, v in json.loads(meta["photocal_bins"]).items()}
+    pre = Preprocess(**json.loads(meta["photocal_preprocess"]))
+    info = json.loads(meta.get("photocal_info", "{}"))
+    return net, bins, pre, info
+
+
+def export_onnx(checkpoint: str | Path, out: str | Path) -> Path:
+    """Export a safetensors checkpoint to one self-contained ONNX file (dynamic batch, opset
+    ``OPSET``; bins, preprocessing and metadata in its metadata)."""
+    from .extras import require
+
+    require("export", "exporting to ONNX")
+    import onnx
+    import torch
+
+    from .model import load_checkpoint
+
+    model, bins, pre, info = load_checkpoint(checkpoint)
+
+    class Heads(torch.nn.Module):
+        def __init__(self, m):
+            super().__init__()
+            self.m = m
+
+        def forward(self, image):
+            o = self.m(image)
+            return o["psi"], o["rho"], o["vfov"]
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    batch = torch.export.Dim("batch", min=1, max=4096)
+    example = torch.zeros(2, 3, pre.input_size, pre.input_size)
+    tmp = out.with_suffix(".tmp.onnx")
+    torch.onnx.export(Heads(model.eval()), (example,), str(tmp), input_names=["image"],
+                      output_names=list(HEADS), dynamic_shapes={"image": {0: batch}},
+                      opset_version=OPSET, dynamo=True, verbose=False)  # fmt: skip
+    proto = onnx.load(str(tmp))  # weights and all, from the exporter's side file
+    for f in tmp.parent.glob(tmp.name + "*"):
+        f.unlink()
+    meta = {
+        "photocal_bins": json.dumps({k: np.asarray(b.edges).tolist() for k, b in bins.items()}),
+        "photocal_preprocess": json.dumps(pre.as_dict()),
+        "photocal_info": json.dumps(info),
+        "photocal_source": Path(checkpoint).name,
+    }
+    del proto.metadata_props[:]
+    for k, v in meta.items():
+        proto.metadata_props.add(key=k, value=v)
+    onnx.checker.check_model(proto)
+    onnx.save(proto, str(out))
+    return out
