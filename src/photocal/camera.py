@@ -184,9 +184,12 @@ def perspective_field(pixels, pitch, roll, focal_px, width, height):
     what a network reads locally. One camera (scalar angles). Returns ``(latitude (*,), up (*,
     2))``.
     """
+    from .spherical import lonlat
+
     d = unproject(pixels, focal_px, width, height)
-    up = rotation_matrix(pitch, roll)[:, 1]  # world up in camera coordinates
-    latitude = np.arcsin(np.clip(np.sum(d * up, -1), -1.0, 1.0))
+    rot = rotation_matrix(pitch, roll)
+    up = rot[:, 1]  # world up in camera coordinates
+    latitude = lonlat(d @ rot)[1]  # the rays in world coordinates: their elevation
     x, y = d[..., 0] / d[..., 2], d[..., 1] / d[..., 2]
     du, dv = up[..., 0] - x * up[..., 2], -(up[..., 1] - y * up[..., 2])
     norm = np.maximum(np.hypot(du, dv), 1e-12)
