@@ -156,3 +156,29 @@ def test_border_points_and_bad_queries(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["search", "--db", "x", "--horizon", "0.5"])
     assert exc.value.code == 2
+
+
+def test_another_model_reindexes_unless_kept(crops, tmp_path, capsys):
+    from photocal.calibrator import default_model_path
+    from photocal.model import update_checkpoint_info
+
+    folder, _ = crops
+    db = tmp_path / "cat.sqlite"
+    other = tmp_path / "other.safetensors"  # the same network, another file (another digest)
+    update_checkpoint_info(default_model_path(), other, {"note": "a copy"})
+    assert main(["index", str(folder), "--db", str(db), "-q"]) == 0
+    capsys.readouterr()
+    keep = ["index", str(folder), "--db", str(db), "-q", "--model", str(other), "--keep-model"]
+    assert main(keep) == 0
+    assert "0 added, 0 updated, 40 unchanged" in capsys.readouterr().err
+    assert main(["index", str(folder), "--db", str(db), "-q", "--model", str(other)]) == 0
+    assert "0 added, 40 updated, 0 unchanged" in capsys.readouterr().err
+    with sqlite3.connect(db) as c:
+        digests = {r[0] for r in c.execute("SELECT DISTINCT model_sha256 FROM photos")}
+    assert len(digests) == 1 and digests != {cat_digest(default_model_path())}
+
+
+def cat_digest(path):
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
