@@ -165,11 +165,14 @@ def workspace(tmp_path_factory, download_cache):
     for sub in ("panoramas", "meshes"):
         (folder / sub).mkdir()
         (folder / sub / ".downloads").symlink_to(download_cache, target_is_directory=True)
+    # the study's pairs use the scanned meshes: fetched here too, so each block can run alone
+    fetched = subprocess.run(["photocal", "meshes", "fetch", "-q"], cwd=folder, env=_env(folder),
+                             capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert fetched.returncode == 0, fetched.stderr
     return folder
 
 
-# What each block of the README leaves behind (the blocks run in order, in one folder: the
-# study's pairs use the meshes fetched in the insertion block).
+# What each block of the README leaves behind (the blocks run in order, in one folder).
 MADE = {
     1: ["cams.jsonl", "out/a.heic.jpg"],
     2: ["report/report.md"],

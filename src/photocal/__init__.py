@@ -1,7 +1,10 @@
 """photocal: single-image camera calibration (field of view, pitch, roll, horizon).
 
->>> from photocal import Calibrator                     # doctest: +SKIP
->>> est = Calibrator.load().calibrate("photo.jpg")       # doctest: +SKIP
+>>> from photocal import Calibrator
+>>> from photocal.calibrator import example_photo_path
+>>> est = Calibrator.load().calibrate(example_photo_path())  # or "photo.jpg"
+>>> 45 < est.vfov_deg < 65
+True
 
 ``Calibrator`` (and torch with it) is imported on first use, so the geometry helpers stay light.
 """
