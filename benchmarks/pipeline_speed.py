@@ -5,10 +5,10 @@
 
 The labelled folder's crops are first written as JPEGs ``--height`` pixels tall (aspect kept) to a
 temporary folder; then, one photo at a time in one process on one thread: ``photocal``'s default
-pipeline (decode, network with and without mirror averaging, fusion with the lines, the JSON
-object serialised), the fusion alone (on the decoded pixels, network excluded), and lu-vp-detect's
-``find_vps`` with the true focal length given (it decodes the file itself). Prints median and mean
-milliseconds per photo and the ratio.
+pipeline (decode, network with and without mirror averaging, on PyTorch and on ONNX Runtime,
+fusion with the lines, the JSON object serialised), the fusion alone (on the decoded pixels,
+network excluded), and lu-vp-detect's ``find_vps`` with the true focal length given (it decodes
+the file itself). Prints median and mean milliseconds per photo and the ratio.
 """
 
 from __future__ import annotations
@@ -63,11 +63,13 @@ def main() -> None:
             focal = args.height / (2 * math.tan(math.radians(lab["vfov_deg"]) / 2))
             items.append((path, focal, width))
         rows = {}
-        for tta in (True, False):
-            calib = Calibrator.load(args.model, flip_tta=tta)
-            rows[f"photocal, mirror averaging {'on' if tta else 'off'}"] = timed(
-                lambda it, c=calib: json.dumps(c.calibrate(it[0]).to_json()), items
-            )
+        for backend in ("torch", "onnx"):
+            for tta in (True, False):
+                model = args.model if backend == "torch" else None  # the shipped ONNX model
+                calib = Calibrator.load(model, flip_tta=tta, backend=backend)
+                rows[f"photocal ({backend}), mirror averaging {'on' if tta else 'off'}"] = timed(
+                    lambda it, c=calib: json.dumps(c.calibrate(it[0]).to_json()), items
+                )
         calib = Calibrator.load(args.model)
         from photocal.refine import Belief, refine_camera
 
