@@ -1,6 +1,7 @@
-"""The plain install (``pip install photocal``, no extras), in a fresh virtual environment:
-every subcommand's help works, the core commands run for real, and each optional side names
-its extra in one line with exit status 1, never a traceback."""
+"""The plain install (``pip install photocal``, no extras: no torch), in a fresh virtual
+environment: every subcommand's help works, the core commands run for real (the network on ONNX
+Runtime), and each optional side names its extra in one line with exit status 1, never a
+traceback."""
 
 import json
 import os
@@ -47,12 +48,12 @@ SUBCOMMANDS = [
 
 @pytest.fixture(scope="module")
 def plain(tmp_path_factory):
-    """A fresh venv holding photocal and its core dependencies only -> its ``photocal``."""
+    """A fresh venv holding photocal and its core dependencies only (no torch) -> its
+    ``photocal``."""
     venv = tmp_path_factory.mktemp("plain") / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
     pip = [str(venv / "bin" / "python"), "-m", "pip", "install", "--quiet"]
-    torch = f"torch=={__import__('torch').__version__.split('+')[0]}"  # the one installed here
-    done = subprocess.run([*pip, torch, str(ROOT)], capture_output=True, text=True, timeout=1200)
+    done = subprocess.run([*pip, str(ROOT)], capture_output=True, text=True, timeout=1200)
     assert done.returncode == 0, done.stderr[-3000:]
     return venv / "bin" / "photocal"
 
@@ -66,7 +67,7 @@ def _run(exe, *args, cwd):
 
 def test_the_plain_install_has_no_optional_side(plain):
     python = plain.with_name("python")
-    optional = ["OpenEXR", "matplotlib", "mitsuba", "trimesh", "fastapi", "uvicorn", "pytest"]
+    optional = ["torch", "OpenEXR", "matplotlib", "mitsuba", "trimesh", "fastapi", "uvicorn"]
     code = f"import importlib.util as u; print([m for m in {optional!r} if u.find_spec(m)])"
     out = subprocess.run([str(python), "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
@@ -152,6 +153,14 @@ def test_each_optional_side_names_its_extra(plain, tmp_path):
             ["study", "analyse", "--pairs", tmp_path, "--db", tmp_path / "s.db", "--out", tmp_path],
             "eval",
         ),  # fmt: skip
+        (["model", "export-onnx", tmp_path / "m.onnx"], "torch"),
+        (["train", "--data", tmp_path, "--out", tmp_path / "run"], "torch"),
+        (["explain", photo, "-o", tmp_path / "f.png"], "torch"),
+        (
+            ["model", "fit-uncertainty", "--fit", folder, "-o", tmp_path / "m.safetensors"],
+            "torch",
+        ),  # fmt: skip
+        (["calibrate", photo, "--backend", "torch"], "torch"),
     ]
     for args, extra in cases:
         out = _run(plain, *args, cwd=tmp_path)

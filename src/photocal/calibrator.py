@@ -268,6 +268,9 @@ class Calibrator:
                 )
             net, bins, pre, info = load_onnx(path or default_model_path("onnx"))
             return cls(net, bins, pre, info, device, flip_tta, refine)
+        from .extras import require
+
+        require("torch", "running a .safetensors checkpoint (or its ONNX export: --backend onnx)")
         from .model import load_checkpoint
 
         model, bins, pre, info = load_checkpoint(path or default_model_path(), device)

@@ -30,7 +30,6 @@ __all__ = [
     "kl_loss",
     "save_checkpoint",
     "load_checkpoint",
-    "read_checkpoint_info",
     "update_checkpoint_info",
     "HEADS",
 ]
@@ -240,17 +239,6 @@ def save_checkpoint(
     }
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     save_file(tensors, str(path), metadata=meta)
-
-
-def read_checkpoint_info(path: str | Path) -> dict:
-    """A checkpoint's ``info`` metadata (training config, validation metrics, ...), no weights."""
-    from safetensors import safe_open
-
-    try:
-        with safe_open(str(path), framework="pt", device="cpu") as f:
-            return json.loads((f.metadata() or {}).get("info", "{}"))
-    except Exception as exc:
-        raise ValueError(f"{path}: not a photocal checkpoint ({exc})") from None
 
 
 def update_checkpoint_info(src: str | Path, dst: str | Path, updates: dict) -> None:

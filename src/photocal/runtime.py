@@ -19,7 +19,15 @@ import numpy as np
 from .bins import Bins
 from .preprocess import Preprocess
 
-__all__ = ["HEADS", "TorchNet", "OnnxNet", "load_onnx", "export_onnx", "OPSET"]
+__all__ = [
+    "HEADS",
+    "TorchNet",
+    "OnnxNet",
+    "load_onnx",
+    "export_onnx",
+    "read_checkpoint_info",
+    "OPSET",
+]
 
 HEADS = ("psi", "rho", "vfov")
 OPSET = 18
@@ -72,6 +80,17 @@ class OnnxNet:
             e = np.exp(z - z.max(-1, keepdims=True))
             out[k] = e / e.sum(-1, keepdims=True)
         return out
+
+
+def read_checkpoint_info(path: str | Path) -> dict:
+    """A checkpoint's ``info`` metadata (training config, validation metrics, ...), no weights."""
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), framework="np") as f:
+            return json.loads((f.metadata() or {}).get("info", "{}"))
+    except Exception as exc:
+        raise ValueError(f"{path}: not a photocal checkpoint ({exc})") from None
 
 
 def load_onnx(path: str | Path, threads: int = 0):

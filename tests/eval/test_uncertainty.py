@@ -34,7 +34,7 @@ def test_a_floor_covers_what_the_sigma_misses():
 
 def test_fit_uncertainty_writes_a_checkpoint_the_calibrator_reads(folder, tmp_path, capsys):
     from photocal import Calibrator
-    from photocal.model import read_checkpoint_info
+    from photocal.runtime import read_checkpoint_info
 
     out = tmp_path / "calibrated.safetensors"
     assert main(["model", "fit-uncertainty", "--fit", str(folder), "-o", str(out), "-q"]) == 0

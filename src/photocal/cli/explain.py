@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 
+from ..extras import needs
 from .common import UsageError
 
 __all__ = ["register"]
@@ -52,3 +53,4 @@ def register(sub) -> None:
     e.add_argument("--npy", help="also save the map(s) as a NumPy array (params, H, W)")
     e.add_argument("--model", help="a .safetensors checkpoint (default: the shipped model)")
     e.set_defaults(func=_cmd_explain)
+    needs(e, "torch")

@@ -15,7 +15,7 @@ def _cmd_model_info(args) -> int:
     import json
 
     from ..calibrator import default_model_path
-    from ..model import read_checkpoint_info
+    from ..runtime import read_checkpoint_info
 
     path = Path(args.model) if args.model else default_model_path()
     if not path.exists():
@@ -83,6 +83,7 @@ def register(sub) -> None:
     )
     mf.add_argument("-q", "--quiet", action="store_true")
     mf.set_defaults(func=_cmd_model_fit_uncertainty)
+    needs(mf, "torch")
     mx = msub.add_parser(
         "export-onnx",
         help="export a checkpoint to ONNX (runs on ONNX Runtime, without torch)",
@@ -93,4 +94,4 @@ def register(sub) -> None:
     mx.add_argument("out", metavar="OUT.onnx")
     mx.add_argument("--model", help="a .safetensors checkpoint (default: the shipped one)")
     mx.set_defaults(func=_cmd_model_export_onnx)
-    needs(mx, "export")
+    needs(mx, "torch", "export")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from ..extras import needs
 from .common import UsageError
 
 __all__ = ["register"]
@@ -53,3 +54,4 @@ def register(sub) -> None:
     t.add_argument("--set", nargs="*", metavar="KEY=VALUE", help="config overrides")
     t.add_argument("-q", "--quiet", action="store_true")
     t.set_defaults(func=_cmd_train)
+    needs(t, "torch")

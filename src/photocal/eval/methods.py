@@ -112,7 +112,7 @@ class ConstantMethod(Method):
     def __init__(self, model: str | None = None, constant: Sequence[float] | None = None, **_):
         if constant is None:
             from ..calibrator import default_model_path
-            from ..model import read_checkpoint_info
+            from ..runtime import read_checkpoint_info
 
             info = read_checkpoint_info(Path(model) if model else default_model_path())
             cam = info.get("train_mean_camera")
