@@ -372,11 +372,13 @@ class Calibrator:
         out = []
         for i, image in enumerate(loaded):
             p = {k: v[i : i + 1] for k, v in probs.items()}
-            est = self._estimate(p, image)  # the network alone
-            prior = self._vfov_prior(est, image, use_exif, vfov, focal_px)
-            if prior is not None:  # decoded again with the field of view known
-                value, sigma, source, notes = prior
-                est = self._estimate(p, image, value, sigma, source, notes)
+            given = vfov if focal_px is None else float(focal_to_vfov(focal_px, image.height))
+            if given is not None:
+                est = self._estimate(p, image, float(given), 0.0, "given")
+            else:
+                est = self._estimate(p, image)  # the network alone
+                if use_exif and image.exif_vfov is not None:  # decoded again with EXIF's
+                    est = self._estimate(p, image, *self._exif_prior(est, image))
             if roll is not None:
                 est = est.replace(roll=float(roll), roll_std=0.0)
             if pitch is not None:  # a given pitch stands even where the horizon cannot
@@ -394,14 +396,9 @@ class Calibrator:
             out.append(est)
         return out
 
-    def _vfov_prior(self, net: CameraEstimate, image: LoadedImage, use_exif, vfov, focal_px):
-        """(vfov, sigma, source, notes) of a given or EXIF field of view, or None."""
-        if focal_px is not None:
-            return float(focal_to_vfov(focal_px, image.height)), 0.0, "given", ()
-        if vfov is not None:
-            return float(vfov), 0.0, "given", ()
-        if not (use_exif and image.exif_vfov is not None):
-            return None
+    def _exif_prior(self, net: CameraEstimate, image: LoadedImage):
+        """(vfov, sigma, "exif", notes) of the EXIF field of view, with a note where the
+        network's estimate ``net`` puts it beyond 3 sigma."""
         exif_v = image.exif_vfov
         notes = ()
         if abs(net.vfov - exif_v) > 3 * net.vfov_std:

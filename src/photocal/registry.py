@@ -16,7 +16,11 @@ __all__ = ["debian_package", "download", "run_tool", "sha256_file"]
 
 def sha256_file(path: Path) -> str:
     """The file's SHA-256, hex."""
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):  # a panorama or a model: 1 MiB reads
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def run_tool(cmd: list[str], cwd: Path) -> None:

@@ -41,20 +41,22 @@ class TorchNet:
 
         self.model, self.device = model, torch.device(device)
 
-    def __call__(self, batch: np.ndarray) -> dict[str, np.ndarray]:
+    def _forward(self, batch: np.ndarray, softmax: bool) -> dict[str, np.ndarray]:
         import torch
 
         with torch.no_grad():
             out = self.model(torch.from_numpy(batch).to(self.device))
-        return {k: out[k].float().cpu().numpy() for k in HEADS}
+            return {
+                k: (torch.softmax(out[k].float(), -1) if softmax else out[k].float()).cpu().numpy()
+                for k in HEADS
+            }
+
+    def __call__(self, batch: np.ndarray) -> dict[str, np.ndarray]:
+        return self._forward(batch, softmax=False)
 
     def probabilities(self, batch: np.ndarray) -> dict[str, np.ndarray]:
         """Softmax distributions ``{head: (B, n)}`` (computed by torch, in float32)."""
-        import torch
-
-        with torch.no_grad():
-            out = self.model(torch.from_numpy(batch).to(self.device))
-        return {k: torch.softmax(out[k].float(), -1).cpu().numpy() for k in HEADS}
+        return self._forward(batch, softmax=True)
 
 
 class OnnxNet:

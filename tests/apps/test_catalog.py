@@ -17,6 +17,7 @@ from photocal.cli import main
 from photocal.data.augment import tonemap
 from photocal.imageio import write_image
 from photocal.panorama import crop_from_panorama, load_panorama
+from photocal.registry import sha256_file
 
 FIXTURE = Path(__file__).parents[1] / "fixtures" / "courtyard.exr"
 
@@ -175,10 +176,4 @@ def test_another_model_reindexes_unless_kept(crops, tmp_path, capsys):
     assert "0 added, 40 updated, 0 unchanged" in capsys.readouterr().err
     with sqlite3.connect(db) as c:
         digests = {r[0] for r in c.execute("SELECT DISTINCT model_sha256 FROM photos")}
-    assert len(digests) == 1 and digests != {cat_digest(default_model_path())}
-
-
-def cat_digest(path):
-    import hashlib
-
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    assert len(digests) == 1 and digests != {sha256_file(default_model_path())}

@@ -10,7 +10,6 @@ border points sit in an R*-tree, so a query reads a few pages, not the table.
 
 from __future__ import annotations
 
-import hashlib
 import math
 import sqlite3
 import sys
@@ -18,6 +17,8 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from ..registry import sha256_file
 
 __all__ = ["Catalog", "Match", "IndexReport", "border_points", "SCHEMA_VERSION"]
 
@@ -96,14 +97,6 @@ class IndexReport:
     unchanged: int = 0
     removed: int = 0
     failed: list[tuple[str, str]] = field(default_factory=list)
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 class Catalog:
@@ -223,7 +216,7 @@ class Catalog:
         if not folder.is_dir():
             raise ValueError(f"{folder}: no such folder")
         model_path = Path(model) if model else default_model_path()
-        digest = _sha256(model_path)
+        digest = sha256_file(model_path)
         stored_model = self._meta("model_sha256")
         reindex = stored_model is not None and stored_model != digest and not keep_model
         files = [p.resolve() for p in find_images(folder)]
@@ -248,9 +241,8 @@ class Catalog:
                 report.unchanged += 1
                 continue
             todo.append((p, st))
-        self._set_meta(
-            "model_sha256", digest if not (keep_model and stored_model) else stored_model
-        )
+        kept = keep_model and stored_model is not None
+        self._set_meta("model_sha256", stored_model if kept else digest)
         self.db.commit()
         if not todo:
             return report
@@ -258,7 +250,7 @@ class Catalog:
         bar = tqdm(total=len(todo), desc="indexing", unit="img", file=sys.stderr,
                    disable=not progress)  # fmt: skip
         for p, st in todo:
-            sha = _sha256(p)
+            sha = sha256_file(p)
             row = known.get(str(p))
             if row and row[2] == sha and row[3] == digest:  # touched, not changed
                 self.db.execute("UPDATE photos SET mtime = ? WHERE path = ?", (st.st_mtime, str(p)))

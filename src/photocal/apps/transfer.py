@@ -60,10 +60,11 @@ def _contact_and_top(mask: np.ndarray) -> tuple[tuple[float, float], tuple[float
     return (float(xb) + 0.5, bottom + 1.0), (float(xt) + 0.5, float(top))
 
 
-def object_extent(camera: Camera, mask: np.ndarray, camera_height: float):
+def object_extent(camera: Camera, mask: np.ndarray, camera_height: float, ends=None):
     """``(ground point, real height in metres)`` of the object a mask covers in a photo seen by
-    ``camera`` at ``camera_height`` above the ground."""
-    (xb, yb), (xt, yt) = _contact_and_top(mask)
+    ``camera`` at ``camera_height`` above the ground (``ends``: the mask's contact point and
+    top, where the caller has them)."""
+    (xb, yb), (xt, yt) = ends or _contact_and_top(mask)
     g = ground_point(camera, xb, min(yb, camera.height), camera_height)
     c = np.array([0.0, camera_height, 0.0])
     ray = camera.pixels_to_world(np.array([[xt, yt]]))[0]
@@ -119,8 +120,9 @@ def transfer_object(
         source_camera = source_camera.scaled(sw, sh)
     if (target_camera.width, target_camera.height) != (tw, th):
         target_camera = target_camera.scaled(tw, th)
-    g_src, height = object_extent(source_camera, mask, source_camera_height)
-    (xb, yb), (_, yt) = _contact_and_top(mask)
+    ends = _contact_and_top(mask)
+    (xb, yb), (_, yt) = ends
+    _, height = object_extent(source_camera, mask, source_camera_height, ends)
     src_px = yb - yt
     if at is None:
         at = (xb / sw * tw, _row_keeping_size(target_camera, xb / sw * tw, height,
@@ -159,7 +161,7 @@ def transfer_object(
 def _row_keeping_size(camera, x, height, camera_height, src_px) -> float:
     """The row below the horizon where an object ``height`` tall standing at column ``x`` is
     ``src_px`` pixels tall (the nearest row to the bottom if it is never that small)."""
-    lo, hi = None, camera.height - 1e-3
+    hi = camera.height - 1e-3
     ends = camera.horizon_endpoints()
     horizon = float(np.interp(x, [ends[0][0], ends[1][0]], [ends[0][1], ends[1][1]]))
     lo = max(0.0, horizon) + 1.0

@@ -15,14 +15,14 @@ def _provenance(model: str | None, argv: list[str]) -> dict:
     """What produced a report: photocal's version, the checkpoint and its digest, the date and
     the command line."""
     import datetime
-    import hashlib
     import shlex
 
     from .. import __version__
     from ..calibrator import default_model_path
+    from ..registry import sha256_file
 
     path = Path(model) if model else default_model_path()
-    digest = hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else "missing"
+    digest = sha256_file(path) if path.is_file() else "missing"
     return {
         "photocal": __version__,
         "model": str(path) if model else "shipped default",

@@ -14,10 +14,11 @@ keyword arguments)::
 
 from __future__ import annotations
 
-import hashlib
 import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
+
+from ..registry import sha256_file
 
 __all__ = ["Method", "available_methods", "make_method"]
 
@@ -52,7 +53,7 @@ class Method:
 
 
 def _file_digest(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+    return sha256_file(Path(path))[:16]
 
 
 class PhotocalMethod(Method):

@@ -25,6 +25,7 @@ import torch
 from torch.nn import functional as F
 
 from ..bins import default_bins
+from ..data.dataset import ShardStream, collate, encode_targets
 from ..decode import decode_distributions
 from ..model import (
     HEADS,
@@ -174,8 +175,6 @@ def _lr_lambda(decay: float):
 @torch.no_grad()
 def split_errors(model: CalibrationNet, loader, bins) -> tuple[dict[str, np.ndarray], float]:
     """Per-sample absolute errors in degrees (roll, pitch, vfov) and the summed KL loss."""
-    from ..data.dataset import encode_targets
-
     model.eval()
     loss_sum, errs = 0.0, {"roll": [], "pitch": [], "vfov": []}
     for images, labels in loader:
@@ -311,8 +310,6 @@ def _step_loss(model, field_head, teacher, images, labels, bins, cfg: TrainConfi
     """One batch's training loss: the KL to the labels' distributions (perceptually weighted if
     asked), plus distillation and the perspective field where configured; their running means
     go into ``state``."""
-    from ..data.dataset import encode_targets
-
     features = model.feature_map(images)
     logits = model.heads_from(features)
     weights = (
@@ -434,8 +431,6 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     """Train (or resume) a run; returns the best validation metrics."""
     from torch.utils.data import DataLoader
     from tqdm import tqdm
-
-    from ..data.dataset import ShardStream, collate
 
     data, out = _run_folders(cfg)
     if cfg.threads:
