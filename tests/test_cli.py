@@ -353,3 +353,40 @@ def test_calibrate_usage_errors_come_before_any_work(tmp_path, capsys, args, say
     )
     lines = err.strip().splitlines()
     assert code == 2 and out == "" and len(lines) == 1 and says in lines[0], err
+
+
+def test_export_writes_every_camera_of_a_resumed_batch(tmp_path, capsys):
+    for sub in ("day", "night"):
+        (tmp_path / sub).mkdir()
+        _photo(tmp_path / sub / "x.jpg", seed=len(sub))
+    log, out = tmp_path / "cams.jsonl", tmp_path / "colmap"
+    args = ["--export", "colmap", "--export-dir", str(out), "-o", str(log), "-q"]
+    code, _, err = _run(["calibrate", str(tmp_path / "day" / "x.jpg"), *args], capsys)
+    assert code == 0 and "1 camera exported as colmap: 2 files" in err
+    # The rerun calibrates only the new photo, and the batch file holds both cameras.
+    both = [str(tmp_path / "day"), str(tmp_path / "night")]
+    code, _, err = _run(["calibrate", *both, *args], capsys)
+    assert code == 0 and "1 inputs already" in err and "2 cameras exported" in err
+    rows = {json.loads(x)["path"]: json.loads(x) for x in log.read_text().splitlines()}
+    cameras = [x.split() for x in (out / "cameras.txt").read_text().splitlines() if x[0] != "#"]
+    gravity = json.loads((out / "gravity.json").read_text())["images"]
+    assert sorted(gravity) == ["day/x.jpg", "night/x.jpg"] and len(cameras) == 2
+    for name, g in gravity.items():
+        row = rows[str(tmp_path / name)]
+        cam = cameras[g["camera_id"] - 1]
+        assert cam[1:4] == ["SIMPLE_PINHOLE", str(row["width"]), str(row["height"])]
+        assert math.isclose(float(cam[4]), row["focal_px"], rel_tol=1e-9)
+
+
+def test_export_flags_are_checked_before_any_work(tmp_path, capsys):
+    photo = str(_photo(tmp_path / "p.jpg"))
+    for argv, says in (
+        (["--export", "colmap"], "--export colmap needs --export-dir"),
+        (["--export-dir", str(tmp_path / "o")], "--export-dir needs --export FORMAT"),
+        (["--export", "json", "--export-dir", "o", "--camera-height", "0"], "--camera-height 0"),
+    ):
+        code, out, err = _run(["calibrate", photo, *argv], capsys)
+        assert code == 2 and out == "" and says in err and len(err.strip().splitlines()) == 1
+    with pytest.raises(SystemExit) as exc:
+        main(["calibrate", photo, "--export", "fbx", "--export-dir", "o"])
+    assert exc.value.code == 2 and "invalid choice: 'fbx'" in capsys.readouterr().err

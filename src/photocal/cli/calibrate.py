@@ -15,6 +15,7 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from ..export import FORMATS
 from .common import UsageError, check_camera_flags
 
 __all__ = ["register", "expand_inputs", "overlay_paths"]
@@ -64,13 +65,20 @@ def _check_arguments(args) -> None:
     if args.threads < 0:
         raise ValueError(f"--threads {args.threads} is impossible: give 0 (all) or more")
     check_camera_flags(args)
-    if args.overlay:
-        try:
-            Path(args.overlay).mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise ValueError(
-                f"--overlay {args.overlay}: cannot create the folder ({exc.strerror})"
-            ) from None
+    if args.export_dir and not args.export:
+        raise ValueError("--export-dir needs --export FORMAT")
+    if args.export and not args.export_dir:
+        raise ValueError(f"--export {args.export} needs --export-dir DIR")
+    if args.export and not args.camera_height > 0:
+        raise ValueError(f"--camera-height {args.camera_height:g} is impossible: give metres > 0")
+    for flag, folder in (("--overlay", args.overlay), ("--export-dir", args.export_dir)):
+        if folder:
+            try:
+                Path(folder).mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise ValueError(
+                    f"{flag} {folder}: cannot create the folder ({exc.strerror})"
+                ) from None
 
 
 def overlay_paths(folder: Path, images: list[Path], example: Path | None = None) -> list[Path]:
@@ -153,6 +161,7 @@ def _cmd_calibrate(args) -> int:
         Path(args.output).parent.mkdir(parents=True, exist_ok=True)
         record = open(args.output, "a")  # noqa: SIM115 - closed below
     calibrated = 0
+    exported = _earlier_results(Path(args.output)) if args.export and args.output else []
     if files:
         calib = Calibrator.load(args.model, refine=not args.no_refine, backend=args.backend)
         vfov = math.radians(args.vfov_deg) if args.vfov_deg else None
@@ -197,6 +206,8 @@ def _cmd_calibrate(args) -> int:
                         bar.write(f"photocal: error: {error}", file=sys.stderr)
                     continue
                 calibrated += 1
+                if args.export:
+                    exported.append(result)
                 if args.json:
                     print(json.dumps(result), flush=True)
                 else:
@@ -206,6 +217,8 @@ def _cmd_calibrate(args) -> int:
         bar.close()
     if record is not None:
         record.close()
+    if args.export:
+        failed += _write_exports(exported, args)
     if calibrated + failed + done_before > 1:
         print(
             f"photocal: {calibrated} calibrated, {failed} failed"
@@ -215,6 +228,46 @@ def _cmd_calibrate(args) -> int:
     if not files and not failed and not args.output:
         return 1
     return 1 if failed else 0
+
+
+def _write_exports(results: list[dict], args) -> int:
+    """The run's cameras (and an earlier run's, from ``--output``) in ``--export``'s format;
+    returns how many photos could not be exported (no pitch: reported, the others written)."""
+    from ..export import export, shot
+
+    usable, failed = [], 0
+    for row in results:
+        try:
+            shot(row)
+        except ValueError as exc:
+            failed += 1
+            print(f"photocal: error: cannot export {exc}", file=sys.stderr)
+            continue
+        usable.append(row)
+    if usable:
+        written = export(usable, args.export, args.export_dir, camera_height=args.camera_height)
+        print(
+            f"photocal: {len(usable)} camera{'s' * (len(usable) != 1)} exported as "
+            f"{args.export}: {len(written)} file{'s' * (len(written) != 1)} in {args.export_dir}",
+            file=sys.stderr,
+        )
+    return failed
+
+
+def _earlier_results(path: Path) -> list[dict]:
+    """The successful results an earlier run left in ``--output`` (for batch exports, which
+    hold every camera of the run)."""
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text(errors="replace").splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(row, dict) and "error" not in row and "path" in row:
+            rows.append(row)
+    return rows
 
 
 def _finished_paths(path: Path) -> set[str]:
@@ -235,15 +288,7 @@ def _finished_paths(path: Path) -> set[str]:
             file=sys.stderr,
         )
         data = data[:keep]
-    done = set()
-    for line in data.decode("utf-8", errors="replace").splitlines():
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError:  # a damaged line: that input is done again
-            continue
-        if isinstance(row, dict) and "error" not in row and "path" in row:
-            done.add(row["path"])
-    return done
+    return {row["path"] for row in _earlier_results(path)}
 
 
 def register(sub) -> None:
@@ -288,6 +333,21 @@ def register(sub) -> None:
         "--no-refine",
         action="store_true",
         help="the network alone (no fitting to the image's lines)",
+    )
+    c.add_argument(
+        "--export",
+        choices=FORMATS,
+        metavar="FORMAT",
+        help=f"also write the cameras for another tool: {', '.join(FORMATS)} "
+        "(docs/CONVENTIONS.md states each format's axes)",
+    )
+    c.add_argument("--export-dir", metavar="DIR", help="where --export writes its files")
+    c.add_argument(
+        "--camera-height",
+        type=float,
+        default=1.6,
+        metavar="M",
+        help="the camera's height above the ground in exports, metres (default 1.6)",
     )
     c.add_argument("--threads", type=int, default=0, help="CPU threads (default: all)")
     c.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
