@@ -60,3 +60,55 @@ def download_cache(tmp_path_factory):
 
     given = os.environ.get("PHOTOCAL_DOWNLOAD_CACHE")
     return Path(given) if given else tmp_path_factory.mktemp("downloads")
+
+
+@pytest.fixture(scope="session")
+def free_port():
+    """A function giving an unused TCP port on the loopback."""
+    import socket
+
+    def pick() -> int:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            return s.getsockname()[1]
+
+    return pick
+
+
+@pytest.fixture
+def chromium():
+    """A headless Debian Chromium driven by Selenium (-> a factory taking the window size);
+    CI must have it (its .ci/run installs it), elsewhere the test is skipped without it."""
+    import os
+    import shutil
+
+    binary = shutil.which("chromium") or shutil.which("chromium-browser")
+    driver_path = shutil.which("chromedriver")
+    if not (binary and driver_path):
+        if os.environ.get("CI") == "true":
+            pytest.fail("CI must install chromium and chromium-driver (see .ci/run)")
+        pytest.skip(
+            "chromium / chromedriver not installed (apt-get install chromium chromium-driver)"
+        )
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    browsers = []
+
+    def start(width: int = 1280, height: int = 900):
+        opts = webdriver.ChromeOptions()
+        opts.binary_location = binary
+        for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage"):
+            opts.add_argument(arg)
+        if width < 500:  # below a desktop window's minimum: a phone's viewport, emulated
+            metrics = {"width": width, "height": height, "pixelRatio": 3.0}
+            opts.add_experimental_option("mobileEmulation", {"deviceMetrics": metrics})
+        else:
+            opts.add_argument(f"--window-size={width},{height}")
+        browser = webdriver.Chrome(service=Service(driver_path), options=opts)
+        browsers.append(browser)
+        return browser
+
+    yield start
+    for b in browsers:
+        b.quit()

@@ -150,6 +150,40 @@ class CameraEstimate:
         (x0, y0), (x1, y1) = cam.horizon_endpoints()
         return (float(x0), float(y0)), (float(x1), float(y1))
 
+    @classmethod
+    def from_json(cls, row: Mapping) -> CameraEstimate:
+        """The estimate back from its :meth:`to_json` object (without the distributions).
+
+        >>> est = CameraEstimate(640, 480, 1.0, 0.1, 0.02, 0.05, 0.02, 0.01, -0.3, path="a.jpg")
+        >>> back = CameraEstimate.from_json(est.to_json())
+        >>> [round(v, 4) for v in (back.vfov, back.pitch, back.roll, back.roll_std)]
+        [1.0, 0.1, 0.02, 0.01]
+        >>> back.to_json()["horizon_left_px"] == est.to_json()["horizon_left_px"]
+        True
+        """
+
+        def rad(key):
+            return None if row.get(key) is None else math.radians(row[key])
+
+        return cls(
+            int(row["width"]),
+            int(row["height"]),
+            rad("vfov_deg"),
+            rad("pitch_deg"),
+            rad("roll_deg"),
+            rad("vfov_std_deg"),
+            rad("pitch_std_deg"),
+            rad("roll_std_deg"),
+            2.0 * row["horizon_offset"] if row.get("horizon_offset") is not None else 0.0,
+            tuple(row.get("warnings", ())),
+            path=row.get("path"),
+            vfov_source=row.get("vfov_source", "network"),
+            refined_by=None
+            if row.get("fusion", {}).get("model", "network") == "network"
+            else row["fusion"]["model"],
+            fusion=dict(row.get("fusion", {"model": "network", "inliers": 0})),
+        )
+
     def to_json(self) -> dict:
         """The JSON object of docs/CONVENTIONS.md (degrees at the edge, never NaN)."""
         ends = self.horizon_endpoints()
@@ -243,6 +277,7 @@ class Calibrator:
         flip_tta: bool = True,
         refine: bool = True,
         backend: str | None = None,
+        threads: int = 0,
     ) -> Calibrator:
         """The shipped default model, a ``.safetensors`` checkpoint from ``photocal train`` or an
         ``.onnx`` export (``photocal model export-onnx``).
@@ -250,7 +285,8 @@ class Calibrator:
         ``refine`` (default) fits the estimate to the image's lines where it has enough of them
         (``photocal.refine``); ``False`` gives the network alone. ``backend`` "torch" or "onnx"
         (ONNX Runtime, no torch needed); by default an ``.onnx`` path runs on ONNX Runtime and
-        the shipped model on PyTorch where it is installed.
+        the shipped model on PyTorch where it is installed. ``threads`` caps ONNX Runtime's
+        threads (0: its default, every core).
         """
         if backend is not None and backend not in BACKENDS:
             raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
@@ -266,7 +302,7 @@ class Calibrator:
                 raise ValueError(
                     f"{path}: the onnx backend runs .onnx models (photocal model export-onnx)"
                 )
-            net, bins, pre, info = load_onnx(path or default_model_path("onnx"))
+            net, bins, pre, info = load_onnx(path or default_model_path("onnx"), threads=threads)
             return cls(net, bins, pre, info, device, flip_tta, refine)
         from .extras import require
 
@@ -297,12 +333,13 @@ class Calibrator:
         if hasattr(image, "convert") and hasattr(image, "size"):  # a PIL image
             arr = np.asarray(image.convert("RGB"))
             return LoadedImage(arr, arr.shape[1], arr.shape[0])
-        path = Path(image)
+        path = image if isinstance(image, (bytes, bytearray)) else Path(image)
         # The network needs little resolution; line refinement wants a few hundred pixels.
         target = REFINE_HEIGHT if self.refine else 4 * self.preprocess.effective_height
         pil, (w, h), exif = open_photo(path, draft_height=target, with_exif=True)
         exif_v, note = exif_prior(exif, w, h)
-        return LoadedImage(np.asarray(pil), w, h, exif_v, str(path), (note,) if note else ())
+        name = None if isinstance(path, (bytes, bytearray)) else str(path)
+        return LoadedImage(np.asarray(pil), w, h, exif_v, name, (note,) if note else ())
 
     # ------------------------------------------------------------------ inference
     def predict_distributions(self, images: Sequence[np.ndarray]) -> dict[str, np.ndarray]:
@@ -333,7 +370,7 @@ class Calibrator:
         pitch: float | None = None,
         refine: bool | None = None,
     ) -> CameraEstimate:
-        """One image (path, PIL image or uint8 RGB array) -> :class:`CameraEstimate`.
+        """One image (path, file bytes, PIL image or uint8 RGB array) -> :class:`CameraEstimate`.
 
         ``use_exif`` (default) takes the focal length from the photo's EXIF as a prior (sigma
         2 % of it; the lines may move it within that) where the file is consistent with it

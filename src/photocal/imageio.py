@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import warnings
 from pathlib import Path
 
@@ -69,7 +70,7 @@ def check_image_file(path: Path) -> None:
         raise ValueError(f"{path}: empty file")
 
 
-def open_photo(path: str | Path, draft_height: int | None = None, with_exif: bool = False):
+def open_photo(path: str | Path | bytes, draft_height: int | None = None, with_exif: bool = False):
     """Open a photo with PIL, upright (EXIF orientation applied), fully decoded, in RGB.
 
     ``draft_height`` lets JPEG decoding skip resolution the caller does not need (the smaller
@@ -77,16 +78,22 @@ def open_photo(path: str | Path, draft_height: int | None = None, with_exif: boo
     the original's upright size and the EXIF tags (IFD0 merged with the Exif IFD). Without it
     and ``with_exif`` the image alone is returned.
 
+    ``path`` may also be the file's bytes (an upload); messages then name it ``image``.
     Raises ``ValueError`` with a one-line message naming the problem.
     """
-    path = Path(path)
-    check_image_file(path)
+    if isinstance(path, (bytes, bytearray)):
+        if not path:
+            raise ValueError("image: empty file")
+        source, path = io.BytesIO(path), "image"
+    else:
+        path = source = Path(path)
+        check_image_file(path)
     _register_heif()
     Image.MAX_IMAGE_PIXELS = MAX_PIXELS
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("error", Image.DecompressionBombWarning)
-            img = Image.open(path)
+            img = Image.open(source)
             if img.width * img.height > MAX_PIXELS:
                 raise ValueError(
                     f"{path}: image too large ({img.width}x{img.height} pixels, "
@@ -108,6 +115,8 @@ def open_photo(path: str | Path, draft_height: int | None = None, with_exif: boo
         ) from None
     except OSError as exc:
         msg = str(exc)
+        if msg.startswith("cannot identify image file"):
+            msg = "not an image format photocal reads"
         if "truncated" in msg.lower():
             raise ValueError(f"{path}: truncated image file") from None
         raise ValueError(f"{path}: not a readable image ({msg})") from None

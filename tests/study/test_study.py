@@ -1,9 +1,6 @@
 import csv
 import io
 import json
-import os
-import shutil
-import socket
 import threading
 import time
 
@@ -158,25 +155,9 @@ def test_analysis_writes_figures_and_records(client, tmp_path):
         fit_measure(records)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def test_end_to_end_in_headless_chromium(pairs_dir, tmp_path):
+def test_end_to_end_in_headless_chromium(pairs_dir, tmp_path, chromium, free_port):
     """A participant fills in a whole batch in a real browser; the votes land in SQLite."""
-    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
-    driver_path = shutil.which("chromedriver")
-    if not (chromium and driver_path):
-        if os.environ.get("CI") == "true":
-            pytest.fail("CI must install chromium and chromium-driver (see .ci/run)")
-        pytest.skip(
-            "chromium / chromedriver not installed (apt-get install chromium chromium-driver)"
-        )
     import uvicorn
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support import expected_conditions as ec
     from selenium.webdriver.support.ui import WebDriverWait
@@ -184,7 +165,7 @@ def test_end_to_end_in_headless_chromium(pairs_dir, tmp_path):
     from photocal.study.app import create_app
 
     app = create_app(pairs_dir, tmp_path / "e2e.sqlite", "s3cret-token", seed=1)
-    port = _free_port()
+    port = free_port()
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="error"))
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
@@ -192,11 +173,7 @@ def test_end_to_end_in_headless_chromium(pairs_dir, tmp_path):
         if server.started:
             break
         time.sleep(0.05)
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = chromium
-    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage"):
-        opts.add_argument(arg)
-    browser = webdriver.Chrome(service=Service(driver_path), options=opts)
+    browser = chromium()
     try:
         browser.get(f"http://127.0.0.1:{port}/")
         browser.find_element(By.ID, "participant").send_keys("browser-1")
@@ -221,6 +198,5 @@ def test_end_to_end_in_headless_chromium(pairs_dir, tmp_path):
             lambda b: "/batch/" in b.current_url and b.current_url.rsplit("/", 1)[1] != batch
         )
     finally:
-        browser.quit()
         server.should_exit = True
         thread.join(timeout=10)

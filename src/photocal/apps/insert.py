@@ -172,11 +172,13 @@ def insert_object(
     roughness: float = 0.35,
     seed: int = 0,
     progress: bool = False,
+    on_progress=None,
 ) -> InsertResult:
     """Render ``mesh`` (a ``trimesh.Trimesh`` standing on y = 0, see ``load_mesh``) into
     ``image`` (uint8 RGB) at pixel ``at``; ``envmap`` is an equirectangular float image in
     photocal's convention (linear light), ``envmap_yaw`` the longitude the photo faces.
-    ``progress`` shows a bar on stderr over the four renders."""
+    ``progress`` shows a bar on stderr over the four renders; ``on_progress(fraction)``, where
+    given, is called after each (a service's job state)."""
     from tqdm import tqdm
 
     t0 = time.perf_counter()
@@ -217,9 +219,15 @@ def insert_object(
             "ground": plane,
         }
         bar = tqdm(total=4, desc="rendering", unit="pass", file=sys.stderr, disable=not progress)
+
+        def passed():
+            bar.update(1)
+            if on_progress is not None:
+                on_progress(bar.n / bar.total)
+
         bar.set_postfix_str("coverage")
         mask = _mask(mi, obj, camera, camera_height, max(16, spp // 2), seed)
-        bar.update(1)
+        passed()
         if not (mask > 0).any():
             raise ValueError(f"the object at ({at[0]:g}, {at[1]:g}) is not visible in the image")
         # The shadow: the plane with the object as a black occluder against the plane alone,
@@ -232,10 +240,10 @@ def insert_object(
         }
         bar.set_postfix_str("shadow")
         shadowed = render(mi, {**base, "object": black}, seed)
-        bar.update(1)
+        passed()
         bar.set_postfix_str("ground")
         plane_only = render(mi, base, seed)
-        bar.update(1)
+        passed()
         # The object itself, rendered only inside its bounding box.
         rows, cols = np.flatnonzero(mask.max(1) > 0), np.flatnonzero(mask.max(0) > 0)
         x0, x1 = int(cols[0]), int(cols[-1]) + 1
@@ -247,7 +255,7 @@ def insert_object(
         )
         bar.set_postfix_str("object")
         appearance = render(mi, {**base, "sensor": crop_sensor, "object": obj}, seed)
-        bar.update(1)
+        passed()
         bar.close()
 
     lum = np.array([0.2126, 0.7152, 0.0722], np.float32)

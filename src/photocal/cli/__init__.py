@@ -12,13 +12,13 @@ import argparse
 import sys
 
 from ..extras import check_needs
-from . import apps, calibrate, catalog, data, evaluate, explain, model, study, train
+from . import apps, calibrate, catalog, data, evaluate, explain, model, serve, study, train
 from .common import Parser, UsageError
 
 __all__ = ["main", "build_parser"]
 
 # In the order ``photocal --help`` lists them.
-COMMANDS = (calibrate, catalog, evaluate, explain, apps, study, data, model, train)
+COMMANDS = (calibrate, catalog, evaluate, explain, apps, serve, study, data, model, train)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,1 @@
+"""The calibration service: ``photocal serve`` (HTTP API, a page, worker processes)."""

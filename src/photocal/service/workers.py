@@ -1,0 +1,105 @@
+"""What the service's worker processes run: each loads the model once and calibrates uploads or
+renders insertions. The pools are Pebble's, which kills a task over its time limit and replaces
+that worker with a fresh one while the others go on."""
+
+from __future__ import annotations
+
+import math
+import multiprocessing
+import os
+
+__all__ = ["make_pool", "calibrate_upload", "insert_job"]
+
+_CALIBRATOR = None
+
+
+def _init(model: str | None, backend: str | None) -> None:
+    """One thread per worker (the pool is the parallelism), the model loaded once."""
+    global _CALIBRATOR
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import importlib.util
+
+    if importlib.util.find_spec("torch") is not None:
+        import torch
+
+        torch.set_num_threads(1)
+    from ..calibrator import Calibrator
+
+    _CALIBRATOR = Calibrator.load(model, backend=backend, threads=1)
+
+
+def make_pool(workers: int, model: str | None, backend: str | None):
+    from pebble import ProcessPool
+
+    return ProcessPool(
+        max_workers=workers,
+        initializer=_init,
+        initargs=(model, backend),
+        context=multiprocessing.get_context("spawn"),
+    )
+
+
+def calibrate_upload(data: bytes, options: dict) -> dict:
+    """Calibrate an upload's bytes -> the calibrate JSON object, or ``{"error": ...}`` for a
+    bad image (said in one line)."""
+    deg = {k: options.get(k) for k in ("vfov_deg", "roll_deg", "pitch_deg")}
+    try:
+        est = _CALIBRATOR.calibrate(
+            data,
+            use_exif=options.get("exif", True),
+            vfov=math.radians(deg["vfov_deg"]) if deg["vfov_deg"] is not None else None,
+            focal_px=options.get("focal_px"),
+            roll=math.radians(deg["roll_deg"]) if deg["roll_deg"] is not None else None,
+            pitch=math.radians(deg["pitch_deg"]) if deg["pitch_deg"] is not None else None,
+            refine=options.get("refine", True),
+        )
+    except ValueError as exc:
+        message = str(exc)
+        return {"error": message[len("image: ") :] if message.startswith("image: ") else message}
+    row = est.to_json()
+    row["path"] = options.get("name")
+    return row
+
+
+def insert_job(db: str, job_id: str, photo: str, camera: dict, params: dict, out: str) -> dict:
+    """Render an insertion into the stored photo (a job in its own pool), the job's progress
+    written to the database as the renders finish. Returns what the job reports."""
+    from ..apps.insert import insert_object
+    from ..apps.meshes import load_mesh
+    from ..camera import Camera
+    from ..imageio import read_rgb, write_image
+    from .store import connect
+
+    def progress(fraction: float) -> None:
+        c = connect(db)
+        try:
+            c.execute("UPDATE jobs SET progress = ? WHERE id = ?", (0.05 + 0.9 * fraction, job_id))
+        finally:
+            c.close()
+
+    image = read_rgb(photo)
+    h, w = image.shape[:2]
+    cam = Camera.from_vfov(
+        w,
+        h,
+        math.radians(camera["vfov_deg"]),
+        math.radians(camera["pitch_deg"]),
+        math.radians(camera["roll_deg"]),
+    )
+    mesh = load_mesh(params["mesh"])
+    res = insert_object(
+        image,
+        cam,
+        (params["x"] * w / camera["width"], params["y"] * h / camera["height"]),
+        mesh,
+        camera_height=params["camera_height"],
+        spp=params["spp"],
+        on_progress=progress,
+    )
+    write_image(out, res.image)
+    return {
+        "mesh": params["mesh"],
+        "distance_m": round(float(abs(res.ground_point[2])), 3),
+        "seconds": round(res.seconds, 2),
+        "camera": {k: camera[k] for k in ("vfov_deg", "pitch_deg", "roll_deg")},
+    }

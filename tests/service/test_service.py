@@ -1,0 +1,465 @@
+"""``photocal serve`` as users and attackers meet it: a real server process on the loopback,
+driven with httpx; the page in headless Chromium; a SIGKILL in the middle of a batch."""
+
+import io
+import json
+import math
+import os
+import signal
+import struct
+import subprocess
+import sys
+import threading
+import time
+import zipfile
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+pytest.importorskip("fastapi")
+pytest.importorskip("pebble")
+httpx = pytest.importorskip("httpx")
+
+from photocal import Calibrator  # noqa: E402
+from photocal.calibrator import example_photo_path  # noqa: E402
+
+EXAMPLE = example_photo_path()
+CLI_KEYS = {
+    "path", "width", "height", "vfov_deg", "pitch_deg", "roll_deg", "focal_px", "horizon_offset",
+    "horizon_left_px", "horizon_right_px", "K", "R", "vfov_std_deg", "pitch_std_deg",
+    "roll_std_deg", "vfov_source", "refined", "fusion", "warnings",
+}  # fmt: skip
+
+
+class Server:
+    """``photocal serve`` in its own process group, on a free port."""
+
+    def __init__(self, port: int, data_dir: Path, *args: str, env: dict | None = None):
+        self.port, self.data_dir, self.args = port, data_dir, args
+        self.env = {**os.environ, **(env or {})}
+        self.log = data_dir.parent / f"serve-{port}.log"
+        self.proc = None
+
+    def start(self) -> "Server":
+        cmd = [sys.executable, "-m", "photocal.cli", "serve", "--port", str(self.port)]
+        cmd += ["--data-dir", str(self.data_dir), *self.args]
+        self.proc = subprocess.Popen(
+            cmd, stdout=open(self.log, "ab"), stderr=subprocess.STDOUT, env=self.env,
+            start_new_session=True,
+        )  # fmt: skip
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            assert self.proc.poll() is None, self.log.read_text()[-3000:]
+            try:
+                if httpx.get(self.url("/healthz"), timeout=2).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.3)
+        raise AssertionError("the server did not come up: " + self.log.read_text()[-3000:])
+
+    def url(self, path: str) -> str:
+        return f"http://127.0.0.1:{self.port}{path}"
+
+    def kill(self) -> None:
+        os.killpg(self.proc.pid, signal.SIGKILL)
+        self.proc.wait(timeout=30)
+
+    def stop(self) -> None:
+        if self.proc and self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.kill()
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory, free_port):
+    root = tmp_path_factory.mktemp("service")
+    s = Server(
+        free_port(), root / "data", "--workers", "1", "--max-upload-mb", "5", "--zip-max-mb",
+        "2", "--batch-max-files", "30", "--rate-per-minute", "0",
+    ).start()  # fmt: skip
+    yield s
+    s.stop()
+
+
+@pytest.fixture(scope="module")
+def library():
+    return Calibrator.load(backend="onnx")
+
+
+def _post(server, path, timeout=120, **kwargs):
+    return httpx.post(server.url(path), timeout=timeout, **kwargs)
+
+
+def _photo_bytes(seed=0, w=320, h=240, fmt="JPEG") -> bytes:
+    rng = np.random.default_rng(seed)
+    img = np.zeros((h, w, 3), np.uint8)
+    img[: h // 2] = (120, 160, 230)
+    img[h // 2 :] = (90, 80, 60)
+    img = np.clip(img + rng.integers(0, 30, img.shape), 0, 255).astype(np.uint8)
+    out = io.BytesIO()
+    Image.fromarray(img).save(out, fmt)
+    return out.getvalue()
+
+
+def _is_error(r, status):
+    body = r.json()
+    return r.status_code == status and set(body) == {"error"} and "Traceback" not in r.text
+
+
+def test_calibrate_answers_the_cli_json_with_an_id_and_overlay(server, library):
+    files = {"image": ("../../holiday/example.jpg", EXAMPLE.read_bytes(), "image/jpeg")}
+    r = _post(server, "/v1/calibrate", files=files)
+    assert r.status_code == 200, r.text
+    row = r.json()
+    assert set(row) == CLI_KEYS | {"id", "overlay_url"}
+    assert row["path"] == "example.jpg"  # the upload's name, its folders dropped
+    truth = library.calibrate(EXAMPLE).to_json()
+    for key in ("vfov_deg", "pitch_deg", "roll_deg", "focal_px", "horizon_offset"):
+        assert math.isclose(row[key], truth[key], abs_tol=1e-6), key
+    assert row["fusion"] == truth["fusion"]
+    # A raw image body gives the same camera; network only when refine is false.
+    raw = _post(server, "/v1/calibrate", content=EXAMPLE.read_bytes(),
+                headers={"content-type": "image/jpeg"}).json()  # fmt: skip
+    assert raw["path"] is None and raw["vfov_deg"] == row["vfov_deg"]
+    net = _post(server, "/v1/calibrate", files=files, data={"refine": "false"}).json()
+    assert net["fusion"]["model"] == "network" and net["refined"] is False
+    given = _post(server, "/v1/calibrate", files=files, data={"vfov_deg": "60"}).json()
+    assert given["vfov_source"] == "given" and math.isclose(given["vfov_deg"], 60, abs_tol=1e-3)
+    overlay = httpx.get(server.url(row["overlay_url"]), timeout=60)
+    assert overlay.headers["content-type"] == "image/png"
+    assert Image.open(io.BytesIO(overlay.content)).size == (800, 600)
+    again = httpx.get(server.url(f"/v1/results/{row['id']}"), timeout=30).json()
+    assert again["vfov_deg"] == row["vfov_deg"]
+
+
+def _bomb_png(side=30000) -> bytes:
+    """A PNG whose header claims side x side pixels, with almost no data behind it."""
+
+    def chunk(kind, data):
+        return (
+            struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+        )
+
+    ihdr = struct.pack(">IIBBBBB", side, side, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\x00" * 64))
+
+
+@pytest.mark.parametrize(
+    "name, data, status, says",
+    [
+        ("empty.jpg", b"", 400, "empty upload"),
+        ("notes.jpg", b"these are words, not pixels\n" * 10, 415, "not an image"),
+        ("malformed.jpg", b"\xff\xd8\xff\xe0" + bytes(range(256)) * 8, 400, "not a readable image"),
+        ("truncated.jpg", EXAMPLE.read_bytes()[:3000], 422, "truncated"),
+        ("one.png", _photo_bytes(w=1, h=1, fmt="PNG"), 422, "too small"),
+        ("bomb.png", _bomb_png(), 413, "image too large"),
+        ("big.jpg", b"\xff\xd8\xff" + b"\x00" * 6_000_000, 413, "request body too large"),
+    ],
+    ids=lambda v: v if isinstance(v, str) and v.count(".") == 1 else "",
+)
+def test_the_bad_input_corpus_gets_one_line_json_errors(server, name, data, status, says):
+    r = _post(server, "/v1/calibrate", files={"image": (name, data, "image/jpeg")})
+    assert _is_error(r, status), (r.status_code, r.text)
+    assert says in r.json()["error"] and "\n" not in r.json()["error"]
+
+
+def test_bad_fields_and_requests_are_json_errors(server):
+    files = {"image": ("e.jpg", EXAMPLE.read_bytes(), "image/jpeg")}
+    for data, says in (
+        ({"vfov_deg": "wide"}, "vfov_deg must be a number"),
+        ({"vfov_deg": "200"}, "out of range"),
+        ({"refine": "maybe"}, "refine must be true or false"),
+        ({"vfov_deg": "50", "focal_px": "500"}, "not both"),
+    ):
+        r = _post(server, "/v1/calibrate", files=files, data=data)
+        assert _is_error(r, 422) and says in r.json()["error"], r.text
+    r = _post(server, "/v1/calibrate", content=b"{}", headers={"content-type": "application/json"})
+    assert _is_error(r, 415)
+    assert _is_error(_post(server, "/v1/calibrate", data={"x": "1"}), 400)
+
+
+def test_no_request_path_reaches_the_file_system(server):
+    for path in (
+        "/v1/results/..%2F..%2Fservice.sqlite",
+        "/v1/results/%2e%2e%2f%2e%2e%2fetc%2fpasswd/overlay.png",
+        "/v1/results/....//....//service.sqlite",
+        "/v1/jobs/..%2Fservice.sqlite/result.jsonl",
+        "/static/..%2F..%2Fservice%2Fstore.py",
+        "/static/%2e%2e/__init__.py",
+    ):
+        r = httpx.get(server.url(path), timeout=30)
+        assert r.status_code == 404 and "error" in r.json(), (path, r.text[:200])
+
+
+def test_gps_is_never_stored_or_returned(server):
+    img = Image.fromarray(np.full((480, 640, 3), 128, np.uint8))
+    exif = Image.Exif()
+    exif.get_ifd(0x8769).update({0xA405: 28, 0xA002: 640, 0xA003: 480})  # f35, width, height
+    exif.get_ifd(0x8825).update({1: "N", 2: (48.0, 51.0, 30.0), 3: "E", 4: (2.0, 17.0, 40.0)})
+    buf = io.BytesIO()
+    img.save(buf, "JPEG", exif=exif)
+    r = _post(server, "/v1/calibrate", files={"image": ("shot.jpg", buf.getvalue(), "image/jpeg")})
+    row = r.json()
+    assert r.status_code == 200 and row["vfov_source"] == "exif"  # the rest of EXIF is used
+    assert set(row) == CLI_KEYS | {"id", "overlay_url"} and "gps" not in r.text.lower()
+    stored = list((server.data_dir / "images").glob(row["id"] + ".*"))
+    assert len(stored) == 1
+    kept = Image.open(stored[0]).getexif()
+    assert 0x8825 not in kept and kept.get_ifd(0x8769)[0xA405] == 28
+
+
+def test_cors_is_closed_by_default_and_the_schema_health_and_metrics_answer(server):
+    r = httpx.get(server.url("/healthz"), headers={"Origin": "https://evil.example"}, timeout=30)
+    assert r.status_code == 200 and "access-control-allow-origin" not in r.headers
+    pre = httpx.options(
+        server.url("/v1/calibrate"),
+        headers={"Origin": "https://evil.example", "Access-Control-Request-Method": "POST"},
+        timeout=30,
+    )
+    assert "access-control-allow-origin" not in pre.headers
+    schema = httpx.get(server.url("/openapi.json"), timeout=30).json()
+    assert {"/v1/calibrate", "/v1/insert", "/v1/batch", "/v1/jobs/{jid}"} <= set(schema["paths"])
+    metrics = httpx.get(server.url("/metrics"), timeout=30).text
+    digest = httpx.get(server.url("/healthz"), timeout=30).json()["model_sha256"]
+    assert 'photocal_requests_total{method="GET",route="/healthz",status="200"}' in metrics
+    assert f'photocal_model_info{{sha256="{digest}"}} 1.0' in metrics
+    assert "photocal_request_seconds_bucket" in metrics and "photocal_queue_depth" in metrics
+    log = server.log.read_text()
+    assert '"GET /healthz" 200' in log
+
+
+def _wait_job(server, url, timeout=300):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        job = httpx.get(server.url(url), timeout=30).json()
+        if job["state"] in ("done", "failed"):
+            return job
+        time.sleep(0.3)
+    raise AssertionError(f"job {url} did not finish: {job}")
+
+
+def test_a_batch_of_images_and_a_zip_gives_the_cli_json_lines(server, library, tmp_path):
+    photos = {f"p{i}.jpg": _photo_bytes(seed=i) for i in range(3)}
+    archive = io.BytesIO()
+    with zipfile.ZipFile(archive, "w") as z:
+        for name, data in photos.items():
+            z.writestr(f"trip/{name}", data)
+        z.writestr("trip/readme.txt", "not a photo")
+    files = [("image", (n, d, "image/jpeg")) for n, d in photos.items()]
+    files.append(("image", ("all.zip", archive.getvalue(), "application/zip")))
+    r = _post(server, "/v1/batch", files=files)
+    assert r.status_code == 202 and r.json()["total"] == 7, r.text
+    job = _wait_job(server, r.json()["url"])
+    assert (job["state"], job["done"], job["failed"]) == ("done", 6, 1)
+    rows = [json.loads(x) for x in httpx.get(server.url(job["result_url"])).text.splitlines()]
+    by_path = {row["path"]: row for row in rows}
+    assert sorted(by_path) == sorted([*photos, *(f"trip/{n}" for n in photos), "trip/readme.txt"])
+    assert "not an image" in by_path["trip/readme.txt"]["error"]
+    for name, data in photos.items():
+        truth = library.calibrate(data).to_json()
+        for path in (name, f"trip/{name}"):
+            assert set(by_path[path]) == CLI_KEYS
+            assert math.isclose(by_path[path]["roll_deg"], truth["roll_deg"], abs_tol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "entries, status, says",
+    [
+        ({"../escape.jpg": b"x"}, 400, "outside the archive"),
+        ({"/etc/cron.d/x.jpg": b"x"}, 400, "outside the archive"),
+        ({"zeros.jpg": b"\x00" * 3_000_000}, 413, "inflates beyond 2 MB"),
+        ({f"f{i}.jpg": b"x" for i in range(31)}, 413, "31 files (limit 30)"),
+    ],
+)
+def test_zip_limits(server, entries, status, says):
+    archive = io.BytesIO()
+    with zipfile.ZipFile(archive, "w", zipfile.ZIP_DEFLATED) as z:
+        for name, data in entries.items():
+            z.writestr(zipfile.ZipInfo(name), data, zipfile.ZIP_DEFLATED)
+    r = _post(server, "/v1/batch", files={"zip": ("a.zip", archive.getvalue(), "application/zip")})
+    assert _is_error(r, status) and says in r.json()["error"], r.text
+
+
+def test_insert_renders_a_job_with_progress(server):
+    pytest.importorskip("mitsuba")
+    row = _post(server, "/v1/calibrate", files={"image": ("e.jpg", EXAMPLE.read_bytes())}).json()
+    bad = _post(server, "/v1/insert", data={"result_id": row["id"], "x": 400, "y": 50})
+    assert _is_error(bad, 422) and "horizon" in bad.json()["error"]
+    bad = _post(server, "/v1/insert", data={"result_id": row["id"], "x": 400, "y": 550,
+                                             "mesh": "teapot"})  # fmt: skip
+    assert _is_error(bad, 422) and "unknown mesh 'teapot'" in bad.json()["error"]
+    r = _post(server, "/v1/insert", data={"result_id": row["id"], "x": 400, "y": 550,
+                                           "mesh": "cone", "spp": 4})  # fmt: skip
+    assert r.status_code == 202, r.text
+    job = _wait_job(server, r.json()["url"])
+    assert job["state"] == "done" and job["progress"] == 1.0, job
+    assert job["info"]["mesh"] == "cone" and 1 < job["info"]["distance_m"] < 30
+    png = httpx.get(server.url(job["result_url"]), timeout=30)
+    composite = np.asarray(Image.open(io.BytesIO(png.content)).convert("RGB"), np.float32)
+    photo = np.asarray(Image.open(EXAMPLE).convert("RGB"), np.float32)
+    changed = np.abs(composite - photo).max(-1) > 30
+    assert composite.shape == photo.shape and 200 < changed.sum() < 0.2 * changed.size
+    ys, xs = np.nonzero(changed)
+    assert abs(np.median(xs) - 400) < 60 and np.max(ys) < 570  # standing where it was put
+
+
+def test_a_token_guards_the_api_and_overload_gives_503_not_timeouts(tmp_path, free_port):
+    token = "service-token-1234"
+    s = Server(free_port(), tmp_path / "data", "--workers", "1", "--max-queue", "0",
+               "--rate-per-minute", "0", env={"PHOTOCAL_TOKEN": token}).start()  # fmt: skip
+    try:
+        files = {"image": ("e.jpg", EXAMPLE.read_bytes(), "image/jpeg")}
+        assert _is_error(_post(s, "/v1/calibrate", files=files), 401)
+        for bad in (b"Bearer \xc3\xa9\xff", b"Bearer", b"Basic abc", b"Bearer " + b"x" * 5000):
+            r = _post(s, "/v1/calibrate", files=files, headers=[(b"authorization", bad)])
+            assert _is_error(r, 401), (bad[:20], r.status_code)
+        auth = {"authorization": f"Bearer {token}"}
+        assert _post(s, "/v1/calibrate", files=files, headers=auth).status_code == 200
+        assert httpx.get(s.url("/healthz")).status_code == 200  # health and page stay open
+        assert "photocal" in httpx.get(s.url("/")).text
+        codes, retry = [], []
+
+        def hit():
+            r = _post(s, "/v1/calibrate", files=files, headers=auth, timeout=60)
+            codes.append(r.status_code)
+            if r.status_code == 503:
+                retry.append(r.headers.get("retry-after"))
+
+        threads = [threading.Thread(target=hit) for _ in range(8)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert len(codes) == 8 and set(codes) <= {200, 503} and 200 in codes and 503 in codes
+        assert all(r == "1" for r in retry)
+        assert "service-token-1234" not in s.log.read_text()
+    finally:
+        s.stop()
+
+
+def test_usage_errors_are_one_line_before_anything_starts(tmp_path):
+    (tmp_path / "short").write_text("abc\n")
+    for args, says in (
+        (["--token-file", str(tmp_path / "short")], "at least 8 characters"),
+        (["--token-file", str(tmp_path / "none")], "cannot read it"),
+        (["--workers", "0"], "--workers 0 is impossible"),
+        (["--port", "70000"], "not a TCP port"),
+    ):
+        out = subprocess.run([sys.executable, "-m", "photocal.cli", "serve", *args],
+                             capture_output=True, text=True, timeout=120)  # fmt: skip
+        err = out.stderr.strip().splitlines()
+        assert out.returncode == 2 and len(err) == 1 and says in err[0], out.stderr
+
+
+def test_a_calibration_over_its_time_limit_is_504_and_its_worker_replaced(tmp_path):
+    from starlette.testclient import TestClient
+
+    from photocal.service.app import ServiceConfig, create_app
+
+    config = ServiceConfig(data_dir=tmp_path, workers=1, calibrate_timeout_s=0.001)
+    app = create_app(config)
+    files = {"image": ("e.jpg", EXAMPLE.read_bytes(), "image/jpeg")}
+    with TestClient(app) as client:
+        r = client.post("/v1/calibrate", files=files)
+        assert _is_error(r, 504) and "longer than 0.001 s" in r.json()["error"]
+        config.calibrate_timeout_s = 60.0
+        r = client.post("/v1/calibrate", files=files)
+        assert r.status_code == 200 and r.json()["width"] == 800  # a fresh worker answered
+
+
+def test_a_sigkill_mid_batch_loses_and_repeats_nothing(tmp_path, free_port):
+    port = free_port()
+    s = Server(port, tmp_path / "data", "--workers", "2", "--rate-per-minute", "0").start()
+    names = [f"shot{i:02d}.jpg" for i in range(24)]
+    files = [("image", (n, _photo_bytes(seed=i, w=640, h=480), "image/jpeg"))
+             for i, n in enumerate(names)]  # fmt: skip
+    kept = _post(s, "/v1/calibrate", files={"image": ("kept.jpg", EXAMPLE.read_bytes())}).json()
+    job = _post(s, "/v1/batch", files=files).json()
+    deadline = time.time() + 120
+    while httpx.get(s.url(job["url"])).json()["done"] < 4:
+        assert time.time() < deadline
+        time.sleep(0.05)
+    s.kill()
+    results = s.data_dir / "jobs" / job["id"] / "results.jsonl"
+    before = [json.loads(x)["path"] for x in results.read_text().splitlines() if x.endswith("}")]
+    assert 4 <= len(before) < 24  # killed mid-batch
+    s.start()
+    try:
+        final = _wait_job(s, job["url"])
+        rows = [json.loads(x) for x in httpx.get(s.url(final["result_url"])).text.splitlines()]
+        paths = [r["path"] for r in rows]
+        assert sorted(paths) == names and len(paths) == len(set(paths))  # none lost, none twice
+        assert set(before) <= set(paths) and all("error" not in r for r in rows)
+        assert final["done"] == 24 and final["failed"] == 0
+        # A result acknowledged before the kill is still served.
+        assert httpx.get(s.url(f"/v1/results/{kept['id']}")).json()["vfov_deg"] == kept["vfov_deg"]
+    finally:
+        s.stop()
+
+
+def test_the_page_in_headless_chromium(server, chromium):
+    pytest.importorskip("mitsuba")
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.common.keys import Keys
+    from selenium.webdriver.support import expected_conditions as ec
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    for width, keyboard in ((1280, False), (390, True)):
+        browser = chromium(width, 900)
+        browser.get(server.url("/"))
+        wait = WebDriverWait(browser, 120)
+        browser.find_element(By.ID, "file").send_keys(str(EXAMPLE))
+        wait.until(lambda b: "°" in b.find_element(By.ID, "vfov").text)
+        result = json.loads(
+            browser.execute_script(
+                "return fetch(document.getElementById('download-json').href).then(r => r.text())"
+            )
+        )
+        assert browser.find_element(By.ID, "pitch").text.startswith(f"{result['pitch_deg']:.1f}")
+        line = browser.find_element(By.ID, "horizon")
+        y1 = float(line.get_attribute("y1"))
+        assert math.isclose(y1, result["horizon_left_px"][1], abs_tol=0.01)
+        assert line.is_displayed()
+        # Layout: nothing wider than the window; side by side on a desktop, stacked on a phone.
+        scroll = browser.execute_script("return document.documentElement.scrollWidth")
+        photo = browser.find_element(By.ID, "photo").rect
+        panel = browser.find_element(By.CLASS_NAME, "panel").rect
+        assert scroll <= width and photo["width"] <= width
+        if width > 600:
+            assert panel["x"] > photo["x"] + photo["width"] - 1 and photo["width"] > 600
+        else:
+            assert panel["y"] >= photo["y"] + photo["height"] - 1 and photo["width"] > 330
+        size = browser.execute_script("return parseFloat(getComputedStyle(document.body).fontSize)")
+        assert size >= 14
+        # The network-only toggle.
+        browser.find_element(By.ID, "network-only").click()
+        wait.until(lambda b: "the network alone" in b.find_element(By.ID, "source").text)
+        browser.find_element(By.ID, "network-only").click()
+        wait.until(lambda b: "the network alone" not in b.find_element(By.ID, "source").text)
+        # Insert an object: a click on the ground, or the keyboard (arrows, then Enter).
+        browser.find_element(By.CSS_SELECTOR, "#quality option[value='8']").click()
+        stage = browser.find_element(By.ID, "stage")
+        if keyboard:
+            stage.send_keys(Keys.ARROW_DOWN, Keys.ENTER)
+        else:
+            rect = stage.rect
+            browser.execute_script(
+                "arguments[0].dispatchEvent(new MouseEvent('click', {bubbles: true, "
+                "clientX: arguments[1], clientY: arguments[2]}))",
+                stage,
+                rect["x"] + rect["width"] * 0.5,
+                rect["y"] + rect["height"] * 0.9,
+            )
+        composite = wait.until(ec.visibility_of_element_located((By.ID, "composite")))
+        wait.until(lambda b, c=composite: b.execute_script("return arguments[0].naturalWidth", c))
+        assert browser.execute_script("return arguments[0].naturalWidth", composite) == 800
+        assert "Inserted a" in browser.find_element(By.ID, "status").text
+        assert browser.find_element(By.ID, "download-composite").is_displayed()
+        assert not browser.find_element(By.ID, "error").is_displayed()
