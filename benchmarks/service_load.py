@@ -105,7 +105,8 @@ def main() -> None:
         calib.calibrate(data)
         lib.append(time.perf_counter() - t0)
     lib_p50 = 1000 * np.median(lib)
-    print(f"library call, one thread: p50 {lib_p50:.1f} ms, p99 {1000 * np.quantile(lib, 0.99):.1f}")
+    p99 = 1000 * np.quantile(lib, 0.99)
+    print(f"library call (ONNX Runtime, one thread): p50 {lib_p50:.1f} ms, p99 {p99:.1f} ms")
 
     print("\n| workers | p50 one at a time | p99 | p50 / library | requests/s, 4 clients |")
     print("|---|---|---|---|---|")
@@ -134,7 +135,7 @@ def main() -> None:
         codes, times, wall = _concurrent(s.url, data, 16, 160, timeout=30)
     finally:
         s.close()
-    n = {k: codes.count(k) for k in sorted(set(map(str, codes)))}
+    n = {str(k): codes.count(k) for k in sorted(set(codes), key=str)}
     print(
         f"overload (1 worker, no queue, 16 clients, 160 requests in {wall:.1f} s): {n}; "
         f"slowest answer {max(times):.2f} s"

@@ -29,6 +29,7 @@ SUBCOMMANDS = [
     ["meshes"],
     ["meshes", "fetch"],
     ["meshes", "list"],
+    ["serve"],
     ["study"],
     ["study", "pairs"],
     ["study", "serve"],
@@ -68,6 +69,7 @@ def _run(exe, *args, cwd):
 def test_the_plain_install_has_no_optional_side(plain):
     python = plain.with_name("python")
     optional = ["torch", "OpenEXR", "matplotlib", "mitsuba", "trimesh", "fastapi", "uvicorn"]
+    optional += ["pebble", "prometheus_client"]
     code = f"import importlib.util as u; print([m for m in {optional!r} if u.find_spec(m)])"
     out = subprocess.run([str(python), "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
@@ -98,6 +100,10 @@ def test_the_core_runs_for_real(plain, tmp_path):
     assert 40 < json.loads(out.stdout)["vfov_deg"] < 70
     out = _run(plain, "calibrate", "--example", "--json", "--backend", "onnx", cwd=tmp_path)
     assert out.returncode == 0 and 40 < json.loads(out.stdout)["vfov_deg"] < 70, out.stderr
+    for fmt, made in (("opencv", "example.yaml"), ("colmap", "cameras.txt")):
+        out = _run(plain, "calibrate", "--example", "--export", fmt, "--export-dir", tmp_path / fmt,
+                   cwd=tmp_path)  # fmt: skip
+        assert out.returncode == 0 and (tmp_path / fmt / made).exists(), out.stderr
     out = _run(plain, "perceptual", "--truth", "60,0,0", "--estimate", "60,0,12", cwd=tmp_path)
     assert out.returncode == 0 and json.loads(out.stdout)["sensitivity"] > 50
     folder = _labelled_folder(tmp_path / "labelled")
@@ -135,6 +141,7 @@ def test_each_optional_side_names_its_extra(plain, tmp_path):
             ["data", "crop", tmp_path / "pano.exr", "--vfov-deg", "60", "-o", tmp_path / "c.png"],
             "data",
         ),  # fmt: skip
+        (["serve", "--port", "8099", "--data-dir", tmp_path / "svc"], "service"),
         (["study", "pairs", folder, "--out", tmp_path / "pairs"], "render"),
         (
             [

@@ -156,6 +156,27 @@ def _serve(cmd: str, folder: Path) -> None:
         proc.wait(30)
 
 
+def _start_service(cmd: str, folder: Path) -> subprocess.Popen:
+    """``photocal serve`` in the background, once it answers (its data in FOLDER/service)."""
+    port = int(re.search(r"--port (\d+)", cmd).group(1))
+    with socket.socket() as s:
+        if s.connect_ex(("127.0.0.1", port)) == 0:
+            pytest.skip(f"port {port} is taken here")
+    env = {**_env(folder), "PHOTOCAL_SERVICE_DIR": str(folder / "service")}
+    proc = subprocess.Popen(cmd, shell=True, cwd=folder, env=env, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)  # fmt: skip
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.stderr.read()
+        try:
+            urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=5)
+            return proc
+        except (urllib.error.URLError, ConnectionError):
+            time.sleep(0.5)
+    os.killpg(proc.pid, 9)
+    raise AssertionError(f"{cmd}: did not answer within 120 s")
+
+
 @pytest.fixture(scope="module")
 def workspace(tmp_path_factory, download_cache):
     folder = tmp_path_factory.mktemp("readme")
@@ -179,8 +200,9 @@ MADE = {
     3: ["catalog.sqlite", "similar.jpg"],
     4: ["pasted.png"],
     5: ["out.png", "meshes/bunny.off"],
-    6: ["pairs/manifest.jsonl", "analysis"],
-    7: ["crop.png", "runs/mine/best.safetensors", "runs/shipped/best.safetensors"],
+    6: ["service/service.sqlite"],
+    7: ["pairs/manifest.jsonl", "analysis"],
+    8: ["crop.png", "runs/mine/best.safetensors", "runs/shipped/best.safetensors"],
 }
 
 
@@ -188,24 +210,36 @@ MADE = {
 @pytest.mark.parametrize("block", sorted(MADE))
 def test_every_readme_command_runs(workspace, block):
     assert len(_blocks()) == len(MADE) + 1  # a new block of commands gets its checks here
-    for cmd in _blocks()[block]:
-        assert cmd not in NOT_HERE
-        cmd = _tiny(cmd)
-        if " study serve " in f" {cmd} ":
-            _serve(cmd, workspace)
-            continue
-        t0 = time.monotonic()
-        out = subprocess.run(
-            cmd, shell=True, cwd=workspace, env=_env(workspace), capture_output=True, text=True,
-            timeout=900,
-        )  # fmt: skip
-        assert out.returncode == 0, f"{cmd}\n{out.stderr[-3000:]}"
-        assert "Traceback" not in out.stderr, cmd
-        print(f"{time.monotonic() - t0:6.1f} s  {cmd}")
-        if cmd.startswith("photocal perceptual"):  # the README's comment gives the answer
-            assert json.loads(out.stdout)["sensitivity"] == 93.68
-        if "--json > cams.jsonl" in cmd:
-            rows = [json.loads(x) for x in (workspace / "cams.jsonl").read_text().splitlines()]
-            assert len(rows) == 3 and all("vfov_deg" in r for r in rows)
+    services = []  # `photocal serve` runs beside the block's next commands
+    try:
+        for cmd in _blocks()[block]:
+            assert cmd not in NOT_HERE
+            cmd = _tiny(cmd)
+            if " study serve " in f" {cmd} ":
+                _serve(cmd, workspace)
+                continue
+            if cmd.startswith("photocal serve"):
+                services.append(_start_service(cmd, workspace))
+                continue
+            t0 = time.monotonic()
+            out = subprocess.run(
+                cmd, shell=True, cwd=workspace, env=_env(workspace), capture_output=True, text=True,
+                timeout=900,
+            )  # fmt: skip
+            assert out.returncode == 0, f"{cmd}\n{out.stderr[-3000:]}"
+            assert "Traceback" not in out.stderr, cmd
+            print(f"{time.monotonic() - t0:6.1f} s  {cmd}")
+            if cmd.startswith("photocal perceptual"):  # the README's comment gives the answer
+                assert json.loads(out.stdout)["sensitivity"] == 93.68
+            if "--json > cams.jsonl" in cmd:
+                rows = [json.loads(x) for x in (workspace / "cams.jsonl").read_text().splitlines()]
+                assert len(rows) == 3 and all("vfov_deg" in r for r in rows)
+            if cmd.startswith("curl"):
+                row = json.loads(out.stdout)
+                assert row["path"] == "photo.jpg" and row["width"] == 800 and "overlay_url" in row
+    finally:
+        for proc in services:
+            os.killpg(proc.pid, 15)
+            proc.wait(30)
     for made in MADE[block]:
         assert (workspace / made).exists(), made

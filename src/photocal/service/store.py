@@ -42,6 +42,9 @@ def connect(db: str | Path) -> sqlite3.Connection:
     c = sqlite3.connect(str(db), timeout=10, isolation_level=None)
     c.row_factory = sqlite3.Row
     c.execute("PRAGMA busy_timeout = 10000")
+    # WAL with synchronous NORMAL: a commit survives the process being killed (not a power
+    # cut), without an fsync per request.
+    c.execute("PRAGMA synchronous = NORMAL")
     return c
 
 
@@ -168,11 +171,9 @@ class Store:
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
+    """Written whole or not at all (a killed process leaves no half file under the name)."""
     tmp = path.with_name(path.name + ".part")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
+    tmp.write_bytes(data)
     os.replace(tmp, path)
 
 

@@ -13,28 +13,33 @@ __all__ = ["make_pool", "calibrate_upload", "insert_job"]
 _CALIBRATOR = None
 
 
-def _init(model: str | None, backend: str | None) -> None:
-    """One thread per worker (the pool is the parallelism), the model loaded once."""
+def _init(model: str | None, backend: str | None, threads: int) -> None:
+    """``threads`` for each worker's OpenCV, ONNX Runtime and torch (the cores shared out
+    among the workers), the model loaded once."""
     global _CALIBRATOR
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ.setdefault("OMP_NUM_THREADS", str(threads))
     import importlib.util
 
+    import cv2
+
+    cv2.setNumThreads(threads)
     if importlib.util.find_spec("torch") is not None:
         import torch
 
-        torch.set_num_threads(1)
+        torch.set_num_threads(threads)
     from ..calibrator import Calibrator
 
-    _CALIBRATOR = Calibrator.load(model, backend=backend, threads=1)
+    _CALIBRATOR = Calibrator.load(model, backend=backend, threads=threads)
 
 
 def make_pool(workers: int, model: str | None, backend: str | None):
     from pebble import ProcessPool
 
+    threads = max(1, (os.cpu_count() or 1) // workers)
     return ProcessPool(
         max_workers=workers,
         initializer=_init,
-        initargs=(model, backend),
+        initargs=(model, backend, threads),
         context=multiprocessing.get_context("spawn"),
     )
 
