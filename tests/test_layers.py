@@ -2,8 +2,9 @@
 
 Layers, each importing only itself and those before it: core (geometry, image I/O, the model,
 the line refinement, the calibrator, shared backends) <- data and training <- evaluation <- apps
-<- study <- the command line (the ``photocal.cli`` package). The package itself
-(``photocal/__init__.py``) is the facade of the public names and may name any layer.
+<- web (the study and the calibration service) <- the command line (the ``photocal.cli``
+package). The package itself (``photocal/__init__.py``) is the facade of the public names and
+may name any layer.
 """
 
 import ast
@@ -12,7 +13,7 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "src" / "photocal"
-LAYERS = ("core", "data", "eval", "apps", "study", "cli")
+LAYERS = ("core", "data", "eval", "apps", "web", "cli")
 
 
 def layer(module: str) -> str:
@@ -21,7 +22,7 @@ def layer(module: str) -> str:
         return "cli"
     if parts[0] in ("data", "training"):
         return "data"
-    return {"eval": "eval", "apps": "apps", "study": "study"}.get(parts[0], "core")
+    return {"eval": "eval", "apps": "apps", "study": "web", "service": "web"}.get(parts[0], "core")
 
 
 def _imports():

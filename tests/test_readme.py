@@ -35,6 +35,7 @@ TINY = [
     (r"--extra-crops-per-panorama \d+", "--extra-crops-per-panorama 1"),
     (r"(photocal data render .*)--n \d+", r"\1--n 1 --width 512 --spp 1"),
     (r"(photocal study pairs .*)--n \d+", r"\1--n 20 --size 160x120 --spp 2"),  # a study's least
+    (r"^(photocal study (serve|invite) .*)$", r"\1 --batch-size 8 --sentinels 2"),  # 20 pairs
     (r"max_steps=\d+", "max_steps=2"),
     (r"val_every=\d+", "val_every=2"),
     (r"^(photocal train (?!.*--set).*)$", r"\1 --set max_steps=2 val_every=2 batch_size=8"),
@@ -201,7 +202,7 @@ MADE = {
     4: ["pasted.png"],
     5: ["out.png", "meshes/bunny.off"],
     6: ["service/service.sqlite"],
-    7: ["pairs/manifest.jsonl", "analysis"],
+    7: ["pairs/manifest.jsonl", "invites.csv", "analysis"],
     8: ["crop.png", "runs/mine/best.safetensors", "runs/shipped/best.safetensors"],
 }
 

@@ -20,7 +20,7 @@ EXTRAS: dict[str, tuple[str, ...]] = {
     "data": ("OpenEXR",),  # EXR panoramas: data fetch, crop, build, render, export
     "eval": ("matplotlib",),  # evaluation plots, the study's figures
     "render": ("mitsuba", "trimesh"),  # object insertion, rendered scenes, study pairs
-    "study": ("fastapi", "uvicorn", "multipart"),  # the perception study's web app
+    "study": ("fastapi", "uvicorn", "multipart", "itsdangerous"),  # the study's web app
     # the calibration service (photocal serve)
     "service": ("fastapi", "uvicorn", "multipart", "pebble", "prometheus_client"),
     "torch": ("torch", "efficientnet_lite_pytorch"),  # the network on PyTorch: checkpoints

@@ -39,7 +39,7 @@ IMAGE_SUFFIXES = {
 _heif_registered = False
 
 
-def _register_heif() -> None:
+def register_heif() -> None:
     global _heif_registered
     if not _heif_registered:
         try:
@@ -88,7 +88,7 @@ def open_photo(path: str | Path | bytes, draft_height: int | None = None, with_e
     else:
         path = source = Path(path)
         check_image_file(path)
-    _register_heif()
+    register_heif()
     Image.MAX_IMAGE_PIXELS = MAX_PIXELS
     try:
         with warnings.catch_warnings():
@@ -137,7 +137,7 @@ def image_size(path: str | Path) -> tuple[int, int]:
     """Upright ``(width, height)`` of an image file from its header (EXIF orientation applied)."""
     path = Path(path)
     check_image_file(path)
-    _register_heif()
+    register_heif()
     try:
         with Image.open(path) as img:
             w, h = img.size

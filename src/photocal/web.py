@@ -247,9 +247,9 @@ def image_size(data: bytes, max_pixels: int) -> tuple[int, int]:
     decoded)."""
     from PIL import Image
 
-    from .imageio import _register_heif
+    from .imageio import register_heif
 
-    _register_heif()
+    register_heif()
     try:
         with Image.open(io.BytesIO(data)) as img:
             w, h = img.size

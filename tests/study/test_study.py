@@ -1,6 +1,7 @@
 import csv
 import io
 import json
+import re
 import threading
 import time
 
@@ -66,88 +67,283 @@ def test_pairs_keep_location_and_size(pairs_dir):
     assert (pairs_dir / "manifest.jsonl").read_text() == before
 
 
-@pytest.fixture
-def client(pairs_dir, tmp_path):
-    from fastapi.testclient import TestClient
+TOKEN = "s3cret-admin-token"
 
+
+def _config(**kw):
+    from photocal.study.store import StudyConfig
+
+    return StudyConfig(**{"batch_size": 8, "sentinels_per_batch": 2, "votes_per_pair": 3, **kw})
+
+
+@pytest.fixture
+def app(pairs_dir, tmp_path):
     from photocal.study.app import create_app
 
-    app = create_app(pairs_dir, tmp_path / "study.sqlite", "s3cret-token", seed=0)
-    return TestClient(app), app.state.store
+    return create_app(
+        pairs_dir, tmp_path / "study.sqlite", TOKEN, seed=0, config=_config(),
+        completion_url="https://platform.example/done?cc={code}", id_param="PROLIFIC_PID",
+    )  # fmt: skip
 
 
-def _answers(store, batch, truth_for_sentinels=True, truth_for_rest=True):
-    items = json.loads(store.batch(batch)["items"])
+def _client(app):
+    from fastapi.testclient import TestClient
+
+    return TestClient(app, base_url="http://127.0.0.1")
+
+
+def _enter(c, platform_id=None):
+    """Consent (or a platform's redirect) then start: -> the batch id."""
+    if platform_id:
+        r = c.get(f"/?PROLIFIC_PID={platform_id}", follow_redirects=False)
+        assert r.status_code == 303, r.text
+    else:
+        assert (
+            c.post("/consent", data={"consent": "yes"}, follow_redirects=False).status_code == 303
+        )
+    r = c.post("/start", follow_redirects=False)
+    assert r.status_code == 303 and "/batch/" in r.headers["location"], r.text
+    return r.headers["location"].rsplit("/", 1)[1]
+
+
+def _answers(store, batch, participant, truth_for_sentinels=True, truth_for_rest=True):
+    items = json.loads(store.batch(batch, participant)["items"])
     out = {}
     for k, item in enumerate(items):
         sentinel = store.pairs[item["pair_id"]]["sentinel"]
         want_truth = truth_for_sentinels if sentinel else truth_for_rest
         side = item["truth_side"]
         out[f"c{k}"] = side if want_truth else ("B" if side == "A" else "A")
+        out[f"t{k}"] = str(1500 + k)
     return out
 
 
-def test_a_batch_is_stored_once_and_malformed_ones_are_refused(client):
-    c, store = client
-    r = c.post("/start", data={"participant": "p1"}, follow_redirects=False)
-    assert r.status_code == 303
-    batch = r.headers["location"].rsplit("/", 1)[1]
+def _me(c, store):
+    return store.participant_of(c.cookies.get("photocal_study") and _sid(c, store))
+
+
+def _sid(c, store):
+    import base64
+
+    from itsdangerous import TimestampSigner
+
+    raw = TimestampSigner(store.secret).unsign(c.cookies["photocal_study"])
+    return json.loads(base64.b64decode(raw))["sid"]
+
+
+def test_consent_comes_first_and_a_batch_is_stored_once(app):
+    store, c = app.state.store, _client(app)
+    page = c.get("/").text
+    assert "What we keep" in page and "name='consent'" in page
+    assert c.post("/start", follow_redirects=False).headers["location"] == "/"  # no consent yet
+    assert c.post("/consent", data={}).status_code == 422
+    batch = _enter(c)
+    pid = _me(c, store)
+    assert pid.startswith("anon-") and "Practice" in c.get("/practice").text
     page = c.get(f"/batch/{batch}").text
-    assert page.count("type='radio'") == 40 and "ignore" in page.lower()
-    items = json.loads(store.batch(batch)["items"])
-    assert len(items) == 20 and sum(store.pairs[i["pair_id"]]["sentinel"] for i in items) == 2
-    answers = _answers(store, batch)
+    assert page.count("type='radio'") == 16 and "ignore" in page.lower()
+    items = json.loads(store.batch(batch, pid)["items"])
+    assert len(items) == 8 and sum(store.pairs[i["pair_id"]]["sentinel"] for i in items) == 2
+    answers = _answers(store, batch, pid)
     bad = dict(answers)
     bad.pop("c3")
     assert c.post(f"/batch/{batch}", data=bad).status_code == 422
     assert c.post(f"/batch/{batch}", data={**answers, "c0": "C"}).status_code == 422
-    assert c.post(f"/batch/{batch}", data=answers).status_code == 200
+    r = c.post(f"/batch/{batch}", data={**answers, "screen_w": "1920", "screen_h": "1080"})
+    assert r.status_code == 200 and "id='done'" in r.text
     assert c.post(f"/batch/{batch}", data=answers).status_code == 409  # duplicate
     assert c.post("/batch/nope", data=answers).status_code == 404
     s = store.stats()
-    assert s["votes"] == 20 and s["accepted_votes"] == 20 and s["batches_submitted"] == 1
+    assert s["votes"] == 8 and s["accepted_votes"] == 8 and s["batches_submitted"] == 1
+    rows = list(csv.DictReader(io.StringIO(store.export_csv())))
+    assert {r["response_ms"] for r in rows} >= {"1500"} and rows[0]["screen_w"] == "1920"
+    # Finishing gives the completion code and the platform's link.
+    done = c.post("/finish").text
+    code = store.completion_code(pid)
+    assert f"<strong id='code'>{code}</strong>" in done and f"cc={code}" in done
 
 
-def test_participant_failing_sentinels_is_blocked(client):
-    c, store = client
-    r = c.post("/start", data={"participant": "careless"}, follow_redirects=False)
-    batch = r.headers["location"].rsplit("/", 1)[1]
-    r = c.post(f"/batch/{batch}", data=_answers(store, batch, truth_for_sentinels=False))
-    assert "id='blocked'" in r.text
-    assert c.post("/start", data={"participant": "careless"}).status_code == 403
-    assert store.stats()["blocked"] == 1 and store.stats()["accepted_votes"] == 0
-    assert c.post("/start", data={"participant": "bad id!"}).status_code == 422
+def test_nobody_gets_or_submits_someone_elses_batch(app):
+    store = app.state.store
+    alice, mallory = _client(app), _client(app)
+    batch = _enter(alice, platform_id="P-alice")
+    # Mallory knows Alice's platform id: it is bound to Alice's session, not given to her.
+    r = mallory.get("/?PROLIFIC_PID=P-alice")
+    assert r.status_code == 403 and "another browser session" in r.text
+    assert mallory.post("/start", follow_redirects=False).headers["location"] == "/"
+    answers = _answers(store, batch, "P-alice", truth_for_sentinels=False)
+    assert mallory.get(f"/batch/{batch}").status_code == 404
+    assert mallory.post(f"/batch/{batch}", data=answers).status_code == 404
+    img = re.search(r"src='(/img/[^']+)'", alice.get(f"/batch/{batch}").text).group(1)
+    assert mallory.get(img).status_code == 404 and alice.get(img).status_code == 200
+    # Alice is neither blocked nor robbed of her votes.
+    r = alice.post(f"/batch/{batch}", data=_answers(store, batch, "P-alice"))
+    assert "id='done'" in r.text and store.stats()["blocked"] == 0
 
 
-def test_admin_needs_its_token_and_exports_csv(client):
-    c, store = client
-    r = c.post("/start", data={"participant": "p2"}, follow_redirects=False)
-    batch = r.headers["location"].rsplit("/", 1)[1]
-    c.post(f"/batch/{batch}", data=_answers(store, batch))
-    assert c.get("/admin").status_code == 401
-    assert c.get("/admin?token=wrong-token").status_code == 401
+def test_the_page_does_not_give_the_answer_away(app, pairs_dir):
+    store, c = app.state.store, _client(app)
+    batch = _enter(c)
+    page = c.get(f"/batch/{batch}").text
+    assert "truth" not in page and "distorted" not in page and "images/" not in page
+    tokens = re.findall(r"src='/img/([^']+)'", page)
+    assert len(tokens) == 16 == len(set(tokens))
+    # The files are the pair's, in the order the hidden truth side says.
+    items = json.loads(store.batch(batch, _me(c, store))["items"])
+    for item, (a, b) in zip(items, zip(tokens[::2], tokens[1::2])):
+        pair = store.pairs[item["pair_id"]]
+        truth = a if item["truth_side"] == "A" else b
+        assert c.get(f"/img/{truth}").content == (pairs_dir / pair["truth_file"]).read_bytes()
+
+
+def test_invitation_links_bind_one_session(app):
+    store = app.state.store
+    (pid, token), *_ = store.invite(2)
+    first, second = _client(app), _client(app)
+    assert first.get(f"/invite/{token}", follow_redirects=False).status_code == 303
+    assert _me(first, store) == pid
+    assert second.get(f"/invite/{token}").status_code == 403
+    assert second.get(f"/invite/{token[:-1]}x").status_code == 404  # a forged signature
+    assert second.get(f"/invite/{pid}.0000").status_code == 404
+
+
+def test_admin_tokens_never_cause_a_500_and_stay_out_of_urls(app):
+    c = _client(app)
+    for given in ("wrong-token", "\u00e9", "%C3%A9", "x" * 5000):
+        assert c.get("/admin", params={"token": given}).status_code == 401
+    for raw in (b"Bearer \xc3\xa9\xff", b"Bearer wrong", b"Basic YWJj"):
+        assert c.get("/admin", headers=[(b"authorization", raw)]).status_code == 401
+    assert c.get("/admin", params={"token": TOKEN}).status_code == 401  # not from a URL
     assert c.get("/admin/export.csv").status_code == 401
-    assert "votes" in c.get("/admin?token=s3cret-token").text
-    rows = list(
-        csv.DictReader(
-            io.StringIO(c.get("/admin/export.csv", headers={"x-admin-token": "s3cret-token"}).text)
-        )
-    )
-    assert len(rows) == 20 and all(r["chose_truth"] == "1" for r in rows)
-    assert {"truth_vfov_deg", "distorted_roll_deg", "distorted_params"} <= set(rows[0])
+    bearer = {"authorization": f"Bearer {TOKEN}"}
+    assert "votes" in c.get("/admin", headers=bearer).text
+    assert c.post("/admin/login", data={"token": "\u00e9\u00e9"}).status_code == 401
+    page = c.post("/admin/login", data={"token": TOKEN}).text  # the form: a session flag
+    assert "Study progress" in page and TOKEN not in page and "token=" not in page
+    assert c.get("/admin/export.csv").status_code == 200
+    assert c.get("/openapi.json").status_code == 404 and c.get("/docs").status_code == 404
 
 
-def test_analysis_writes_figures_and_records(client, tmp_path):
+def test_a_participant_never_judges_a_pair_twice_and_the_study_completes(pairs_dir, tmp_path):
+    from photocal.study.app import create_app
+
+    app = create_app(pairs_dir, tmp_path / "s.sqlite", TOKEN, seed=3,
+                     config=_config(votes_per_pair=1))  # fmt: skip
+    store, c = app.state.store, _client(app)
+    seen = []
+    batch = _enter(c)
+    pid = _me(c, store)
+    while True:
+        items = json.loads(store.batch(batch, pid)["items"])
+        seen += [i["pair_id"] for i in items if not store.pairs[i["pair_id"]]["sentinel"]]
+        c.post(f"/batch/{batch}", data=_answers(store, batch, pid))
+        r = c.post("/start", follow_redirects=False)
+        if r.status_code != 303:
+            break
+        batch = r.headers["location"].rsplit("/", 1)[1]
+    assert len(seen) == len(set(seen)) == len(store.regular)  # every pair once, none twice
+    assert "the study is complete" in r.text and "id='code'" in r.text
+    assert store.stats()["pairs_complete"] == len(store.regular)
+    other = _client(app)
+    other.post("/consent", data={"consent": "yes"})
+    assert "the study is complete" in other.post("/start").text
+
+
+def test_request_bodies_are_limited(app):
+    c = _client(app)
+    _enter(c)
+    t0 = time.monotonic()
+    big = {f"f{i}": "x" * 1_000_000 for i in range(400)}
+    r = c.post("/consent", data=big)
+    assert r.status_code == 413 and time.monotonic() - t0 < 20
+
+
+def test_a_held_database_lock_does_not_freeze_the_site(pairs_dir, tmp_path, free_port):
+    """Another process holds the database for 3 s: a submit waits; other pages do not."""
+    import sqlite3
+
+    import httpx
+
+    from photocal.study.app import create_app
+
+    app = create_app(pairs_dir, tmp_path / "lock.sqlite", TOKEN, seed=0, config=_config())
+    port = free_port()
+    stop = _serve(app, port)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        with httpx.Client(base_url=base, timeout=30, follow_redirects=True) as c:
+            c.post("/consent", data={"consent": "yes"})
+            batch = c.post("/start").url.path.rsplit("/", 1)[1]
+            store = app.state.store
+            pid = store.participant_of(_sid(c, store))
+            answers = _answers(store, batch, pid)
+            lock = sqlite3.connect(store.db, isolation_level=None)
+            lock.execute("BEGIN EXCLUSIVE")
+            result = {}
+
+            def submit():
+                t0 = time.monotonic()
+                result["status"] = c.post(f"/batch/{batch}", data=answers).status_code
+                result["seconds"] = time.monotonic() - t0
+
+            waiting = threading.Thread(target=submit)
+            waiting.start()
+            time.sleep(0.3)
+            t0 = time.monotonic()
+            assert httpx.get(base + "/", timeout=30).status_code == 200
+            assert time.monotonic() - t0 < 1.0  # the event loop is free
+            time.sleep(2.7)
+            lock.execute("COMMIT")
+            lock.close()
+            waiting.join(30)
+            assert result["status"] == 200 and result["seconds"] >= 2.5
+    finally:
+        stop()
+
+
+def test_screening_blocks_random_clickers_and_spares_attentive_people(tmp_path):
+    """The real store, 400 simulated random clickers (two batches each) and 200 attentive
+    participants (ten batches, 5 % lapses), with the default batch of 25 and 7 sentinels."""
+    from photocal.study.store import StudyConfig, StudyStore
+
+    pairs = [{"pair_id": i, "sentinel": i % 10 == 9, "truth_file": "t", "distorted_file": "d"}
+             for i in range(400)]  # fmt: skip
+    store = StudyStore(tmp_path / "sim.sqlite", pairs, StudyConfig(votes_per_pair=10**6), seed=0)
+    rng = np.random.default_rng(0)
+
+    def run(name, batches, lapse):
+        sid = f"session-{name}"
+        pid = store.bind(sid)
+        for _ in range(batches):
+            batch = store.start_batch(pid)
+            items = json.loads(store.batch(batch, pid)["items"])
+            answers = {}
+            for k, item in enumerate(items):
+                wrong = rng.random() < lapse
+                side = item["truth_side"]
+                answers[f"c{k}"] = ("B" if side == "A" else "A") if wrong else side
+            if store.submit(batch, pid, answers)["blocked"]:
+                return True
+        return False
+
+    random_passed = sum(not run(f"r{i}", 2, 0.5) for i in range(400)) / 400
+    attentive_blocked = sum(run(f"a{i}", 10, 0.05) for i in range(200)) / 200
+    assert random_passed < 0.05 and attentive_blocked <= 0.02, (random_passed, attentive_blocked)
+
+
+def test_analysis_skips_votes_for_unknown_pairs_and_writes_figures(app, tmp_path, capsys):
     from photocal.perceptual import fit_measure
     from photocal.study.analysis import pair_records, write_analysis
 
-    c, store = client
-    for pid in ("a", "b"):
-        r = c.post("/start", data={"participant": pid}, follow_redirects=False)
-        batch = r.headers["location"].rsplit("/", 1)[1]
-        c.post(f"/batch/{batch}", data=_answers(store, batch, truth_for_rest=pid == "a"))
-    records = pair_records(store.db, list(store.pairs.values()))
-    assert records and all(r["votes"] >= 1 for r in records)
+    store = app.state.store
+    for rest in (True, False):
+        c = _client(app)
+        batch = _enter(c)
+        c.post(f"/batch/{batch}", data=_answers(store, batch, _me(c, store), truth_for_rest=rest))
+    known = list(store.pairs.values())
+    records = pair_records(store.db, known[1:])  # a manifest missing a pair that has votes
+    assert "missing from the manifest" in capsys.readouterr().err
+    assert records and all(r["pair_id"] != known[0]["pair_id"] for r in records)
     written = write_analysis(records, tmp_path / "analysis")
     assert (tmp_path / "analysis" / "sensitivity_curves.png").stat().st_size > 1000
     assert (tmp_path / "analysis" / "error_value_maps.svg").exists() and len(written) == 5
@@ -156,47 +352,90 @@ def test_analysis_writes_figures_and_records(client, tmp_path):
 
 
 def test_end_to_end_in_headless_chromium(pairs_dir, tmp_path, chromium, free_port):
-    """A participant fills in a whole batch in a real browser; the votes land in SQLite."""
-    import uvicorn
+    """A participant consents, practises and answers a whole batch with the keyboard, one pair
+    a screen, on a phone's viewport; the votes land with their response times and sizes."""
     from selenium.webdriver.common.by import By
+    from selenium.webdriver.common.keys import Keys
     from selenium.webdriver.support import expected_conditions as ec
     from selenium.webdriver.support.ui import WebDriverWait
 
     from photocal.study.app import create_app
 
-    app = create_app(pairs_dir, tmp_path / "e2e.sqlite", "s3cret-token", seed=1)
+    app = create_app(pairs_dir, tmp_path / "e2e.sqlite", TOKEN, seed=1, config=_config())
     port = free_port()
+    stop = _serve(app, port)
+    browser = chromium(390, 844)
+    try:
+        wait = WebDriverWait(browser, 20)
+        browser.get(f"http://127.0.0.1:{port}/")
+        browser.find_element(By.ID, "consent").click()
+        browser.find_element(By.ID, "agree").click()
+        wait.until(ec.presence_of_element_located((By.ID, "start"))).click()
+        wait.until(ec.url_contains("/batch/"))
+        store = app.state.store
+        batch = browser.current_url.rsplit("/", 1)[1]
+        pid = store.batch(batch, store.participant_of(_browser_sid(browser, store)))["participant"]
+        items = json.loads(store.batch(batch, pid)["items"])
+        for item in items:
+            current = wait.until(ec.visibility_of_element_located((By.CSS_SELECTOR, ".current")))
+            imgs = current.find_elements(By.TAG_NAME, "img")
+            assert len(imgs) == 2 and all(i.is_displayed() for i in imgs)  # one pair a screen
+            assert imgs[0].rect["width"] >= 300  # as large as the phone allows
+            assert browser.execute_script("return arguments[0].naturalWidth", imgs[0]) == W
+            key = Keys.ARROW_LEFT if item["truth_side"] == "A" else Keys.ARROW_RIGHT
+            browser.find_element(By.TAG_NAME, "body").send_keys(key)
+        assert wait.until(ec.visibility_of_element_located((By.ID, "done")))
+        s = store.stats()
+        assert s["votes"] == 8 and s["accepted_votes"] == 8 and s["blocked"] == 0
+        rows = list(csv.DictReader(io.StringIO(store.export_csv())))
+        assert all(int(r["response_ms"]) > 0 and int(r["shown_w"]) >= 300 for r in rows)
+        assert all(int(r["screen_w"]) == 390 for r in rows)
+    finally:
+        stop()
+
+
+def _serve(app, port):
+    """``app`` on uvicorn in a thread, once it listens -> the function that stops it."""
+    import uvicorn
+
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="error"))
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
-    for _ in range(100):
-        if server.started:
-            break
+    while not server.started:
         time.sleep(0.05)
-    browser = chromium()
-    try:
-        browser.get(f"http://127.0.0.1:{port}/")
-        browser.find_element(By.ID, "participant").send_keys("browser-1")
-        browser.find_element(By.ID, "start").click()
-        wait = WebDriverWait(browser, 20)
-        wait.until(ec.url_contains("/batch/"))
-        imgs = browser.find_elements(By.TAG_NAME, "img")
-        assert len(imgs) == 40
-        assert all(
-            browser.execute_script("return arguments[0].naturalWidth", i) == W for i in imgs[:4]
-        )  # the pair images really load
-        store = app.state.store
-        batch = browser.current_url.rsplit("/", 1)[1]
-        for k, choice in _answers(store, batch).items():  # an attentive participant
-            browser.find_element(By.ID, f"{k}{choice}").click()
-        browser.find_element(By.ID, "submit").click()
-        assert wait.until(ec.visibility_of_element_located((By.ID, "done")))
-        s = store.stats()
-        assert s["votes"] == 20 and s["accepted_votes"] == 20 and s["blocked"] == 0
-        browser.find_element(By.ID, "next").click()  # the next batch comes up
-        wait.until(
-            lambda b: "/batch/" in b.current_url and b.current_url.rsplit("/", 1)[1] != batch
-        )
-    finally:
+
+    def stop():
         server.should_exit = True
         thread.join(timeout=10)
+
+    return stop
+
+
+def _browser_sid(browser, store):
+    import base64
+
+    from itsdangerous import TimestampSigner
+
+    raw = TimestampSigner(store.secret).unsign(browser.get_cookie("photocal_study")["value"])
+    return json.loads(base64.b64decode(raw))["sid"]
+
+
+def test_invite_and_serve_on_the_command_line(pairs_dir, tmp_path, capsys, monkeypatch):
+    from photocal.cli import main
+
+    db = tmp_path / "cli.sqlite"
+    args = ["--pairs", str(pairs_dir), "--db", str(db), "--batch-size", "8", "--sentinels", "2"]
+    assert main(["study", "invite", *args, "--n", "3", "--base-url", "https://s.example/"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0] == "participant,link" and len(lines) == 4
+    link = r"inv-\w+,https://s\.example/invite/inv-\w+\.\w{32}"
+    assert all(re.fullmatch(link, x) for x in lines[1:])
+    # The admin token never comes from the command line; a short or missing one is refused.
+    monkeypatch.delenv("PHOTOCAL_ADMIN_TOKEN", raising=False)
+    assert main(["study", "serve", *args]) == 2
+    assert "--admin-token-file" in capsys.readouterr().err
+    (tmp_path / "short").write_text("abc\n")
+    assert main(["study", "serve", *args, "--admin-token-file", str(tmp_path / "short")]) == 2
+    assert "at least 8 characters" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["study", "serve", *args, "--admin-token", "visible-in-ps"])

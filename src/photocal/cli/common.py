@@ -15,6 +15,13 @@ class UsageError(Exception):
 
 
 class Parser(argparse.ArgumentParser):
+    """Errors in one line (exit status 2); options spelt out (an abbreviation could silently
+    mean another option, e.g. an old ``--admin-token`` taken for ``--admin-token-file``)."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
+
     def error(self, message):  # one line, exit status 2
         self.exit(2, f"{self.prog}: error: {message}\n")
 

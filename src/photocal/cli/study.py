@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from ..extras import needs
-from .common import Parser, size
+from .common import Parser, UsageError, size
 
 __all__ = ["register"]
 
@@ -42,14 +42,72 @@ def _cmd_pairs(args) -> int:
     return 0 if len(made) == cfg.n else 1
 
 
+def _study_config(args):
+    from ..study.store import StudyConfig
+
+    try:
+        return StudyConfig(
+            batch_size=args.batch_size,
+            sentinels_per_batch=args.sentinels,
+            votes_per_pair=args.votes_per_pair,
+        )
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+
 def _cmd_serve(args) -> int:
+    import logging
+
     import uvicorn
 
     from ..study.app import create_app
+    from ..web import read_secret
 
-    app = create_app(args.pairs, args.db, args.admin_token)
-    print(f"study on http://{args.host}:{args.port}/ (admin: /admin?token=...)", file=sys.stderr)
-    uvicorn.run(app, host=args.host, port=args.port, log_level="warning")
+    try:
+        token = read_secret(args.admin_token_file, "PHOTOCAL_ADMIN_TOKEN", "admin token")
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    if token is None:
+        raise UsageError("give the admin token in --admin-token-file F or $PHOTOCAL_ADMIN_TOKEN")
+    info = None
+    if args.info:
+        try:
+            info = json.loads(Path(args.info).read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise UsageError(f"--info {args.info}: not a readable JSON file ({exc})") from None
+        if not isinstance(info, dict):
+            raise UsageError(f"--info {args.info}: expected a JSON object of texts")
+    app = create_app(
+        args.pairs,
+        args.db,
+        token,
+        config=_study_config(args),
+        info=info,
+        completion_url=args.completion_url,
+        id_param=args.id_param,
+    )
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    print(f"study on http://{args.host}:{args.port}/ (progress: /admin)", file=sys.stderr)
+    uvicorn.run(app, host=args.host, port=args.port, log_level="warning", access_log=False)
+    return 0
+
+
+def _cmd_invite(args) -> int:
+    from ..study.store import StudyStore
+
+    if args.n < 1:
+        raise UsageError(f"--n {args.n} is impossible: give 1 or more")
+    store = StudyStore(args.db, _read_manifest(args.pairs), _study_config(args))
+    base = args.base_url.rstrip("/")
+    lines = ["participant,link"]
+    for pid, token in store.invite(args.n):
+        lines.append(f"{pid},{base}/invite/{token}")
+    text = "\n".join(lines) + "\n"
+    if args.out:
+        Path(args.out).write_text(text)
+        print(f"{args.n} invitation links in {args.out}", file=sys.stderr)
+    else:
+        sys.stdout.write(text)
     return 0
 
 
@@ -64,6 +122,16 @@ def _cmd_analyse(args) -> int:
         file=sys.stderr,
     )
     return 0
+
+
+def _study_arguments(p) -> None:
+    p.add_argument("--pairs", required=True, help="the folder 'photocal study pairs' made")
+    p.add_argument("--db", required=True, help="SQLite file for the results (created if new)")
+    p.add_argument("--batch-size", type=int, default=25, help="pairs a batch (25)")
+    p.add_argument("--sentinels", type=int, default=7, help="sentinel pairs a batch (7)")
+    p.add_argument(
+        "--votes-per-pair", type=int, default=10, help="accepted votes each pair needs (10)"
+    )
 
 
 def register(sub) -> None:
@@ -87,14 +155,41 @@ def register(sub) -> None:
     p.set_defaults(func=_cmd_pairs)
     needs(p, "render")
 
-    v = ssub.add_parser("serve", help="run the study web app")
-    v.add_argument("--pairs", required=True)
-    v.add_argument("--db", required=True, help="SQLite file for the results (created if new)")
-    v.add_argument("--admin-token", required=True, help="secret for /admin and the CSV export")
+    v = ssub.add_parser(
+        "serve",
+        help="run the study web app",
+        description="Serve the study. The admin token comes from --admin-token-file or "
+        "$PHOTOCAL_ADMIN_TOKEN, never the command line.",
+    )
+    _study_arguments(v)
+    v.add_argument("--admin-token-file", metavar="F", help="the admin token: F's first line")
+    v.add_argument(
+        "--info",
+        metavar="FILE.json",
+        help="the consent page's texts: {title, purpose, duration, data, contact}",
+    )
+    v.add_argument(
+        "--completion-url",
+        metavar="URL",
+        help="where finished participants go; {code} becomes their completion code",
+    )
+    v.add_argument(
+        "--id-param",
+        metavar="NAME",
+        help="the query parameter a recruitment platform's participant id comes in "
+        "(e.g. PROLIFIC_PID)",
+    )
     v.add_argument("--host", default="127.0.0.1")
     v.add_argument("--port", type=int, default=8000)
     v.set_defaults(func=_cmd_serve)
     needs(v, "study")
+
+    i = ssub.add_parser("invite", help="signed invitation links, one per participant")
+    _study_arguments(i)
+    i.add_argument("--n", type=int, required=True, help="how many participants")
+    i.add_argument("--base-url", required=True, help="the study's public address")
+    i.add_argument("-o", "--out", metavar="FILE.csv", help="write the links here (else stdout)")
+    i.set_defaults(func=_cmd_invite)
 
     a = ssub.add_parser("analyse", help="sensitivity figures and records for the measure")
     a.add_argument("--pairs", required=True)

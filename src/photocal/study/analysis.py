@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import sqlite3
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -41,8 +42,18 @@ def pair_records(db: str | Path, pairs: list[dict]) -> list[dict]:
     by_id = {p["pair_id"]: p for p in pairs}
     keys = ("vfov_deg", "pitch_deg", "roll_deg")
     out = []
+    unknown = [(pid, n) for pid, _, n in rows if pid not in by_id]
+    if unknown:
+        print(
+            f"photocal: warning: {sum(n for _, n in unknown)} votes for {len(unknown)} pairs "
+            f"missing from the manifest (ids {', '.join(str(p) for p, _ in unknown[:5])}"
+            f"{', ...' if len(unknown) > 5 else ''}) were skipped",
+            file=sys.stderr,
+        )
     for pid, wins, n in rows:
-        p = by_id[pid]
+        p = by_id.get(pid)
+        if p is None:
+            continue
         out.append(
             {
                 "pair_id": pid,

@@ -1,271 +1,140 @@
-"""The study web app: forced-choice A/B pages, batches with sentinels, results in SQLite.
+"""The study web app: a consent page, a short practice, then batches of forced-choice A/B pairs.
 
-    photocal study serve --pairs PAIRS --db study.sqlite --admin-token "$(openssl rand -hex 16)"
+    photocal study serve --pairs PAIRS --db study.sqlite --admin-token-file admin.txt
 
-A participant enters an id and gets batches of 20 pairs, 2 of them sentinels (obviously distorted
-pairs), each pair with the ground-truth composite randomly on the left or the right. They choose
-the image where the object's orientation looks better, told to ignore colour, texture, shadows and
-lighting (the paper's instruction). A participant who picks the distorted image in both sentinels
-of a batch, or in three sentinels overall, is blocked: their votes are kept but marked rejected,
-and they get no more batches. A batch is submitted once: a second submission is refused, as is an
-incomplete or malformed one. ``/admin`` (token required) shows the progress; ``/admin/export.csv``
-exports every vote with its pair's cameras.
+Each participant belongs to one browser session (a signed cookie). They come in by an
+invitation link (``photocal study invite``), by a recruitment platform's redirect carrying its
+participant id (``--id-param PROLIFIC_PID``: the id is bound to the session on its first visit
+and refused to any other session), or anonymously. A batch holds ``batch_size`` pairs,
+``sentinels_per_batch`` of them sentinels (obviously distorted), the ground truth randomly left
+or right, one pair per screen (keys ← / → or A / B), the images served under opaque per-batch
+ids. Participants choose the image where the object's orientation looks better, told to ignore
+colour, texture, shadows and lighting (the paper's instruction). Careless participants are
+blocked by their sentinel answers (``photocal.study.store``); their votes are kept, marked
+rejected. Each vote records its response time, the screen size and the image's displayed size.
+``/admin`` shows the progress and exports the votes (CSV) to whoever gives the admin token
+(a login form, or ``Authorization: Bearer``; never in a URL).
 """
 
-import csv
 import html
-import io
 import json
-import random
-import re
 import secrets
-import sqlite3
-import time
 from pathlib import Path
 
 from ..extras import require
+from ..web import AccessLog, BodyLimit, bearer_token, secret_matches
+from .store import StudyConfig, StudyError, StudyStore, unsign
 
-__all__ = ["create_app", "StudyStore", "BATCH_SIZE", "SENTINELS_PER_BATCH"]
+__all__ = ["create_app", "StudyStore", "StudyConfig", "INSTRUCTION", "DEFAULT_INFO"]
 
-BATCH_SIZE = 20
-SENTINELS_PER_BATCH = 2
-BLOCK_AFTER_FAILED_SENTINELS = 3
 INSTRUCTION = (
     "In which image does the object's orientation look better? Ignore the colour, "
     "texture, shadows and lighting on or around the object: judge only how it stands "
     "in the scene."
 )
-ID_PATTERN = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+DEFAULT_INFO = {
+    "title": "Which object looks right?",
+    "purpose": "We study how people judge objects inserted into photographs, to measure which "
+    "camera errors people notice.",
+    "duration": "About 5 minutes a batch; do as many batches as you like.",
+    "data": "We keep your answers, how long each took, and your screen's size, under a random "
+    "id. No name, e-mail or location is stored.",
+    "contact": "The study's organisers.",
+}
+MAX_BODY = 256_000  # the largest form a participant sends is a few kilobytes
 
-SCHEMA = """
-CREATE TABLE IF NOT EXISTS participants (
-    id TEXT PRIMARY KEY, created REAL NOT NULL, blocked INTEGER NOT NULL DEFAULT 0,
-    failed_sentinels INTEGER NOT NULL DEFAULT 0);
-CREATE TABLE IF NOT EXISTS batches (
-    id TEXT PRIMARY KEY, participant TEXT NOT NULL REFERENCES participants(id),
-    created REAL NOT NULL, submitted REAL, items TEXT NOT NULL);
-CREATE TABLE IF NOT EXISTS votes (
-    batch TEXT NOT NULL REFERENCES batches(id), participant TEXT NOT NULL,
-    pair_id INTEGER NOT NULL, sentinel INTEGER NOT NULL, truth_side TEXT NOT NULL,
-    choice TEXT NOT NULL, chose_truth INTEGER NOT NULL, rejected INTEGER NOT NULL DEFAULT 0,
-    submitted REAL NOT NULL, PRIMARY KEY (batch, pair_id));
+CSS = """
+*{box-sizing:border-box}
+body{font:17px/1.45 system-ui,sans-serif;margin:0 auto;max-width:1400px;padding:8px 12px;
+color:#1b1b1b}
+h1{font-size:1.4rem;margin:.4em 0}
+.err{color:#a00;font-weight:600}
+.pair{margin:12px 0 20px}
+.pair .imgs{display:flex;gap:10px}
+.pair label{flex:1;text-align:center;cursor:pointer;min-width:0}
+.pair img{width:100%;height:auto;border:4px solid #ddd;border-radius:4px;display:block}
+input[type=radio]{position:absolute;opacity:0}
+input:checked+img{border-color:#2a6}
+input:focus-visible+img{outline:3px solid #246}
+.side{font-weight:700;font-size:1.1rem}
+button{font:inherit;padding:10px 18px;min-height:44px}
+progress{width:100%;height:14px}
+.js .pair{display:none}.js .pair.current{display:block}
+.js #submit{display:none}
+.keys{color:#555;font-size:.9rem}
+@media (max-width:600px){.pair .imgs{flex-direction:column}}
+"""
+
+TRIALS_JS = """
+(function(){
+  document.documentElement.classList.add('js');
+  var form=document.getElementById('batch'); if(!form) return;
+  var pairs=[].slice.call(form.querySelectorAll('.pair')), k=0, shown=performance.now();
+  var bar=document.getElementById('progress'), count=document.getElementById('count');
+  function hidden(name,value){var i=form.elements[name]; if(!i){i=document.createElement('input');
+    i.type='hidden'; i.name=name; form.appendChild(i);} i.value=value;}
+  hidden('screen_w', screen.width); hidden('screen_h', screen.height);
+  function show(n){pairs.forEach(function(p,i){p.classList.toggle('current',i===n);});
+    bar.value=n; count.textContent=(n+1)+' of '+pairs.length; shown=performance.now();
+    var first=pairs[n].querySelector('input'); if(first) first.focus({preventScroll:true});
+    window.scrollTo(0,0);}
+  function choose(side){var p=pairs[k], img=p.querySelector('img');
+    p.querySelector('input[value='+side+']').checked=true;
+    hidden('t'+k, Math.round(performance.now()-shown));
+    hidden('w'+k, Math.round(img.getBoundingClientRect().width));
+    hidden('h'+k, Math.round(img.getBoundingClientRect().height));
+    if(k+1<pairs.length){show(++k);}
+    else {bar.value=pairs.length; HTMLFormElement.prototype.submit.call(form);}}
+  pairs.forEach(function(p){p.querySelectorAll('input').forEach(function(i){
+    i.addEventListener('click',function(e){e.preventDefault(); choose(i.value);});});});
+  document.addEventListener('keydown',function(e){
+    if(e.key==='ArrowLeft'||e.key==='a'||e.key==='A'){e.preventDefault(); choose('A');}
+    if(e.key==='ArrowRight'||e.key==='b'||e.key==='B'){e.preventDefault(); choose('B');}});
+  show(0);
+})();
+"""
+
+PRACTICE_JS = """
+document.querySelectorAll('.practice').forEach(function(p){
+  p.querySelectorAll('button[data-side]').forEach(function(b){
+    b.addEventListener('click',function(){
+      var right=b.dataset.side===p.dataset.truth;
+      p.querySelector('.feedback').textContent=right?'Right: that object stands as it should.'
+        :'Not quite: look again at how the object stands in the other image.';});});});
 """
 
 
-class StudyError(Exception):
-    def __init__(self, status: int, message: str):
-        super().__init__(message)
-        self.status = status
-
-
-class StudyStore:
-    """The study's state in SQLite; every method is one transaction."""
-
-    def __init__(self, db: str | Path, pairs: list[dict], seed: int | None = None):
-        self.db = str(db)
-        self.pairs = {p["pair_id"]: p for p in pairs}
-        self.regular = [p["pair_id"] for p in pairs if not p.get("sentinel")]
-        self.sentinels = [p["pair_id"] for p in pairs if p.get("sentinel")]
-        if (
-            len(self.sentinels) < SENTINELS_PER_BATCH
-            or len(self.regular) < BATCH_SIZE - SENTINELS_PER_BATCH
-        ):
-            raise ValueError(
-                f"a study needs at least {BATCH_SIZE - SENTINELS_PER_BATCH} pairs "
-                f"and {SENTINELS_PER_BATCH} sentinels, got {len(self.regular)} and "
-                f"{len(self.sentinels)}"
-            )
-        self._rng = secrets.SystemRandom() if seed is None else random.Random(seed)
-        with self._connect() as c:
-            c.executescript(SCHEMA)
-
-    def _connect(self) -> sqlite3.Connection:
-        c = sqlite3.connect(self.db, timeout=30)
-        c.row_factory = sqlite3.Row
-        c.execute("PRAGMA foreign_keys = ON")
-        return c
-
-    def start_batch(self, participant: str) -> str:
-        if not ID_PATTERN.match(participant or ""):
-            raise StudyError(422, "a participant id is 1-64 letters, digits, '.', '_' or '-'")
-        with self._connect() as c:
-            row = c.execute(
-                "SELECT blocked FROM participants WHERE id = ?", (participant,)
-            ).fetchone()
-            if row is None:
-                c.execute(
-                    "INSERT INTO participants (id, created) VALUES (?, ?)",
-                    (participant, time.time()),
-                )
-            elif row["blocked"]:
-                raise StudyError(
-                    403, "this participant id is blocked (too many sentinel pairs answered wrongly)"
-                )
-            open_batch = c.execute(
-                "SELECT id FROM batches WHERE participant = ? AND submitted IS NULL", (participant,)
-            ).fetchone()
-            if open_batch:
-                return open_batch["id"]
-            seen = {
-                r["pair_id"]
-                for r in c.execute(
-                    "SELECT pair_id FROM votes WHERE participant = ?", (participant,)
-                )
-            }
-            counts = dict(
-                c.execute(
-                    "SELECT pair_id, COUNT(*) FROM votes WHERE rejected = 0 GROUP BY pair_id"
-                ).fetchall()
-            )
-            fresh = [p for p in self.regular if p not in seen] or list(self.regular)
-            self._rng.shuffle(fresh)
-            fresh.sort(key=lambda p: counts.get(p, 0))  # the least-voted pairs first
-            chosen = fresh[: BATCH_SIZE - SENTINELS_PER_BATCH]
-            chosen += self._rng.sample(self.sentinels, SENTINELS_PER_BATCH)
-            self._rng.shuffle(chosen)
-            items = [{"pair_id": p, "truth_side": self._rng.choice("AB")} for p in chosen]
-            batch = secrets.token_urlsafe(12)
-            c.execute(
-                "INSERT INTO batches (id, participant, created, items) VALUES (?, ?, ?, ?)",
-                (batch, participant, time.time(), json.dumps(items)),
-            )
-        return batch
-
-    def batch(self, batch: str) -> sqlite3.Row:
-        with self._connect() as c:
-            row = c.execute("SELECT * FROM batches WHERE id = ?", (batch,)).fetchone()
-        if row is None:
-            raise StudyError(404, "no such batch")
-        return row
-
-    def submit(self, batch: str, answers: dict[str, str]) -> dict:
-        """``answers``: ``{"c0": "A"|"B", ...}`` for every item. Returns the outcome."""
-        with self._connect() as c:
-            c.execute("BEGIN IMMEDIATE")
-            row = c.execute("SELECT * FROM batches WHERE id = ?", (batch,)).fetchone()
-            if row is None:
-                raise StudyError(404, "no such batch")
-            if row["submitted"] is not None:
-                raise StudyError(409, "this batch was already submitted")
-            items = json.loads(row["items"])
-            expected = {f"c{k}" for k in range(len(items))}
-            extra = set(answers) - expected
-            missing = expected - set(answers)
-            if missing or extra:
-                raise StudyError(
-                    422,
-                    f"every pair needs an answer (missing {len(missing)}, unexpected {len(extra)})",
-                )
-            bad = [k for k, v in answers.items() if v not in ("A", "B")]
-            if bad:
-                raise StudyError(422, f"answers must be A or B (got {answers[bad[0]]!r})")
-            now, failed = time.time(), 0
-            for k, item in enumerate(items):
-                choice = answers[f"c{k}"]
-                sentinel = bool(self.pairs[item["pair_id"]].get("sentinel"))
-                truth = choice == item["truth_side"]
-                failed += sentinel and not truth
-                c.execute(
-                    "INSERT INTO votes (batch, participant, pair_id, sentinel, truth_side, "
-                    "choice, chose_truth, submitted) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                    (
-                        batch,
-                        row["participant"],
-                        item["pair_id"],
-                        int(sentinel),
-                        item["truth_side"],
-                        choice,
-                        int(truth),
-                        now,
-                    ),
-                )
-            c.execute("UPDATE batches SET submitted = ? WHERE id = ?", (now, batch))
-            c.execute(
-                "UPDATE participants SET failed_sentinels = failed_sentinels + ? WHERE id = ?",
-                (failed, row["participant"]),
-            )
-            total = c.execute(
-                "SELECT failed_sentinels FROM participants WHERE id = ?", (row["participant"],)
-            ).fetchone()[0]
-            blocked = failed >= SENTINELS_PER_BATCH or total >= BLOCK_AFTER_FAILED_SENTINELS
-            if blocked:
-                c.execute("UPDATE participants SET blocked = 1 WHERE id = ?", (row["participant"],))
-                c.execute(
-                    "UPDATE votes SET rejected = 1 WHERE participant = ?", (row["participant"],)
-                )
-        return {"participant": row["participant"], "failed_sentinels": failed, "blocked": blocked}
-
-    def stats(self) -> dict:
-        with self._connect() as c:
-            q = lambda sql: c.execute(sql).fetchone()[0]  # noqa: E731
-            return {
-                "participants": q("SELECT COUNT(*) FROM participants"),
-                "blocked": q("SELECT COUNT(*) FROM participants WHERE blocked = 1"),
-                "batches_submitted": q("SELECT COUNT(*) FROM batches WHERE submitted IS NOT NULL"),
-                "votes": q("SELECT COUNT(*) FROM votes"),
-                "accepted_votes": q("SELECT COUNT(*) FROM votes WHERE rejected = 0"),
-                "pairs_with_votes": q(
-                    "SELECT COUNT(DISTINCT pair_id) FROM votes WHERE rejected = 0 AND sentinel = 0"
-                ),
-            }
-
-    def export_csv(self) -> str:
-        buf = io.StringIO()
-        cols = [
-            "participant",
-            "batch",
-            "pair_id",
-            "sentinel",
-            "truth_side",
-            "choice",
-            "chose_truth",
-            "rejected",
-            "submitted",
-        ]
-        cam = [
-            f"{w}_{k}"
-            for w in ("truth", "distorted")
-            for k in ("vfov_deg", "pitch_deg", "roll_deg")
-        ]
-        writer = csv.writer(buf)
-        writer.writerow(cols + cam + ["distorted_params"])
-        with self._connect() as c:
-            for r in c.execute(f"SELECT {', '.join(cols)} FROM votes ORDER BY submitted, batch"):
-                p = self.pairs[r["pair_id"]]
-                writer.writerow(
-                    [r[k] for k in cols]
-                    + [
-                        p[w][k]
-                        for w in ("truth", "distorted")
-                        for k in ("vfov_deg", "pitch_deg", "roll_deg")
-                    ]
-                    + ["+".join(p.get("distorted_params", []))]
-                )
-        return buf.getvalue()
-
-
-CSS = (
-    "body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}"
-    ".pair{display:flex;gap:1em;margin:1.5em 0;align-items:flex-start}"
-    ".pair label{flex:1;text-align:center;cursor:pointer}"
-    ".pair img{width:100%;border:3px solid #ddd}input:checked+img{border-color:#2a6}"
-    ".err{color:#b00}"
-)
-
-
-def _page(title: str, body: str) -> str:
+def _page(title: str, body: str, script: str = "") -> str:
+    js = f"<script>{script}</script>" if script else ""
     return (
-        f"<!doctype html><html lang='en'><head><meta charset='utf-8'><title>"
-        f"{html.escape(title)}</title><style>{CSS}</style></head><body>{body}</body></html>"
+        "<!doctype html><html lang='en'><head><meta charset='utf-8'>"
+        "<meta name='viewport' content='width=device-width, initial-scale=1'>"
+        f"<title>{html.escape(title)}</title><style>{CSS}</style></head>"
+        f"<body>{body}{js}</body></html>"
     )
 
 
-def create_app(pairs_dir: str | Path, db: str | Path, admin_token: str, seed: int | None = None):
-    """The FastAPI application for a folder made by ``photocal study pairs``."""
+def create_app(
+    pairs_dir: str | Path,
+    db: str | Path,
+    admin_token: str,
+    seed: int | None = None,
+    config: StudyConfig | None = None,
+    info: dict | None = None,
+    completion_url: str | None = None,
+    id_param: str | None = None,
+):
+    """The FastAPI application for a folder made by ``photocal study pairs``.
+
+    ``info``: the consent page's texts (``title``, ``purpose``, ``duration``, ``data``,
+    ``contact``); ``completion_url``: where a finished participant is sent, ``{code}`` replaced
+    by their completion code; ``id_param``: the query parameter a recruitment platform's
+    participant id arrives in."""
     require("study", "the study web app")
-    from fastapi import FastAPI, Form, Request
-    from fastapi.responses import HTMLResponse, PlainTextResponse, RedirectResponse
-    from fastapi.staticfiles import StaticFiles
+    from fastapi import FastAPI, Request
+    from fastapi.responses import FileResponse, HTMLResponse, PlainTextResponse, RedirectResponse
+    from starlette.concurrency import run_in_threadpool
+    from starlette.middleware.sessions import SessionMiddleware
 
     pairs_dir = Path(pairs_dir)
     manifest = pairs_dir / "manifest.jsonl"
@@ -276,121 +145,255 @@ def create_app(pairs_dir: str | Path, db: str | Path, admin_token: str, seed: in
     if not admin_token or len(admin_token) < 8:
         raise ValueError("the admin token must be at least 8 characters")
     pairs = [json.loads(line) for line in manifest.read_text().splitlines() if line.strip()]
-    store = StudyStore(db, pairs, seed=seed)
-    app = FastAPI(title="photocal perception study", docs_url=None, redoc_url=None)
+    store = StudyStore(db, pairs, config, seed=seed)
+    texts = {**DEFAULT_INFO, **(info or {})}
+    cfg = store.config
+    app = FastAPI(
+        title="photocal perception study", docs_url=None, redoc_url=None, openapi_url=None
+    )
     app.state.store = store
-    app.mount("/images", StaticFiles(directory=pairs_dir / "images"), name="images")
 
-    def error(exc: StudyError) -> HTMLResponse:
+    def error(exc: StudyError):
         return HTMLResponse(
             _page(
-                "Error",
-                f"<p class='err' id='error'>{html.escape(str(exc))}</p><p><a href='/'>Back</a></p>",
+                "Study",
+                f"<p class='err' id='error'>{html.escape(str(exc))}</p>"
+                "<p><a href='/'>Back to the start</a></p>",
             ),
             status_code=exc.status,
         )
 
-    def check_token(request: Request):
-        given = request.query_params.get("token") or request.headers.get("x-admin-token", "")
-        if not secrets.compare_digest(given, admin_token):
-            raise StudyError(401, "admin token required")
+    def session_id(request: Request) -> str:
+        sid = request.session.get("sid")
+        if not sid:
+            sid = request.session["sid"] = secrets.token_urlsafe(18)
+        return sid
 
-    @app.get("/", response_class=HTMLResponse)
-    def index():
-        return _page(
-            "Perception study",
-            f"<h1>Which object looks right?</h1><p>You will see "
-            f"{BATCH_SIZE} pairs of images. Each shows the same object inserted into "
-            f"the same photo. {html.escape(INSTRUCTION)}</p><form method='post' "
-            "action='/start'><label>Participant id <input name='participant' "
-            "id='participant' required></label> <button id='start'>Start</button>"
-            "</form>",
+    def participant(request: Request) -> str | None:
+        return store.participant_of(request.session.get("sid"))
+
+    def is_admin(request: Request) -> bool:
+        return request.session.get("admin") is True or secret_matches(
+            bearer_token(request.headers), admin_token
         )
 
-    @app.post("/start")
-    def start(participant: str = Form("")):
+    @app.get("/", response_class=HTMLResponse)
+    def index(request: Request):
+        if id_param and request.query_params.get(id_param):
+            try:
+                pid = request.query_params[id_param].strip()
+                if not 1 <= len(pid) <= 64 or not pid.isprintable():
+                    raise StudyError(422, "the participant id in the link is not valid")
+                store.bind(session_id(request), pid, source="platform")
+            except StudyError as exc:
+                return error(exc)
+            return RedirectResponse("/", status_code=303)  # the id leaves the address bar
+        rows = "".join(
+            f"<h2>{html.escape(h)}</h2><p>{html.escape(texts[k])}</p>"
+            for k, h in (("purpose", "Purpose"), ("duration", "Duration"),
+                         ("data", "What we keep"), ("contact", "Contact"))
+        )  # fmt: skip
+        return _page(
+            "Perception study",
+            f"<h1>{html.escape(texts['title'])}</h1>{rows}<form method='post' action='/consent'>"
+            "<p><label><input type='checkbox' name='consent' value='yes' id='consent' required>"
+            " I have read this and agree to take part.</label></p>"
+            "<button id='agree'>Continue</button></form>",
+        )
+
+    @app.post("/consent")
+    async def consent(request: Request):
+        form = await request.form()
+        if form.get("consent") != "yes":
+            return error(StudyError(422, "please tick the box to agree before you start"))
         try:
-            batch = store.start_batch(participant.strip())
+            await run_in_threadpool(store.bind, session_id(request))
         except StudyError as exc:
+            return error(exc)
+        return RedirectResponse("/practice", status_code=303)
+
+    @app.get("/invite/{token}")
+    def invite(token: str, request: Request):
+        pid = unsign(store.secret, token)
+        if pid is None:
+            return error(StudyError(404, "this invitation link is not valid"))
+        try:
+            store.bind(session_id(request), pid, source="invite")
+        except StudyError as exc:
+            return error(exc)
+        return RedirectResponse("/", status_code=303)
+
+    @app.get("/practice", response_class=HTMLResponse)
+    def practice(request: Request):
+        if participant(request) is None:
+            return RedirectResponse("/", status_code=303)
+        demo = []
+        for k, pid in enumerate(store.sentinels[:2]):
+            truth = "A" if k % 2 == 0 else "B"
+            a, b = ("truth", "distorted") if truth == "A" else ("distorted", "truth")
+            demo.append(
+                f"<div class='pair practice' data-truth='{truth}'><div class='imgs'>"
+                f"<label><img src='/practice-image/{pid}/{a}' alt='image A'>"
+                f"<button type='button' data-side='A'>A looks better</button></label>"
+                f"<label><img src='/practice-image/{pid}/{b}' alt='image B'>"
+                f"<button type='button' data-side='B'>B looks better</button></label></div>"
+                "<p class='feedback' aria-live='polite'></p></div>"
+            )
+        return _page(
+            "Practice",
+            f"<h1>Practice</h1><p>{html.escape(INSTRUCTION)}</p>"
+            "<p>Two examples to try (not recorded). In the study, click an image or press ← / "
+            "A for the left one, → / B for the right one.</p>" + "".join(demo) + "<form "
+            "method='post' action='/start'><button id='start'>Start the study</button></form>",
+            PRACTICE_JS,
+        )
+
+    @app.get("/practice-image/{pid}/{which}")
+    def practice_image(pid: int, which: str):
+        p = store.pairs.get(pid)
+        if p is None or not p.get("sentinel") or pid not in store.sentinels[:2]:
+            return PlainTextResponse("no such image", status_code=404)
+        if which not in ("truth", "distorted"):
+            return PlainTextResponse("no such image", status_code=404)
+        return FileResponse(pairs_dir / p[f"{which}_file"], media_type="image/jpeg")
+
+    @app.post("/start")
+    def start(request: Request):
+        pid = participant(request)
+        if pid is None:
+            return RedirectResponse("/", status_code=303)
+        try:
+            batch = store.start_batch(pid)
+        except StudyError as exc:
+            if exc.status == 410:
+                return done_page(pid, str(exc))
             return error(exc)
         return RedirectResponse(f"/batch/{batch}", status_code=303)
 
     @app.get("/batch/{batch}", response_class=HTMLResponse)
-    def show(batch: str):
+    def show(batch: str, request: Request):
         try:
-            row = store.batch(batch)
+            row = store.batch(batch, participant(request))
         except StudyError as exc:
             return error(exc)
         if row["submitted"] is not None:
             return error(StudyError(409, "this batch was already submitted"))
-        parts = [f"<h1>{html.escape(INSTRUCTION)}</h1><form method='post' id='batch'>"]
-        for k, item in enumerate(json.loads(row["items"])):
-            p = store.pairs[item["pair_id"]]
-            a, b = (
-                (p["truth_file"], p["distorted_file"])
-                if item["truth_side"] == "A"
-                else (p["distorted_file"], p["truth_file"])
-            )
+        items = json.loads(row["items"])
+        parts = [
+            f"<h1>{html.escape(INSTRUCTION)}</h1><p class='keys'>Click the better image, or "
+            "press ← / A (left) or → / B (right). <span id='count'></span></p>"
+            f"<progress id='progress' max='{len(items)}' value='0'></progress>"
+            "<form method='post' id='batch'>"
+        ]
+        for k, item in enumerate(items):
             parts.append(
-                f"<div class='pair'><span>{k + 1}.</span>"
-                f"<label><input type='radio' name='c{k}' value='A' required "
-                f"id='c{k}A'><img src='/{html.escape(a)}' alt='A'><br>A</label>"
-                f"<label><input type='radio' name='c{k}' value='B' id='c{k}B'>"
-                f"<img src='/{html.escape(b)}' alt='B'><br>B</label></div>"
+                f"<div class='pair'><div class='imgs'>"
+                f"<label><span class='side'>A</span><input type='radio' name='c{k}' value='A' "
+                f"required id='c{k}A'><img src='/img/{item['a']}' alt='image A of pair {k + 1}'>"
+                f"</label><label><span class='side'>B</span><input type='radio' name='c{k}' "
+                f"value='B' id='c{k}B'><img src='/img/{item['b']}' alt='image B of pair "
+                f"{k + 1}'></label></div></div>"
             )
         parts.append("<button id='submit'>Submit</button></form>")
-        return _page("Perception study", "".join(parts))
+        return _page("Perception study", "".join(parts), TRIALS_JS)
+
+    @app.get("/img/{token}")
+    def image(token: str, request: Request):
+        try:
+            name = store.image(token, participant(request))
+        except StudyError:
+            return PlainTextResponse("no such image", status_code=404)
+        return FileResponse(
+            pairs_dir / name, media_type="image/jpeg", headers={"Cache-Control": "no-store"}
+        )
 
     @app.post("/batch/{batch}")
     async def submit(batch: str, request: Request):
-        form = await request.form()
+        form = await request.form(max_fields=4 * cfg.batch_size + 8)
+        answers = {k: str(v)[:40] for k, v in form.items()}
+        pid = await run_in_threadpool(participant, request)
         try:
-            out = store.submit(batch, {k: str(v) for k, v in form.items()})
+            out = await run_in_threadpool(store.submit, batch, pid, answers)
         except StudyError as exc:
             return error(exc)
         if out["blocked"]:
             return HTMLResponse(
                 _page(
                     "Thank you",
-                    "<p id='blocked'>Thank you. Too many "
-                    "control pairs were answered wrongly, so this id can "
-                    "take no more batches.</p>",
+                    "<p id='blocked'>Thank you. Too many control pairs were answered wrongly, "
+                    "so this session can take no more batches.</p>",
                 )
             )
-        pid = html.escape(out["participant"])
         return HTMLResponse(
             _page(
                 "Thank you",
-                f"<p id='done'>Thank you, {pid}: your "
-                f"{BATCH_SIZE} answers are saved.</p><form method='post' "
-                f"action='/start'><input type='hidden' name='participant' "
-                f"value='{pid}'><button id='next'>Next batch</button></form>",
+                f"<p id='done'>Thank you: your {out['answers']} answers are saved.</p>"
+                "<form method='post' action='/start'><button id='next'>Next batch</button></form>"
+                "<form method='post' action='/finish'>"
+                "<button id='finish'>Finish</button></form>",
             )
         )
 
+    def done_page(pid: str, message: str = ""):
+        code = store.finish(pid)
+        link = ""
+        if completion_url:
+            url = html.escape(completion_url.replace("{code}", code))
+            link = f"<p><a id='complete' href='{url}'>Return to the recruitment site</a></p>"
+        return HTMLResponse(
+            _page(
+                "Thank you",
+                f"<p>{html.escape(message)}</p><p>Thank you for taking part. Your completion code:"
+                f" <strong id='code'>{code}</strong></p>{link}",
+            )
+        )
+
+    @app.post("/finish")
+    def finish(request: Request):
+        pid = participant(request)
+        if pid is None:
+            return RedirectResponse("/", status_code=303)
+        return done_page(pid)
+
     @app.get("/admin", response_class=HTMLResponse)
     def admin(request: Request):
-        try:
-            check_token(request)
-        except StudyError as exc:
-            return error(exc)
+        if not is_admin(request):
+            return HTMLResponse(
+                _page(
+                    "Study admin",
+                    "<h1>Study admin</h1><form method='post' action='/admin/login'><label>Admin "
+                    "token <input type='password' name='token' id='token' "
+                    "autocomplete='off'></label> <button id='login'>Log in</button></form>",
+                ),
+                status_code=401,
+            )
         rows = "".join(
             f"<tr><td>{k}</td><td id='{k}'>{v}</td></tr>" for k, v in store.stats().items()
         )
         return _page(
             "Study admin",
-            f"<h1>Study progress</h1><table>{rows}</table><p><a "
-            "href='/admin/export.csv?token="
-            + html.escape(admin_token)
-            + "'>Export votes (CSV)</a></p>",
+            f"<h1>Study progress</h1><table>{rows}</table>"
+            "<p><a href='/admin/export.csv'>Export votes (CSV)</a></p>",
         )
+
+    @app.post("/admin/login")
+    async def login(request: Request):
+        form = await request.form()
+        if not secret_matches(str(form.get("token", "")), admin_token):
+            return HTMLResponse(_page("Study admin", "<p class='err'>wrong token</p>"), 401)
+        request.session["admin"] = True
+        return RedirectResponse("/admin", status_code=303)
 
     @app.get("/admin/export.csv")
     def export(request: Request):
-        try:
-            check_token(request)
-        except StudyError as exc:
-            return PlainTextResponse(str(exc), status_code=exc.status)
+        if not is_admin(request):
+            return PlainTextResponse("admin token required", status_code=401)
         return PlainTextResponse(store.export_csv(), media_type="text/csv")
 
+    app.add_middleware(
+        SessionMiddleware, secret_key=store.secret, session_cookie="photocal_study",
+        same_site="strict", https_only=False, max_age=60 * 60 * 24 * 30,
+    )  # fmt: skip
+    app.add_middleware(BodyLimit, max_bytes=MAX_BODY)
+    app.add_middleware(AccessLog)
     return app
