@@ -21,10 +21,12 @@ them).
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 
@@ -35,6 +37,7 @@ __all__ = [
     "fit_measure",
     "reconstructed_records",
     "default_measure",
+    "load_measure",
     "perceptual_sensitivity",
     "features",
     "add_perceptual",
@@ -43,6 +46,29 @@ __all__ = [
 
 K = 15
 SCALES = np.array([0.2, 12.0, 15.0, 0.2, 12.0, 15.0])  # pitch (image units), roll, vfov (deg)
+FEATURES = ("rho", "roll_deg", "vfov_deg", "rho_error", "roll_error_deg", "vfov_error_deg")
+MEASURE_FORMAT = "photocal-perceptual-measure/1"
+
+
+def load_measure(path) -> PerceptualMeasure:
+    """A measure written by :meth:`PerceptualMeasure.save` (``photocal study analyse`` writes
+    one fitted to a study's votes); ``ValueError`` naming what is wrong with the file."""
+    path = Path(path)
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: not a readable measure file ({exc})") from None
+    if not isinstance(d, dict) or d.get("format") != MEASURE_FORMAT:
+        raise ValueError(f"{path}: not a photocal perceptual measure ({MEASURE_FORMAT})")
+    if list(d.get("features", [])) != list(FEATURES) or d.get("scales") != SCALES.tolist():
+        raise ValueError(f"{path}: its features or scales are not this photocal's")
+    points = np.asarray(d["points"], float)
+    share = np.asarray(d["share"], float)
+    if points.ndim != 2 or points.shape[1] != 6 or len(share) != len(points):
+        raise ValueError(f"{path}: points must be N x 6 with one share each")
+    if not (np.isfinite(points).all() and ((share >= 0) & (share <= 1)).all()):
+        raise ValueError(f"{path}: points must be finite and shares within [0, 1]")
+    return PerceptualMeasure(points, share, int(d.get("k", K)), str(d.get("source", path.name)))
 
 
 def features(truth: Sequence[float], estimate: Sequence[float]) -> np.ndarray:
@@ -72,6 +98,26 @@ class PerceptualMeasure:
                 f"a perceptual measure needs at least {self.k} records, got {len(self.points)}"
             )
         self._tree = cKDTree(self.points / SCALES)
+
+    def save(self, path) -> Path:
+        """The measure as a JSON file that :func:`load_measure` (and ``photocal perceptual
+        --measure``, ``photocal evaluate --measure``) reads: docs/PERCEPTION.md."""
+        path = Path(path)
+        path.write_text(
+            json.dumps(
+                {
+                    "format": MEASURE_FORMAT,
+                    "source": self.source,
+                    "k": self.k,
+                    "features": list(FEATURES),
+                    "scales": SCALES.tolist(),
+                    "points": np.round(self.points, 6).tolist(),
+                    "share": np.round(self.share, 6).tolist(),
+                }
+            )
+            + "\n"
+        )
+        return path
 
     def sensitivity(self, feats: np.ndarray) -> np.ndarray:
         """Percent, 0 (nobody notices) to 100 (everybody does), for ``(..., 6)`` features."""

@@ -2,6 +2,8 @@ import csv
 import io
 import json
 import re
+import subprocess
+import sys
 import threading
 import time
 
@@ -332,8 +334,7 @@ def test_screening_blocks_random_clickers_and_spares_attentive_people(tmp_path):
 
 
 def test_analysis_skips_votes_for_unknown_pairs_and_writes_figures(app, tmp_path, capsys):
-    from photocal.perceptual import fit_measure
-    from photocal.study.analysis import pair_records, write_analysis
+    from photocal.study.analysis import pair_records, study_votes, write_analysis
 
     store = app.state.store
     for rest in (True, False):
@@ -344,11 +345,56 @@ def test_analysis_skips_votes_for_unknown_pairs_and_writes_figures(app, tmp_path
     records = pair_records(store.db, known[1:])  # a manifest missing a pair that has votes
     assert "missing from the manifest" in capsys.readouterr().err
     assert records and all(r["pair_id"] != known[0]["pair_id"] for r in records)
-    written = write_analysis(records, tmp_path / "analysis")
+    written = write_analysis(records, tmp_path / "analysis", study_votes(store.db))
     assert (tmp_path / "analysis" / "sensitivity_curves.png").stat().st_size > 1000
-    assert (tmp_path / "analysis" / "error_value_maps.svg").exists() and len(written) == 5
-    if len(records) >= 15:
-        fit_measure(records)
+    assert (tmp_path / "analysis" / "error_value_maps.svg").exists()
+    assert {p.name for p in written} >= {"records.json", "curves.json"}
+
+
+def test_curves_split_signs_need_20_votes_and_bound_the_share_over_participants(tmp_path):
+    """Synthetic roll-only votes from 60 participants: negative roll errors noticed more than
+    positive ones of the same size. The curves keep the two apart, every point has 20 votes or
+    more, and the fitted measure file works in photocal perceptual."""
+    from photocal.cli import main
+    from photocal.perceptual import load_measure
+    from photocal.study.analysis import sensitivity_curves, write_analysis
+
+    rng = np.random.default_rng(0)
+    records, votes = [], []
+    for pid, err in enumerate(np.r_[-np.linspace(2, 20, 20), np.linspace(2, 20, 20)]):
+        p_truth = 0.5 + 0.45 * min(1, abs(err) / (10 if err < 0 else 25))
+        chose = [(f"u{u}", pid, int(rng.random() < p_truth)) for u in rng.choice(60, 30)]
+        votes += chose
+        records.append({"pair_id": pid, "truth": [60, 0, 0], "estimate": [60, 0, float(err)],
+                        "share": float(np.mean([c for *_, c in chose])), "votes": 30,
+                        "distorted_params": ["roll"]})  # fmt: skip
+    votes.append(("u0", 999, 1))  # a vote for a pair no record has: ignored
+    curves = sensitivity_curves(records, votes)
+    roll = curves["roll"]
+    assert roll["votes"] == 1200 and roll["pairs"] == 40
+    neg, pos = roll["negative"], roll["positive"]
+    assert len(neg) == len(pos) == 5
+    assert all(p["error"] < 0 for p in neg) and all(p["error"] > 0 for p in pos)
+    assert all(p["votes"] >= 20 and p["ci"][0] <= p["share"] <= p["ci"][1] for p in neg + pos)
+    assert neg[-1]["share"] > pos[-1]["share"] + 0.1  # the asymmetry survives
+    assert curves["vfov"]["negative"] == [] and curves["pitch"]["positive"] == []
+    few = sensitivity_curves(records, votes[:300])  # too few votes a bin: fewer, wider points
+    assert all(p["votes"] >= 20 for side in ("negative", "positive") for p in few["roll"][side])
+    written = write_analysis(records, tmp_path / "a", votes)
+    measure = tmp_path / "a" / "measure.json"
+    assert measure in written and load_measure(measure).k == 15
+    out = subprocess.run(
+        [sys.executable, "-m", "photocal.cli", "perceptual", "--truth", "60,0,0", "--estimate",
+         "60,0,-12", "--measure", str(measure)], capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    row = json.loads(out.stdout)
+    assert row["measure"].startswith("study votes") and row["sensitivity"] > 50
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"format": "something else"}')
+    with pytest.raises(ValueError, match="not a photocal"):
+        load_measure(bad)
+    assert main(["perceptual", "--truth", "60,0,0", "--estimate", "60,0,5", "--measure",
+                 str(bad)]) == 1  # fmt: skip
 
 
 def test_end_to_end_in_headless_chromium(pairs_dir, tmp_path, chromium, free_port):

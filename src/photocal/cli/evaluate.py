@@ -50,6 +50,11 @@ def _cmd_evaluate(args) -> int:
         require("eval", "plotting in photocal evaluate (--no-plots skips it)")
 
     load_labels(args.folder, ignore=args.out)  # a bad folder fails before any model loads
+    measure = None
+    if args.measure:
+        from ..perceptual import load_measure
+
+        measure = load_measure(args.measure)
     methods = [make_method(n, model=args.model, constant=args.constant) for n in names]
     summary = evaluate(
         args.folder,
@@ -58,6 +63,7 @@ def _cmd_evaluate(args) -> int:
         plots=not args.no_plots,
         progress=not args.quiet,
         provenance=_provenance(args.model, args.argv),
+        measure=measure,
     )
     print(
         f"{'method':<12} {'n':>5} {'fail':>5} "
@@ -80,16 +86,17 @@ def _cmd_evaluate(args) -> int:
 def _cmd_perceptual(args) -> int:
     import json
 
-    from ..perceptual import default_measure, perceptual_sensitivity
+    from ..perceptual import default_measure, load_measure, perceptual_sensitivity
 
-    s = perceptual_sensitivity(args.truth, args.estimate)
+    measure = load_measure(args.measure) if args.measure else default_measure()
+    s = perceptual_sensitivity(args.truth, args.estimate, measure)
     print(
         json.dumps(
             {
                 "sensitivity": round(s, 2),
                 "truth": dict(zip(("vfov_deg", "pitch_deg", "roll_deg"), args.truth)),
                 "estimate": dict(zip(("vfov_deg", "pitch_deg", "roll_deg"), args.estimate)),
-                "measure": default_measure().source,
+                "measure": measure.source,
             }
         )
     )
@@ -112,6 +119,11 @@ def register(sub) -> None:
         metavar="VFOV,PITCH,ROLL",
         help="the constant method's camera in degrees (default: the model's training-set mean)",
     )
+    ev.add_argument(
+        "--measure",
+        metavar="FILE.json",
+        help="the perceptual measure (default: the shipped one; 'study analyse' fits one)",
+    )
     ev.add_argument("--no-plots", action="store_true")
     ev.add_argument("-q", "--quiet", action="store_true")
     ev.set_defaults(func=_cmd_evaluate)
@@ -130,5 +142,10 @@ def register(sub) -> None:
         required=True,
         metavar="VFOV,PITCH,ROLL",
         help="the estimated camera, degrees",
+    )
+    pc.add_argument(
+        "--measure",
+        metavar="FILE.json",
+        help="a measure fitted to a study's votes ('photocal study analyse' writes measure.json)",
     )
     pc.set_defaults(func=_cmd_perceptual)

@@ -112,10 +112,10 @@ def _cmd_invite(args) -> int:
 
 
 def _cmd_analyse(args) -> int:
-    from ..study.analysis import pair_records, write_analysis
+    from ..study.analysis import pair_records, study_votes, write_analysis
 
     records = pair_records(args.db, _read_manifest(args.pairs))
-    written = write_analysis(records, args.out)
+    written = write_analysis(records, args.out, study_votes(args.db))
     print(
         f"{len(records)} pairs with votes; wrote {', '.join(p.name for p in written)} to "
         f"{args.out}",

@@ -241,8 +241,10 @@ def evaluate(
     plots: bool = True,
     progress: bool = True,
     provenance: dict | None = None,
+    measure=None,
 ) -> dict:
     """Run, score and report; returns the summary (also written to ``out/summary.json``).
+    ``measure``: the perceptual measure (default: the shipped one).
 
     ``provenance`` (``photocal``, ``model``, ``model_sha256``, ``date``, ``command``) heads the
     report and is kept in the summary, so that a report says what produced it."""
@@ -272,7 +274,7 @@ def evaluate(
         summary["provenance"] = dict(provenance)
     from ..perceptual import add_perceptual
 
-    add_perceptual(summary, records, predictions)
+    add_perceptual(summary, records, predictions, measure)
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     (out / "report.md").write_text(report_markdown(summary, str(folder)))

@@ -18,9 +18,9 @@ import numpy as np
 
 from ..eval.plots import save_figure
 from ..extras import require
-from ..perceptual import features
+from ..perceptual import K, features, fit_measure
 
-__all__ = ["pair_records", "write_analysis"]
+__all__ = ["pair_records", "study_votes", "sensitivity_curves", "write_analysis"]
 
 # feature columns: rho, roll, vfov, rho error, roll error, vfov error
 PARAMS = {
@@ -67,7 +67,78 @@ def pair_records(db: str | Path, pairs: list[dict]) -> list[dict]:
     return out
 
 
-def write_analysis(records: list[dict], out: str | Path) -> list[Path]:
+MIN_VOTES = 20  # a point of a curve needs at least this many votes
+
+
+def study_votes(db: str | Path) -> list[tuple[str, int, int]]:
+    """Accepted votes on regular pairs: ``(participant, pair_id, chose_truth)``."""
+    with sqlite3.connect(str(db)) as c:
+        return c.execute(
+            "SELECT participant, pair_id, chose_truth FROM votes WHERE rejected = 0 AND "
+            "sentinel = 0"
+        ).fetchall()
+
+
+def sensitivity_curves(
+    records: list[dict], votes: list, bins: int = 5, boot: int = 500, rng_seed: int = 0
+) -> dict:
+    """For each parameter, over the pairs where only it was distorted: the share of votes for
+    the ground truth against its error, negative and positive errors apart (quantile bins of
+    the error's size within each sign), each point with at least ``MIN_VOTES`` votes and a 95 %
+    interval from resampling participants (``boot`` times)."""
+    f_all = (
+        features(
+            np.array([r["truth"] for r in records]).T,
+            np.array([r["estimate"] for r in records]).T,
+        )
+        if records
+        else np.zeros((0, 6))
+    )
+    error_of = {r["pair_id"]: f_all[i] for i, r in enumerate(records)}
+    only = {r["pair_id"]: r["distorted_params"] for r in records}
+    people = sorted({v[0] for v in votes})
+    index = {p: i for i, p in enumerate(people)}
+    rng = np.random.default_rng(rng_seed)
+    draws = rng.integers(0, max(1, len(people)), size=(boot, len(people)))
+    out = {}
+    for key, (_, ecol, _, _) in PARAMS.items():
+        rows = [(index[p], error_of[pid][ecol], chose) for p, pid, chose in votes
+                if pid in error_of and only[pid] == [key]]  # fmt: skip
+        out[key] = {
+            "votes": len(rows),
+            "pairs": len({v[1] for v in votes if only.get(v[1]) == [key]}),
+        }
+        for side, sign in (("negative", -1), ("positive", 1)):
+            pts = []
+            mine = [(who, e, c) for who, e, c in rows if np.sign(e) == sign]
+            if len(mine) >= MIN_VOTES:
+                mags = np.abs([e for _, e, _ in mine])
+                edges = np.quantile(mags, np.linspace(0, 1, min(bins, len(mine) // MIN_VOTES) + 1))
+                for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+                    sel = [(w, e, c) for w, e, c in mine if lo <= abs(e) <= hi]
+                    if len(sel) < MIN_VOTES:
+                        continue
+                    who = np.array([w for w, _, _ in sel])
+                    chose = np.array([c for _, _, c in sel], float)
+                    # Per participant sums, so a resample of participants is a weighted sum.
+                    wins = np.bincount(who, chose, len(people))
+                    total = np.bincount(who, None, len(people))
+                    bw, bt = wins[draws].sum(1), total[draws].sum(1)
+                    shares = bw[bt > 0] / bt[bt > 0]
+                    pts.append({
+                        "error": float(sign * np.mean(np.abs([e for _, e, _ in sel]))),
+                        "share": float(chose.mean()),
+                        "ci": [float(q) for q in np.quantile(shares, [0.025, 0.975])],
+                        "votes": len(sel),
+                        "participants": int((total > 0).sum()),
+                    })  # fmt: skip
+            out[key][side] = pts
+    return out
+
+
+def write_analysis(records: list[dict], out: str | Path, votes: list | None = None) -> list[Path]:
+    """Records, curves (with ``votes``: :func:`study_votes`), maps and the measure fitted to
+    the records (``measure.json``, when there are enough)."""
     require("eval", "the study's figures")
     import matplotlib
 
@@ -86,28 +157,36 @@ def write_analysis(records: list[dict], out: str | Path) -> list[Path]:
     share = np.array([r["share"] for r in records]) * 100
     single = {k: np.array([r["distorted_params"] == [k] for r in records]) for k in PARAMS}
 
+    curves = sensitivity_curves(records, votes or [], rng_seed=0)
+    (out / "curves.json").write_text(json.dumps(curves, indent=1) + "\n")
+    written.append(out / "curves.json")
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
-    for ax, (key, (_, ecol, elabel, _)) in zip(axes, PARAMS.items(), strict=True):
-        sel = single[key]
+    for ax, (key, (_, _, elabel, _)) in zip(axes, PARAMS.items(), strict=True):
         ax.axhline(50, color="grey", lw=0.8, ls="--")
-        if sel.sum() >= 3:
-            e, s = f[sel, ecol], share[sel]
-            edges = np.quantile(e, np.linspace(0, 1, min(12, sel.sum() // 3) + 1))
-            centres, q = [], []
-            for lo, hi in zip(edges[:-1], edges[1:], strict=True):
-                m = (e >= lo) & (e <= hi)
-                if m.any():
-                    centres.append(e[m].mean())
-                    q.append(np.quantile(s[m], [0.25, 0.5, 0.75]))
-            q = np.array(q)
-            ax.fill_between(centres, q[:, 0], q[:, 2], alpha=0.3)
-            ax.plot(centres, q[:, 1], marker="o")
+        ax.axvline(0, color="grey", lw=0.5)
+        for side, colour in (("negative", "tab:blue"), ("positive", "tab:orange")):
+            pts = curves[key][side]
+            if not pts:
+                continue
+            x = [p["error"] for p in pts]
+            y = [100 * p["share"] for p in pts]
+            lo = [100 * (p["share"] - p["ci"][0]) for p in pts]
+            hi = [100 * (p["ci"][1] - p["share"]) for p in pts]
+            ax.errorbar(x, y, yerr=[lo, hi], marker="o", color=colour, capsize=3,
+                        label=f"{side} errors")  # fmt: skip
         ax.set_xlabel(elabel)
-        ax.set_ylim(40, 102)
-        ax.set_title(f"{key} ({int(sel.sum())} pairs)")
-    axes[0].set_ylabel("chose the ground truth (%)")
+        ax.set_ylim(30, 102)
+        n = curves[key]["votes"]
+        ax.set_title(f"{key} ({curves[key]['pairs']} pairs, {n} votes)")
+        if curves[key]["negative"] or curves[key]["positive"]:
+            ax.legend(loc="lower right", fontsize=8)
+    axes[0].set_ylabel("chose the ground truth (%), 95 % CI over participants")
     fig.tight_layout()
     written += save_figure(fig, out, "sensitivity_curves", dpi=110)
+    if len(records) >= K:
+        written.append(
+            fit_measure(records, source=f"study votes ({out})").save(out / "measure.json")
+        )
 
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     for ax, (key, (vcol, ecol, elabel, vlabel)) in zip(axes, PARAMS.items(), strict=True):
