@@ -18,6 +18,12 @@ from photocal.study.pairs import PairConfig, make_pairs  # noqa: E402
 W, H = 120, 90
 
 
+def _pair_config(**kw):
+    """22 pairs (2 sentinels) at 120x90: objects at least 8 px tall, sentinels' 12."""
+    return PairConfig(**{"n": 22, "size": (W, H), "spp": 2, "objects": ("sphere", "cone", "barrel"),
+                         "min_object_px": 8, "min_sentinel_object_px": 12, **kw})  # fmt: skip
+
+
 @pytest.fixture(scope="module")
 def pairs_dir(tmp_path_factory):
     """22 real pairs (2 sentinels) rendered small from a labelled folder of synthetic photos."""
@@ -36,8 +42,7 @@ def pairs_dir(tmp_path_factory):
         labels.append({"file": f"p{i}.png", "vfov_deg": v, "pitch_deg": p, "roll_deg": r})
     (photos / "labels.json").write_text(json.dumps(labels))
     out = root / "pairs"
-    cfg = PairConfig(n=22, size=(W, H), spp=2, objects=("sphere", "cone", "barrel"))
-    made = make_pairs(photos, out, cfg, progress=False)
+    made = make_pairs(photos, out, _pair_config(), progress=False)
     assert len(made) == 22
     return out
 
@@ -62,11 +67,21 @@ def test_pairs_keep_location_and_size(pairs_dir):
             assert 0.88 <= b["height_px"] / a["height_px"] <= 1.12
             checked += 1
     assert checked >= 10
+    for p in pairs:  # objects too small to judge were redrawn
+        least = 12 if p["sentinel"] else 8
+        assert all(o[m]["height_px"] >= least for o in p["objects"]
+                   for m in ("truth_mask", "distorted_mask"))  # fmt: skip
     # Resumable: a rerun makes nothing new.
     before = (pairs_dir / "manifest.jsonl").read_text()
-    cfg = PairConfig(n=22, size=(W, H), spp=2, objects=("sphere", "cone", "barrel"))
-    make_pairs(pairs_dir.parent / "photos", pairs_dir, cfg, progress=False)
+    make_pairs(pairs_dir.parent / "photos", pairs_dir, _pair_config(), progress=False)
     assert (pairs_dir / "manifest.jsonl").read_text() == before
+
+
+def test_pairs_with_objects_too_small_to_judge_are_not_made(pairs_dir, tmp_path, capsys):
+    cfg = _pair_config(n=2, min_object_px=200, min_sentinel_object_px=200)
+    assert make_pairs(pairs_dir.parent / "photos", tmp_path / "none", cfg, progress=False) == []
+    err = capsys.readouterr().err
+    assert "skipped pair 0" in err and "no ground visible" in err
 
 
 TOKEN = "s3cret-admin-token"

@@ -30,6 +30,8 @@ def _cmd_pairs(args) -> int:
         size=args.size,
         spp=args.spp,
         objects_per_image=args.objects_per_image,
+        min_object_px=args.min_object_px,
+        min_sentinel_object_px=args.min_sentinel_object_px,
     )
     if args.objects:
         cfg.objects = tuple(o.strip() for o in args.objects.split(",") if o.strip())
@@ -146,6 +148,15 @@ def register(sub) -> None:
     p.add_argument("--size", type=size, default=(480, 360), help="WIDTHxHEIGHT (480x360)")
     p.add_argument("--spp", type=int, default=24, help="samples per pixel (24)")
     p.add_argument("--objects-per-image", type=int, default=2)
+    p.add_argument(
+        "--min-object-px",
+        type=int,
+        default=24,
+        help="an object's least height in the study image, pixels (24); smaller: pair redrawn",
+    )
+    p.add_argument(
+        "--min-sentinel-object-px", type=int, default=40, help="the same for sentinels (40)"
+    )
     p.add_argument(
         "--objects",
         help="comma-separated mesh names (default: sphere, cone, rocket, "

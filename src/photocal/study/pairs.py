@@ -40,6 +40,9 @@ class PairConfig:
     single_share: float = 0.42  # share of pairs with one distorted parameter (paper: 4319/10266)
     camera_height: float = 1.6
     objects: tuple[str, ...] = field(default_factory=lambda: OBJECTS)
+    # An object must stand at least this tall in the study image to be judged (pixels).
+    min_object_px: int = 24
+    min_sentinel_object_px: int = 40
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -113,12 +116,18 @@ def _bbox(mask: np.ndarray) -> dict:
 
 
 def _make_pair(
-    i: int, record: dict, folder: Path, out: Path, cfg: PairConfig, meshes_by_name: dict
+    i: int,
+    record: dict,
+    folder: Path,
+    out: Path,
+    cfg: PairConfig,
+    meshes_by_name: dict,
+    attempt: int = 0,
 ) -> dict:
     from ..apps.insert import ground_point, insert_object
     from ..imageio import read_rgb, write_image
 
-    rng = np.random.default_rng([cfg.seed, i])
+    rng = np.random.default_rng([cfg.seed, i] + ([attempt] if attempt else []))
     w, h = cfg.size
     import cv2
 
@@ -138,6 +147,7 @@ def _make_pair(
     names = [str(rng.choice(list(cfg.objects))) for _ in range(cfg.objects_per_image)]
     meshes = [meshes_by_name[n].copy() for n in names]
     c = np.array([0.0, cfg.camera_height, 0.0])
+    min_px = cfg.min_sentinel_object_px if sentinel else cfg.min_object_px
     best = (None, [])
     for _ in range(50):
         est = distort(truth, rng, which, sentinel)
@@ -157,6 +167,8 @@ def _make_pair(
                         tu, tv = cam.world_to_pixels(top[None])[0]
                         if not (0.03 * h < tv and 0.03 * w < tu < 0.97 * w):
                             raise ValueError("object leaves the image")
+                        if y - tv < min_px:
+                            raise ValueError("object too small to judge")
                 except ValueError:
                     continue
                 if all(abs(x - sx) > 0.2 * w for sx, _, _ in spots):
@@ -191,6 +203,14 @@ def _make_pair(
             seed=i,
         )
         img_t, img_d = rt.image, rd.image
+        for mask in (rt.mask, rd.mask):
+            box = _bbox(mask)
+            edge = max(mask[0].max(), mask[-1].max(), mask[:, 0].max(), mask[:, -1].max())
+            if not box["visible"] or box["height_px"] < min_px or edge > 0.5:
+                raise ValueError(
+                    f"{record['file']}: an object would be under {min_px} px tall or run off "
+                    "the frame"
+                )
         objects.append(
             {
                 "mesh": name,
@@ -261,7 +281,9 @@ def make_pairs(
             for attempt in range(10):  # a photo without ground in view: draw another photo
                 pick = np.random.default_rng([cfg.seed, i, 1, attempt]).integers(len(records))
                 try:
-                    d = _make_pair(i, records[int(pick)], folder, out, cfg, meshes_by_name)
+                    d = _make_pair(
+                        i, records[int(pick)], folder, out, cfg, meshes_by_name, attempt
+                    )
                     break
                 except ValueError as exc:
                     errors.append(str(exc))
