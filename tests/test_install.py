@@ -151,8 +151,8 @@ def test_each_optional_side_names_its_extra(plain, tmp_path):
                 tmp_path,
                 "--db",
                 tmp_path / "s.db",
-                "--admin-token",
-                "0123456789",
+                "--admin-token-file",
+                tmp_path / "admin-token.txt",
             ],
             "study",
         ),  # fmt: skip

@@ -7,6 +7,8 @@ right) and its environment maps are resampled from photocal's panorama conventio
 
 from __future__ import annotations
 
+import os
+
 import cv2
 import numpy as np
 
@@ -23,7 +25,7 @@ def mitsuba(feature: str):
     import mitsuba as mi
 
     if mi.variant() is None:
-        mi.set_variant("scalar_rgb")
+        mi.set_variant(os.environ.get("PHOTOCAL_MITSUBA_VARIANT", "scalar_rgb"))
         mi.set_log_level(mi.LogLevel.Error)
     return mi
 
