@@ -25,9 +25,42 @@ def mitsuba(feature: str):
     import mitsuba as mi
 
     if mi.variant() is None:
-        mi.set_variant(os.environ.get("PHOTOCAL_MITSUBA_VARIANT", "scalar_rgb"))
+        mi.set_variant(os.environ.get("PHOTOCAL_MITSUBA_VARIANT") or default_variant())
         mi.set_log_level(mi.LogLevel.Error)
     return mi
+
+
+LLVM_MIN = 16  # Dr.Jit's code generation aborts the process with LLVM 14 and 15 on AVX-512
+
+
+def usable_libllvm() -> str | None:
+    """A libLLVM (version 16 or newer) that Mitsuba's vectorised CPU variant can compile with:
+    ``$DRJIT_LIBLLVM_PATH``, else the newest one installed (Debian: ``apt install
+    libllvm19``); None when there is none."""
+    import glob
+    import re
+
+    given = os.environ.get("DRJIT_LIBLLVM_PATH")
+    if given:
+        return given
+    found = []
+    for path in glob.glob("/usr/lib/*/libLLVM*.so*") + glob.glob(
+        "/usr/lib/llvm-*/lib/libLLVM*.so*"
+    ):
+        m = re.search(r"libLLVM(?:-|\.so\.)(\d+)", os.path.basename(path))
+        if m and int(m.group(1)) >= LLVM_MIN:
+            found.append((int(m.group(1)), path))
+    return max(found)[1] if found else None
+
+
+def default_variant() -> str:
+    """``llvm_ad_rgb`` (vectorised over all cores: 3-5x faster) where a usable libLLVM is
+    installed, else ``scalar_rgb``; ``$PHOTOCAL_MITSUBA_VARIANT`` overrides it."""
+    lib = usable_libllvm()
+    if lib is None:
+        return "scalar_rgb"
+    os.environ["DRJIT_LIBLLVM_PATH"] = lib
+    return "llvm_ad_rgb"
 
 
 def render(mi, scene: dict, seed: int) -> np.ndarray:

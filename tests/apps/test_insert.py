@@ -44,7 +44,7 @@ def test_envmap_resampling_matches_photocal_crops():
 
     from photocal.apps.insert import _sensor
     from photocal.panorama import crop_from_panorama, load_panorama
-    from photocal.rendering import mitsuba, render
+    from photocal.rendering import default_variant, mitsuba, render
 
     pano = load_panorama(Path(__file__).parents[1] / "fixtures" / "courtyard.exr")
     cam = Camera.from_vfov(96, 72, math.radians(60), math.radians(10), math.radians(-8))
@@ -66,7 +66,7 @@ def test_envmap_resampling_matches_photocal_crops():
     # Discriminating: the mirror image is far off, and so is a shift by one pixel.
     assert err(img[:, ::-1]) > 0.1
     assert min(err(np.roll(img, s, a)) for s in (-1, 1) for a in (0, 1)) > 1.5 * err(img)
-    assert mi.variant() == "scalar_rgb"
+    assert mi.variant() == default_variant()
 
 
 def test_base_on_the_pixel_and_axis_through_the_vertical_vanishing_point(tmp_path):

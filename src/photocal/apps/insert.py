@@ -1,4 +1,4 @@
-"""Virtual 3D object insertion, physically based, with Mitsuba 3 (CPU ``scalar_rgb`` variant).
+"""Virtual 3D object insertion, physically based, with Mitsuba 3 on the CPU (``rendering``).
 
 A mesh stands upright on the ground plane at a chosen image point, seen by the photo's camera
 (vfov, pitch, roll) at a given height above the ground, lit by an environment map (the panorama
