@@ -123,6 +123,12 @@ def _enter(c, platform_id=None):
     return r.headers["location"].rsplit("/", 1)[1]
 
 
+def _start(c):
+    r = c.post("/start", follow_redirects=False)
+    assert r.status_code == 303, r.text
+    return r.headers["location"].rsplit("/", 1)[1]
+
+
 def _answers(store, batch, participant, truth_for_sentinels=True, truth_for_rest=True):
     items = json.loads(store.batch(batch, participant)["items"])
     out = {}
@@ -349,7 +355,12 @@ def test_screening_blocks_random_clickers_and_spares_attentive_people(tmp_path):
 
 
 def test_analysis_skips_votes_for_unknown_pairs_and_writes_figures(app, tmp_path, capsys):
-    from photocal.study.analysis import pair_records, study_votes, write_analysis
+    from photocal.study.analysis import (
+        pair_records,
+        participant_screening,
+        study_votes,
+        write_analysis,
+    )
 
     store = app.state.store
     for rest in (True, False):
@@ -360,10 +371,34 @@ def test_analysis_skips_votes_for_unknown_pairs_and_writes_figures(app, tmp_path
     records = pair_records(store.db, known[1:])  # a manifest missing a pair that has votes
     assert "missing from the manifest" in capsys.readouterr().err
     assert records and all(r["pair_id"] != known[0]["pair_id"] for r in records)
-    written = write_analysis(records, tmp_path / "analysis", study_votes(store.db))
+    people = participant_screening(store.db)
+    written = write_analysis(records, tmp_path / "analysis", study_votes(store.db), people)
     assert (tmp_path / "analysis" / "sensitivity_curves.png").stat().st_size > 1000
     assert (tmp_path / "analysis" / "error_value_maps.svg").exists()
-    assert {p.name for p in written} >= {"records.json", "curves.json"}
+    assert {p.name for p in written} >= {"records.json", "curves.json", "participants.csv"}
+
+
+def test_screening_flags_straight_lining_side_bias_and_haste(app):
+    from photocal.study.analysis import participant_screening
+
+    store = app.state.store
+    kinds = {}
+    for kind in ("careful", "always-a", "hasty"):
+        c = _client(app)
+        for _ in range(3):
+            batch = _enter(c) if kind not in kinds else _start(c)
+            pid = _me(c, store)
+            kinds[kind] = pid
+            answers = _answers(store, batch, pid)
+            for k in range(8):
+                if kind == "always-a" and not store.pairs[json.loads(store.batch(batch, pid)[
+                        "items"])[k]["pair_id"]]["sentinel"]:  # fmt: skip
+                    answers[f"c{k}"] = "A"
+                answers[f"t{k}"] = "300" if kind == "hasty" else "2400"
+            c.post(f"/batch/{batch}", data=answers)
+    flags = {p["participant"]: p["flags"] for p in participant_screening(store.db)}
+    assert flags[kinds["careful"]] == [] and "too fast" in flags[kinds["hasty"]]
+    assert "straight-lining" in flags[kinds["always-a"]] or "side bias" in flags[kinds["always-a"]]
 
 
 def test_curves_split_signs_need_20_votes_and_bound_the_share_over_participants(tmp_path):

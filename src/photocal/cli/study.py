@@ -114,13 +114,24 @@ def _cmd_invite(args) -> int:
 
 
 def _cmd_analyse(args) -> int:
-    from ..study.analysis import pair_records, study_votes, write_analysis
+    from ..study.analysis import (
+        pair_records,
+        participant_screening,
+        study_votes,
+        write_analysis,
+    )
 
-    records = pair_records(args.db, _read_manifest(args.pairs))
-    written = write_analysis(records, args.out, study_votes(args.db))
+    if not Path(args.db).exists():
+        raise ValueError(f"{args.db}: no such study database")
+    people = participant_screening(args.db)
+    flagged = {p["participant"] for p in people if p["flags"]} if args.exclude_flagged else set()
+    records = pair_records(args.db, _read_manifest(args.pairs), flagged)
+    written = write_analysis(records, args.out, study_votes(args.db, flagged), people)
+    n_flagged = sum(bool(p["flags"]) for p in people)
     print(
-        f"{len(records)} pairs with votes; wrote {', '.join(p.name for p in written)} to "
-        f"{args.out}",
+        f"{len(records)} pairs with votes; {len(people)} participants, {n_flagged} flagged"
+        f"{' (left out)' if args.exclude_flagged else ''}; wrote "
+        f"{', '.join(p.name for p in written)} to {args.out}",
         file=sys.stderr,
     )
     return 0
@@ -206,5 +217,10 @@ def register(sub) -> None:
     a.add_argument("--pairs", required=True)
     a.add_argument("--db", required=True)
     a.add_argument("--out", required=True)
+    a.add_argument(
+        "--exclude-flagged",
+        action="store_true",
+        help="leave out the votes of participants flagged as careless (participants.csv)",
+    )
     a.set_defaults(func=_cmd_analyse)
     needs(a, "eval")

@@ -20,7 +20,13 @@ from ..eval.plots import save_figure
 from ..extras import require
 from ..perceptual import K, features, fit_measure
 
-__all__ = ["pair_records", "study_votes", "sensitivity_curves", "write_analysis"]
+__all__ = [
+    "pair_records",
+    "study_votes",
+    "participant_screening",
+    "sensitivity_curves",
+    "write_analysis",
+]
 
 # feature columns: rho, roll, vfov, rho error, roll error, vfov error
 PARAMS = {
@@ -30,15 +36,16 @@ PARAMS = {
 }
 
 
-def pair_records(db: str | Path, pairs: list[dict]) -> list[dict]:
-    """Accepted, non-sentinel votes aggregated per pair."""
+def pair_records(db: str | Path, pairs: list[dict], exclude: set[str] = frozenset()) -> list[dict]:
+    """Accepted, non-sentinel votes aggregated per pair (without the participants in
+    ``exclude``)."""
     if not Path(db).exists():
         raise ValueError(f"{db}: no such study database")
-    with sqlite3.connect(str(db)) as c:
-        rows = c.execute(
-            "SELECT pair_id, SUM(chose_truth), COUNT(*) FROM votes WHERE rejected = 0 "
-            "AND sentinel = 0 GROUP BY pair_id"
-        ).fetchall()
+    tally = {}
+    for _, pid, chose in study_votes(db, exclude):
+        wins, n = tally.get(pid, (0, 0))
+        tally[pid] = (wins + chose, n + 1)
+    rows = [(pid, wins, n) for pid, (wins, n) in sorted(tally.items())]
     by_id = {p["pair_id"]: p for p in pairs}
     keys = ("vfov_deg", "pitch_deg", "roll_deg")
     out = []
@@ -68,15 +75,62 @@ def pair_records(db: str | Path, pairs: list[dict]) -> list[dict]:
 
 
 MIN_VOTES = 20  # a point of a curve needs at least this many votes
+FAST_MS = 800  # a participant whose median answer comes faster than this is flagged
+SIDE_P = 0.001  # a preference for one side this unlikely by chance is flagged
+STRAIGHT = 0.9  # a batch with this share of answers on one side is straight-lined
 
 
-def study_votes(db: str | Path) -> list[tuple[str, int, int]]:
-    """Accepted votes on regular pairs: ``(participant, pair_id, chose_truth)``."""
+def participant_screening(db: str | Path) -> list[dict]:
+    """Per participant: batches, votes, sentinel failures, whether blocked, and the flags of
+    careless answering the sentinels cannot see: ``straight-lining`` (a batch with 90 % of its
+    answers on one side), ``side bias`` (a share of "A" answers that chance gives with
+    probability under 0.1 %, two-sided, from 20 votes), ``too fast`` (median answer under
+    0.8 s). Reported, not removed: ``--exclude-flagged`` leaves their votes out."""
+    from scipy.stats import binomtest
+
     with sqlite3.connect(str(db)) as c:
-        return c.execute(
+        people = c.execute(
+            "SELECT id, blocked, failed_sentinels, sentinels, source FROM participants"
+        ).fetchall()
+        votes = c.execute("SELECT participant, batch, choice, response_ms FROM votes").fetchall()
+    by = {}
+    for pid, batch, choice, ms in votes:
+        by.setdefault(pid, []).append((batch, choice, ms))
+    out = []
+    for pid, blocked, failed, sentinels, source in people:
+        mine = by.get(pid, [])
+        if not mine:
+            continue
+        flags = []
+        batches = {}
+        for batch, choice, _ in mine:
+            batches.setdefault(batch, []).append(choice)
+        if any(max(b.count("A"), b.count("B")) >= STRAIGHT * len(b) for b in batches.values()):
+            flags.append("straight-lining")
+        a = sum(ch == "A" for _, ch, _ in mine)
+        if len(mine) >= 20 and binomtest(a, len(mine), 0.5).pvalue < SIDE_P:
+            flags.append("side bias")
+        times = [ms for *_, ms in mine if ms is not None]
+        median_ms = float(np.median(times)) if times else None
+        if median_ms is not None and median_ms < FAST_MS:
+            flags.append("too fast")
+        out.append({
+            "participant": pid, "source": source, "batches": len(batches), "votes": len(mine),
+            "sentinels": sentinels, "failed_sentinels": failed, "blocked": bool(blocked),
+            "share_a": round(a / len(mine), 3), "median_ms": median_ms, "flags": flags,
+        })  # fmt: skip
+    return out
+
+
+def study_votes(db: str | Path, exclude: set[str] = frozenset()) -> list[tuple[str, int, int]]:
+    """Accepted votes on regular pairs: ``(participant, pair_id, chose_truth)``, without the
+    participants in ``exclude``."""
+    with sqlite3.connect(str(db)) as c:
+        rows = c.execute(
             "SELECT participant, pair_id, chose_truth FROM votes WHERE rejected = 0 AND "
             "sentinel = 0"
         ).fetchall()
+    return [r for r in rows if r[0] not in exclude]
 
 
 def sensitivity_curves(
@@ -136,9 +190,15 @@ def sensitivity_curves(
     return out
 
 
-def write_analysis(records: list[dict], out: str | Path, votes: list | None = None) -> list[Path]:
-    """Records, curves (with ``votes``: :func:`study_votes`), maps and the measure fitted to
-    the records (``measure.json``, when there are enough)."""
+def write_analysis(
+    records: list[dict],
+    out: str | Path,
+    votes: list | None = None,
+    participants: list[dict] | None = None,
+) -> list[Path]:
+    """Records, curves (with ``votes``: :func:`study_votes`), maps, the measure fitted to the
+    records (``measure.json``, when there are enough) and ``participants.csv``
+    (:func:`participant_screening`) when given."""
     require("eval", "the study's figures")
     import matplotlib
 
@@ -149,6 +209,17 @@ def write_analysis(records: list[dict], out: str | Path, votes: list | None = No
     out.mkdir(parents=True, exist_ok=True)
     (out / "records.json").write_text(json.dumps(records, indent=1) + "\n")
     written = [out / "records.json"]
+    if participants is not None:
+        import csv
+
+        cols = ["participant", "source", "batches", "votes", "sentinels", "failed_sentinels",
+                "blocked", "share_a", "median_ms", "flags"]  # fmt: skip
+        with open(out / "participants.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(cols)
+            for p in participants:
+                w.writerow([";".join(p[k]) if k == "flags" else p[k] for k in cols])
+        written.append(out / "participants.csv")
     if not records:
         return written
     f = features(

@@ -281,9 +281,7 @@ def make_pairs(
             for attempt in range(10):  # a photo without ground in view: draw another photo
                 pick = np.random.default_rng([cfg.seed, i, 1, attempt]).integers(len(records))
                 try:
-                    d = _make_pair(
-                        i, records[int(pick)], folder, out, cfg, meshes_by_name, attempt
-                    )
+                    d = _make_pair(i, records[int(pick)], folder, out, cfg, meshes_by_name, attempt)
                     break
                 except ValueError as exc:
                     errors.append(str(exc))
