@@ -92,6 +92,14 @@ class InsertResult:
     seconds: float
 
 
+def _irradiance(envmap: np.ndarray) -> np.ndarray:
+    """Light falling on an upward surface from an environment (RGB, cosine-weighted)."""
+    h, w = envmap.shape[:2]
+    _, lat = equirect_grid(w, h)
+    weight = np.clip(np.sin(lat), 0, None) * np.cos(lat) * (2 * np.pi / w) * (np.pi / h)
+    return np.maximum((envmap[..., :3] * weight[..., None]).sum((0, 1)), 1e-8)
+
+
 def _sensor(mi, camera: Camera, camera_height: float, spp: int, box: bool = True) -> dict:
     t = mi.ScalarTransform4f
     c = np.array([0.0, camera_height, 0.0])
@@ -173,12 +181,16 @@ def insert_object(
     seed: int = 0,
     progress: bool = False,
     on_progress=None,
+    match_exposure: bool = True,
 ) -> InsertResult:
     """Render ``mesh`` (a ``trimesh.Trimesh`` standing on y = 0, see ``load_mesh``) into
     ``image`` (uint8 RGB) at pixel ``at``; ``envmap`` is an equirectangular float image in
     photocal's convention (linear light), ``envmap_yaw`` the longitude the photo faces.
     ``progress`` shows a bar on stderr over the four renders; ``on_progress(fraction)``, where
-    given, is called after each (a service's job state)."""
+    given, is called after each (a service's job state). ``match_exposure`` scales the object
+    so that the rendered ground matches the photo's around its base, brightness and white
+    balance (for an environment at another exposure than the photo: a sky, a panorama);
+    ``False`` keeps the environment's own scale (one made from the photo itself)."""
     from tqdm import tqdm
 
     t0 = time.perf_counter()
@@ -195,7 +207,12 @@ def insert_object(
     r = max(2, int(0.02 * h))
     xi, yi = int(np.clip(at[0], 0, w - 1)), int(np.clip(at[1], 0, h - 1))
     patch = photo[max(0, yi - r) : yi + r + 1, max(0, xi - r) : xi + r + 1].reshape(-1, 3)
-    ground_rgb = np.clip(patch.mean(0) * 1.0, 0.03, 0.9)
+    if envmap is not None and not match_exposure:
+        # The environment shares the photo's exposure (it was made from it): the ground's
+        # albedo is its radiance over the light falling on it, pi L / E.
+        ground_rgb = np.clip(np.pi * patch.mean(0) / _irradiance(envmap), 0.02, 0.9)
+    else:
+        ground_rgb = np.clip(patch.mean(0) * 1.0, 0.03, 0.9)
 
     tr = mi.ScalarTransform4f
     with tempfile.TemporaryDirectory() as tmp:
@@ -271,11 +288,15 @@ def insert_object(
     if steady.sum() < 10:
         steady = near | (mask == 0)
     k = float(np.median(photo[steady] @ lum) / max(np.median(plane_only[steady] @ lum), 1e-8))
+    # White balance: the same ratio per channel (the ground's colour is the plane's albedo, so
+    # what differs is the light's colour), kept within a factor 2 of the brightness ratio.
+    per_channel = np.median(photo[steady], 0) / np.maximum(np.median(plane_only[steady], 0), 1e-8)
+    k_rgb = np.clip(per_channel, 0.5 * k, 2.0 * k).astype(np.float32)
 
     obj_lin = np.zeros_like(photo)
     obj_lin[y0:y1, x0:x1] = appearance
     m = mask[..., None]
-    out_lin = m * (k * obj_lin) + (1 - m) * photo * ratio
+    out_lin = m * (k_rgb * obj_lin) + (1 - m) * photo * ratio
     out = np.round(display_encode(out_lin) * 255.0).astype(np.uint8)
     untouched = (mask == 0) & np.all(ratio == 1.0, axis=-1)
     out[untouched] = image[untouched]  # bit-exact where nothing changed

@@ -53,11 +53,28 @@ def _cmd_insert(args) -> int:
             file=sys.stderr,
         )
     cam = Camera.from_vfov(w, h, *(math.radians(a) for a in angles))
-    envmap = None
-    if args.envmap:
+    from ..apps.insert import ground_point
+
+    ground_point(cam, float(args.at[0]), float(args.at[1]), args.camera_height)  # fails first
+    envmap, envmap_yaw, match = None, math.radians(args.envmap_yaw_deg), True
+    light = args.envmap or args.light
+    if light == "photo":
+        from ..apps.lighting import environment_from_photo
+
+        found = environment_from_photo(image, cam)
+        envmap, envmap_yaw, match = found.envmap, 0.0, False
+        if not args.quiet:
+            where = (
+                f"a light at elevation {found.light_elevation_deg:.0f}°, azimuth "
+                f"{found.light_azimuth_deg:.0f}°"
+                if found.light is not None
+                else "no light in view (soft light from the photo)"
+            )
+            print(f"lighting from the photo: {where}", file=sys.stderr)
+    elif light != "sky":
         from ..panorama import read_image_file
 
-        envmap, hdr = read_image_file(args.envmap)
+        envmap, hdr = read_image_file(light)
         if not hdr:
             from ..colour import display_decode
 
@@ -70,7 +87,8 @@ def _cmd_insert(args) -> int:
         camera_height=args.camera_height,
         yaw_deg=args.yaw_deg,
         envmap=envmap,
-        envmap_yaw=math.radians(args.envmap_yaw_deg),
+        envmap_yaw=envmap_yaw,
+        match_exposure=match,
         spp=args.spp,
         progress=not args.quiet,
     )
@@ -202,7 +220,14 @@ def register(sub) -> None:
     i.add_argument("--vfov-deg", type=float)
     i.add_argument("--pitch-deg", type=float)
     i.add_argument("--roll-deg", type=float)
-    i.add_argument("--envmap", help="equirectangular panorama to light with (default: a sky)")
+    i.add_argument(
+        "--light",
+        default="photo",
+        metavar="photo|sky|PANO",
+        help="photo: an environment from the photo itself (its light where it shows one; "
+        "the default); sky: a built-in clear sky; or an equirectangular panorama file",
+    )
+    i.add_argument("--envmap", metavar="PANO", help="the same as --light PANO")
     i.add_argument(
         "--envmap-yaw-deg",
         type=float,

@@ -480,7 +480,8 @@ def create_app(config: ServiceConfig):
         """Insert a built-in object standing on the ground at pixel ``x``, ``y``: fields
         ``image`` (or ``result_id`` of an earlier calibration), ``x``, ``y``, ``mesh``,
         ``camera_height`` (1.6 m), optional ``vfov_deg``/``pitch_deg``/``roll_deg`` (else
-        estimated) and ``spp``. Answers 202 and a job (``GET /v1/jobs/{id}``)."""
+        estimated), ``spp`` and ``light`` (``photo``, the default: lit as the photo is;
+        ``sky``: the built-in sky). Answers 202 and a job (``GET /v1/jobs/{id}``)."""
         from ..extras import missing_modules
 
         if missing_modules("render"):
@@ -496,6 +497,9 @@ def create_app(config: ServiceConfig):
             )
         height = _float(form, "camera_height", 0, 1000) or 1.6
         spp = int(_float(form, "spp", 0, 4097) or config.insert_spp)
+        light = str(form.get("light") or "photo")
+        if light not in ("photo", "sky"):
+            raise ApiError(422, f"light must be photo or sky, got {light[:20]!r}")
         given = {k: _float(form, k) for k in ("vfov_deg", "pitch_deg", "roll_deg")}
         rid = form.get("result_id")
         if data is not None:
@@ -518,6 +522,7 @@ def create_app(config: ServiceConfig):
             "mesh": mesh,
             "camera_height": height,
             "spp": spp,
+            "light": light,
             "camera": {k: v for k, v in given.items() if v is not None},
         }
         jid = await asyncio.to_thread(store.add_job, "insert", params)

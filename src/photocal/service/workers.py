@@ -92,6 +92,11 @@ def insert_job(db: str, job_id: str, photo: str, camera: dict, params: dict, out
         math.radians(camera["roll_deg"]),
     )
     mesh = load_mesh(params["mesh"])
+    envmap = None
+    if params.get("light", "photo") == "photo":
+        from ..apps.lighting import environment_from_photo
+
+        envmap = environment_from_photo(image, cam).envmap
     res = insert_object(
         image,
         cam,
@@ -99,6 +104,8 @@ def insert_job(db: str, job_id: str, photo: str, camera: dict, params: dict, out
         mesh,
         camera_height=params["camera_height"],
         spp=params["spp"],
+        envmap=envmap,
+        match_exposure=envmap is None,
         on_progress=progress,
     )
     write_image(out, res.image)
