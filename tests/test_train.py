@@ -295,3 +295,23 @@ def test_distillation_keeps_the_named_heads_near_the_start(tiny_dataset, tmp_pat
     assert moved[50] < moved[0]
     with pytest.raises(ValueError, match="needs init"):
         resolve_config(base + ["distill_weight=1"], data=str(tiny_dataset))
+
+
+@pytest.mark.parametrize("workers", [2, 3])
+def test_loader_workers_share_an_epoch_without_overlap(tiny_dataset, workers):
+    """With several loader workers every training crop comes once an epoch, none twice."""
+    from torch.utils.data import DataLoader
+
+    from photocal.data.dataset import ShardStream, collate
+    from photocal.preprocess import Preprocess
+
+    def keys(n):
+        stream = ShardStream(tiny_dataset, "train", Preprocess(input_size=32), augment=False,
+                             shuffle=True, seed=5, buffer=4)  # fmt: skip
+        stream.epoch = 3
+        loader = DataLoader(stream, batch_size=2, collate_fn=collate, num_workers=n)
+        return sorted(
+            (round(lab["rho"], 6), round(lab["vfov"], 6)) for _, labels in loader for lab in labels
+        )
+
+    assert keys(workers) == keys(0) and len(keys(0)) == 24

@@ -111,9 +111,12 @@ class ShardStream(IterableDataset):
     def __iter__(self):
         info = get_worker_info()
         wid, nw = (info.id, info.num_workers) if info else (0, 1)
-        rng = np.random.default_rng([self.seed, self.epoch, wid])
-        order = rng.permutation(len(self.shards)) if self.shuffle else np.arange(len(self.shards))
+        # One shard order for every worker (each takes its share of it), a shuffle of its own.
+        order_rng = np.random.default_rng([self.seed, self.epoch])
+        n = len(self.shards)
+        order = order_rng.permutation(n) if self.shuffle else np.arange(n)
         mine = [self.shards[i] for i in order[wid::nw]]
+        rng = np.random.default_rng([self.seed, self.epoch, wid])
         skip = int(math.ceil(self.skip / nw))
 
         def raw():
