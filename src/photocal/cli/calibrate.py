@@ -12,6 +12,7 @@ import json
 import math
 import os
 import sys
+import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -21,12 +22,34 @@ from .common import UsageError, check_camera_flags
 __all__ = ["register", "expand_inputs", "overlay_paths"]
 
 
-def expand_inputs(paths: list[str]) -> tuple[list[Path], list[tuple[str, str]]]:
-    """Files, folders (searched recursively for images) and globs -> (images, errors)."""
+def expand_inputs(
+    paths: list[str], allow_uris: bool = False
+) -> tuple[list[Path | str], list[tuple[str, str]]]:
+    """Files, folders (searched recursively for images), globs and ``@list.txt`` (a path or
+    URI a line) -> (images, errors). URIs (``s3://...``) are kept as strings where
+    ``allow_uris`` (``--ray``)."""
     from ..imageio import find_images
+    from ..ray_batch import is_uri
 
     files, errors = [], []
+    listed = []
     for raw in paths:
+        if raw.startswith("@"):
+            try:
+                lines = Path(raw[1:]).read_text().splitlines()
+            except (OSError, UnicodeDecodeError) as exc:
+                errors.append((raw, f"{raw[1:]}: cannot read the list ({exc})"))
+                continue
+            listed += [x.strip() for x in lines if x.strip() and not x.startswith("#")]
+        else:
+            listed.append(raw)
+    for raw in listed:
+        if is_uri(raw):
+            if allow_uris:
+                files.append(raw)
+            else:
+                errors.append((raw, f"{raw}: a URI is read with --ray only"))
+            continue
         p = Path(raw)
         if p.is_dir():
             found = find_images(p)
@@ -69,6 +92,12 @@ def _check_arguments(args) -> None:
         raise ValueError("--export-dir needs --export FORMAT")
     if args.export and not args.export_dir:
         raise ValueError(f"--export {args.export} needs --export-dir DIR")
+    if (args.ray_address or args.ray_workers) and not args.ray:
+        raise ValueError("--ray-address and --ray-workers need --ray")
+    if args.ray and args.overlay:
+        raise ValueError("--overlay is not available with --ray (overlays are local files)")
+    if args.ray_workers is not None and args.ray_workers < 1:
+        raise ValueError(f"--ray-workers {args.ray_workers} is impossible: give 1 or more")
     if args.export and not args.camera_height > 0:
         raise ValueError(f"--camera-height {args.camera_height:g} is impossible: give metres > 0")
     for flag, folder in (("--overlay", args.overlay), ("--export-dir", args.export_dir)):
@@ -131,12 +160,9 @@ def _cmd_calibrate(args) -> int:
         return 2
     from tqdm import tqdm
 
-    from ..calibrator import Calibrator
-    from ..overlay import write_overlay
-
     if args.threads:
         _set_threads(args.threads)
-    files, errors = expand_inputs(paths)
+    files, errors = expand_inputs(paths, allow_uris=args.ray)
     overlays = (
         dict(zip(files, overlay_paths(Path(args.overlay), files, example))) if args.overlay else {}
     )
@@ -148,6 +174,14 @@ def _cmd_calibrate(args) -> int:
         else:
             print(f"photocal: error: {msg}", file=sys.stderr)
     record = None
+    if args.parquet:
+        done = _ParquetSink.finished(Path(args.parquet))
+        if done:
+            before = len(files)
+            files = [f for f in files if str(f) not in done]
+            done_before = before - len(files)
+            print(f"photocal: {done_before} inputs already in {args.parquet}, skipped",
+                  file=sys.stderr)  # fmt: skip
     if args.output:
         done = _finished_paths(Path(args.output))
         if done:
@@ -163,27 +197,6 @@ def _cmd_calibrate(args) -> int:
     calibrated = 0
     exported = _earlier_results(Path(args.output)) if args.export and args.output else []
     if files:
-        calib = Calibrator.load(args.model, refine=not args.no_refine, backend=args.backend)
-        vfov = math.radians(args.vfov_deg) if args.vfov_deg else None
-        roll = math.radians(args.roll_deg) if args.roll_deg is not None else None
-        pitch = math.radians(args.pitch_deg) if args.pitch_deg is not None else None
-
-        def run(path: Path):
-            try:
-                est = calib.calibrate(
-                    path,
-                    use_exif=not args.no_exif,
-                    vfov=vfov,
-                    focal_px=args.focal_px,
-                    roll=roll,
-                    pitch=pitch,
-                )
-                if path in overlays:
-                    write_overlay(path, est, overlays[path])
-                return est.to_json(), None
-            except (ValueError, OSError) as exc:
-                return None, str(exc)
-
         bar = tqdm(
             total=len(files),
             desc="calibrating",
@@ -191,29 +204,34 @@ def _cmd_calibrate(args) -> int:
             file=sys.stderr,
             disable=args.quiet or len(files) < 2,
         )
-        # Decoding runs in threads (PIL releases the GIL); the network sees one image at a time.
-        with ThreadPoolExecutor(max_workers=max(1, args.threads or 2)) as pool:
-            for path, (result, error) in zip(files, pool.map(run, files)):
-                bar.update(1)
-                if record is not None:
-                    record.write(json.dumps(result or {"path": str(path), "error": error}) + "\n")
-                    record.flush()
-                if error:
-                    failed += 1
-                    if args.json:
-                        print(json.dumps({"path": str(path), "error": error}), flush=True)
-                    else:
-                        bar.write(f"photocal: error: {error}", file=sys.stderr)
-                    continue
-                calibrated += 1
-                if args.export:
-                    exported.append(result)
+        results = _on_ray(args, files) if args.ray else _in_threads(args, files, overlays)
+        parquet = _ParquetSink(Path(args.parquet)) if args.parquet else None
+        for path, result, error in results:
+            bar.update(1)
+            row = result or {"path": str(path), "error": error}
+            if record is not None:
+                record.write(json.dumps(row) + "\n")
+                record.flush()
+            if parquet is not None:
+                parquet.add(row)
+            if error:
+                failed += 1
                 if args.json:
-                    print(json.dumps(result), flush=True)
+                    print(json.dumps({"path": str(path), "error": error}), flush=True)
                 else:
-                    print(_table_row(result), flush=True)
-                    for w in result["warnings"]:
-                        bar.write(f"photocal: warning: {path}: {w}", file=sys.stderr)
+                    bar.write(f"photocal: error: {error}", file=sys.stderr)
+                continue
+            calibrated += 1
+            if args.export:
+                exported.append(result)
+            if args.json:
+                print(json.dumps(result), flush=True)
+            else:
+                print(_table_row(result), flush=True)
+                for w in result["warnings"]:
+                    bar.write(f"photocal: warning: {path}: {w}", file=sys.stderr)
+        if parquet is not None:
+            parquet.close()
         bar.close()
     if record is not None:
         record.close()
@@ -228,6 +246,105 @@ def _cmd_calibrate(args) -> int:
     if not files and not failed and not args.output:
         return 1
     return 1 if failed else 0
+
+
+def _in_threads(args, files, overlays):
+    """(path, JSON object or None, error or None) of each input, in order: the model here,
+    decoding in threads (PIL releases the GIL), the network one image at a time."""
+    from ..calibrator import Calibrator
+    from ..overlay import write_overlay
+
+    calib = Calibrator.load(args.model, refine=not args.no_refine, backend=args.backend)
+    vfov = math.radians(args.vfov_deg) if args.vfov_deg else None
+    roll = math.radians(args.roll_deg) if args.roll_deg is not None else None
+    pitch = math.radians(args.pitch_deg) if args.pitch_deg is not None else None
+
+    def run(path: Path):
+        try:
+            est = calib.calibrate(path, use_exif=not args.no_exif, vfov=vfov,
+                                  focal_px=args.focal_px, roll=roll, pitch=pitch)  # fmt: skip
+            if path in overlays:
+                write_overlay(path, est, overlays[path])
+            return path, est.to_json(), None
+        except (ValueError, OSError) as exc:
+            return path, None, str(exc)
+
+    with ThreadPoolExecutor(max_workers=max(1, args.threads or 2)) as pool:
+        yield from pool.map(run, files)
+
+
+def _on_ray(args, files):
+    """The same triples from Ray Data, in the order inputs finish."""
+    from ..ray_batch import calibrate_on_ray
+
+    for row in calibrate_on_ray(
+        [str(f) for f in files],
+        model=args.model,
+        backend=args.backend or "onnx",
+        address=args.ray_address,
+        workers=args.ray_workers,
+        use_exif=not args.no_exif,
+        vfov_deg=args.vfov_deg,
+        focal_px=args.focal_px,
+        roll_deg=args.roll_deg,
+        pitch_deg=args.pitch_deg,
+        refine=not args.no_refine,
+    ):
+        error = row.get("error")
+        yield row["path"], None if error else row, error
+
+
+class _ParquetSink:
+    """Results as Parquet files in a folder (a part file every 500 results and at the end;
+    columns: path, error, the angles, and the whole JSON object); a rerun skips the inputs a
+    part file holds without an error."""
+
+    COLUMNS = ("vfov_deg", "pitch_deg", "roll_deg", "focal_px", "width", "height")
+
+    def __init__(self, folder: Path):
+        self.folder, self.rows = folder, []
+        folder.mkdir(parents=True, exist_ok=True)
+        self.stamp = time.strftime("%Y%m%d-%H%M%S")
+        self.part = 0
+
+    @staticmethod
+    def finished(folder: Path) -> set[str]:
+        if not folder.is_dir():
+            return set()
+        import pyarrow.parquet as pq
+
+        done = set()
+        for part in sorted(folder.glob("part-*.parquet")):
+            table = pq.read_table(part, columns=["path", "error"]).to_pydict()
+            done |= {p for p, e in zip(table["path"], table["error"]) if e is None}
+        return done
+
+    def add(self, row: dict) -> None:
+        self.rows.append(row)
+        if len(self.rows) >= 500:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self.rows:
+            return
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        cols = {
+            "path": [r["path"] for r in self.rows],
+            "error": [r.get("error") for r in self.rows],
+        }
+        for c in self.COLUMNS:
+            cols[c] = [r.get(c) for r in self.rows]
+        cols["json"] = [json.dumps(r) for r in self.rows]
+        target = self.folder / f"part-{self.stamp}-{self.part:05d}.parquet"
+        tmp = target.with_suffix(".tmp")
+        pq.write_table(pa.table(cols), tmp)
+        os.replace(tmp, target)  # a killed run leaves whole parts only
+        self.part += 1
+        self.rows = []
+
+    close = flush
 
 
 def _write_exports(results: list[dict], args) -> int:
@@ -348,6 +465,18 @@ def register(sub) -> None:
         default=1.6,
         metavar="M",
         help="the camera's height above the ground in exports, metres (default 1.6)",
+    )
+    c.add_argument(
+        "--ray",
+        action="store_true",
+        help="calibrate on Ray Data (local by default; inputs may be s3:// gs:// URIs)",
+    )
+    c.add_argument("--ray-address", metavar="ADDR", help="a running Ray cluster's address")
+    c.add_argument("--ray-workers", type=int, metavar="N", help="Ray actors (default: the CPUs)")
+    c.add_argument(
+        "--parquet",
+        metavar="DIR",
+        help="also write the results as Parquet files in DIR; a rerun skips inputs done",
     )
     c.add_argument("--threads", type=int, default=0, help="CPU threads (default: all)")
     c.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
