@@ -69,7 +69,7 @@ def _run(exe, *args, cwd):
 def test_the_plain_install_has_no_optional_side(plain):
     python = plain.with_name("python")
     optional = ["torch", "OpenEXR", "matplotlib", "mitsuba", "trimesh", "fastapi", "uvicorn"]
-    optional += ["pebble", "prometheus_client"]
+    optional += ["pebble", "prometheus_client", "ray"]
     code = f"import importlib.util as u; print([m for m in {optional!r} if u.find_spec(m)])"
     out = subprocess.run([str(python), "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
@@ -168,6 +168,7 @@ def test_each_optional_side_names_its_extra(plain, tmp_path):
             "torch",
         ),  # fmt: skip
         (["calibrate", photo, "--backend", "torch"], "torch"),
+        (["calibrate", photo, "--ray"], "ray"),
     ]
     for args, extra in cases:
         out = _run(plain, *args, cwd=tmp_path)
