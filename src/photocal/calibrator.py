@@ -390,6 +390,38 @@ class Calibrator:
             refine=refine,
         )[0]
 
+    def calibrate_json(
+        self,
+        image,
+        path: str | None = None,
+        use_exif: bool = True,
+        vfov_deg: float | None = None,
+        focal_px: float | None = None,
+        roll_deg: float | None = None,
+        pitch_deg: float | None = None,
+        refine: bool | None = None,
+    ) -> dict:
+        """One image -> the JSON object of ``photocal calibrate --json`` (angles given in
+        degrees, as at the edges), its ``path`` set to ``path``; a bad image gives
+        ``{"path", "error"}`` instead of raising, the error naming ``path`` where one is given
+        (the file's bytes are otherwise just "image")."""
+        try:
+            est = self.calibrate(
+                image,
+                use_exif=use_exif,
+                vfov=math.radians(vfov_deg) if vfov_deg else None,
+                focal_px=focal_px,
+                roll=math.radians(roll_deg) if roll_deg is not None else None,
+                pitch=math.radians(pitch_deg) if pitch_deg is not None else None,
+                refine=refine,
+            )
+        except ValueError as exc:
+            message = str(exc)
+            if message.startswith("image: "):
+                message = (f"{path}: " if path else "") + message[len("image: ") :]
+            return {"path": path, "error": message}
+        return {**est.to_json(), "path": path}
+
     def calibrate_batch(
         self,
         images: Iterable,

@@ -54,22 +54,20 @@ class _Calibrate:
         o = self.options
         out = []
         for path in batch["path"]:
-            try:
-                est = self.calib.calibrate(
-                    read_input(path),
-                    use_exif=o["use_exif"],
-                    vfov=o["vfov"],
-                    focal_px=o["focal_px"],
-                    roll=o["roll"],
-                    pitch=o["pitch"],
-                )
-                row = est.to_json()
-                row["path"] = path
+            try:  # a local file is opened by the calibrator itself; a URI is read here
+                source = read_input(path) if is_uri(path) else path
             except ValueError as exc:
-                message = str(exc)
-                if message.startswith("image: "):
-                    message = f"{path}: {message[len('image: ') :]}"
-                row = {"path": path, "error": message}
+                out.append(json.dumps({"path": path, "error": str(exc)}))
+                continue
+            row = self.calib.calibrate_json(
+                source,
+                path=path,
+                use_exif=o["use_exif"],
+                vfov_deg=o["vfov_deg"],
+                focal_px=o["focal_px"],
+                roll_deg=o["roll_deg"],
+                pitch_deg=o["pitch_deg"],
+            )
             out.append(json.dumps(row))
         return {"json": out}
 
@@ -113,10 +111,10 @@ def calibrate_on_ray(
         concurrency = workers or max(1, int(ray.available_resources().get("CPU", 1)))
         options = {
             "use_exif": use_exif,
-            "vfov": math.radians(vfov_deg) if vfov_deg else None,
+            "vfov_deg": vfov_deg,
             "focal_px": focal_px,
-            "roll": math.radians(roll_deg) if roll_deg is not None else None,
-            "pitch": math.radians(pitch_deg) if pitch_deg is not None else None,
+            "roll_deg": roll_deg,
+            "pitch_deg": pitch_deg,
             "refine": refine,
         }
         # Blocks of a batch each, made here: a repartition would need a CPU the actors hold.

@@ -29,6 +29,7 @@ from ..camera import Camera
 from ..colour import display_decode, display_encode
 from ..rendering import mitsuba, render, to_mitsuba_envmap
 from ..spherical import direction, equirect_grid
+from .lighting import upward_irradiance
 
 __all__ = [
     "insert_object",
@@ -90,14 +91,6 @@ class InsertResult:
     base_px: tuple[float, float]  # where the object's base point projects
     ground_point: np.ndarray  # world position of the base, metres
     seconds: float
-
-
-def _irradiance(envmap: np.ndarray) -> np.ndarray:
-    """Light falling on an upward surface from an environment (RGB, cosine-weighted)."""
-    h, w = envmap.shape[:2]
-    _, lat = equirect_grid(w, h)
-    weight = np.clip(np.sin(lat), 0, None) * np.cos(lat) * (2 * np.pi / w) * (np.pi / h)
-    return np.maximum((envmap[..., :3] * weight[..., None]).sum((0, 1)), 1e-8)
 
 
 def _sensor(mi, camera: Camera, camera_height: float, spp: int, box: bool = True) -> dict:
@@ -210,7 +203,7 @@ def insert_object(
     if envmap is not None and not match_exposure:
         # The environment shares the photo's exposure (it was made from it): the ground's
         # albedo is its radiance over the light falling on it, pi L / E.
-        ground_rgb = np.clip(np.pi * patch.mean(0) / _irradiance(envmap), 0.02, 0.9)
+        ground_rgb = np.clip(np.pi * patch.mean(0) / upward_irradiance(envmap), 0.02, 0.9)
     else:
         ground_rgb = np.clip(patch.mean(0) * 1.0, 0.03, 0.9)
 

@@ -27,7 +27,7 @@ from ..camera import Camera
 from ..colour import display_decode
 from ..spherical import direction, equirect_grid, lonlat
 
-__all__ = ["PhotoLight", "environment_from_photo", "shadow_direction"]
+__all__ = ["PhotoLight", "environment_from_photo", "shadow_direction", "upward_irradiance"]
 
 CLIPPED = 0.985  # display value at or above which a pixel is taken as saturated
 MIN_LIGHT = 2e-4  # a saturated region under this share of the frame is a glint, not a light
@@ -121,7 +121,7 @@ def environment_from_photo(
 
     light, n_light = _dominant_light(image, camera)
     if light is not None:
-        env = _add_sun(env, dirs, lat, light, sun_ratio, sun_radius_deg)
+        env = _add_sun(env, dirs, light, sun_ratio, sun_radius_deg)
     return PhotoLight(env, float(seen.mean()), light, n_light)
 
 
@@ -162,25 +162,38 @@ def _dominant_light(image: np.ndarray, camera: Camera) -> tuple[np.ndarray | Non
     return d / np.linalg.norm(d), int(best[1])
 
 
-def _add_sun(env, dirs, lat, light, ratio, radius_deg):
+def _add_sun(env, dirs, light, ratio, radius_deg):
     """A disc at ``light`` whose irradiance on a horizontal surface is ``ratio`` times the
     environment's own (cosine-weighted over the upper hemisphere)."""
-    h, w = env.shape[:2]
-    solid = (2 * math.pi / w) * (math.pi / h) * np.cos(lat)  # solid angle of each pixel
-    lum = env @ np.array([0.2126, 0.7152, 0.0722], np.float32)
-    up = np.clip(dirs[..., 1], 0, None)
-    sky_irradiance = float((lum * up * solid).sum())
+    lum_weights = np.array([0.2126, 0.7152, 0.0722])
+    solid = _solid_angles(*env.shape[:2])
+    sky_irradiance = float(upward_irradiance(env) @ lum_weights)
     disc = dirs @ light > math.cos(math.radians(radius_deg))
     if not disc.any():  # the disc is smaller than a pixel: take the nearest one
         disc = dirs @ light >= (dirs @ light).max()
     cos_sun = max(float(light[1]), 0.05)  # a sun at the horizon still lights vertical sides
-    disc_solid = float(solid[disc].sum())
+    disc_solid = float(np.broadcast_to(solid, disc.shape)[disc].sum())
     radiance = ratio * sky_irradiance / (disc_solid * cos_sun)
     colour = env[disc].mean(0)
     colour = colour / max(float(colour.max()), 1e-6)
     out = env.copy()
-    out[disc] = radiance * colour / max(float(colour @ np.array([0.2126, 0.7152, 0.0722])), 1e-6)
+    out[disc] = radiance * colour / max(float(colour @ lum_weights), 1e-6)
     return out
+
+
+def _solid_angles(height: int, width: int) -> np.ndarray:
+    """The solid angle each pixel of an equirectangular image covers, ``(H, 1)``."""
+    _, lat = equirect_grid(1, height)
+    return (2 * math.pi / width) * (math.pi / height) * np.cos(lat)
+
+
+def upward_irradiance(envmap: np.ndarray) -> np.ndarray:
+    """The light (RGB) an environment sends onto an upward-facing surface: radiance times the
+    cosine to the zenith, over the upper hemisphere."""
+    h, w = envmap.shape[:2]
+    _, lat = equirect_grid(1, h)
+    weight = np.clip(np.sin(lat), 0, None) * _solid_angles(h, w)
+    return np.maximum((envmap[..., :3] * weight[..., None]).sum((0, 1)), 1e-8)
 
 
 def shadow_direction(photo: np.ndarray, result) -> tuple[float, float] | None:

@@ -374,17 +374,13 @@ def _write_exports(results: list[dict], args) -> int:
 def _earlier_results(path: Path) -> list[dict]:
     """The successful results an earlier run left in ``--output`` (for batch exports, which
     hold every camera of the run)."""
-    if not path.exists():
-        return []
-    rows = []
-    for line in path.read_text(errors="replace").splitlines():
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if isinstance(row, dict) and "error" not in row and "path" in row:
-            rows.append(row)
-    return rows
+    from ..jsonl import read_jsonl
+
+    return [
+        row
+        for row in read_jsonl(path)
+        if isinstance(row, dict) and "error" not in row and "path" in row
+    ]
 
 
 def _finished_paths(path: Path) -> set[str]:
@@ -393,18 +389,13 @@ def _finished_paths(path: Path) -> set[str]:
     A last line cut short by an interrupted run is dropped from the file (and said on stderr),
     so that the lines appended next start on a line of their own.
     """
-    if not path.exists():
-        return set()
-    data = path.read_bytes()
-    if data and not data.endswith(b"\n"):
-        keep = data.rfind(b"\n") + 1
-        with open(path, "r+b") as f:
-            f.truncate(keep)
+    from ..jsonl import repair_jsonl
+
+    if repair_jsonl(path):
         print(
             f"photocal: {path}: dropped a partial last line left by an interrupted run",
             file=sys.stderr,
         )
-        data = data[:keep]
     return {row["path"] for row in _earlier_results(path)}
 
 

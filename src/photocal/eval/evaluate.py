@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from ..camera import horizon_endpoints, vfov_to_focal
+from ..jsonl import read_jsonl
 from ..metrics import angle_errors, number_or_dash, recall_auc, summarise_errors
 from .labels import load_labels
 from .methods import Method
@@ -37,17 +38,6 @@ __all__ = ["run_method", "horizon_error", "score", "evaluate", "PARAMS"]
 
 PARAMS = ("roll", "pitch", "vfov")
 HORIZON_AUC_LIMIT = 0.25
-
-
-def _read_jsonl(path: Path) -> list[dict]:
-    out = []
-    if path.exists():
-        for line in path.read_text().splitlines():
-            try:
-                out.append(json.loads(line))
-            except json.JSONDecodeError:  # a line cut short by an interruption
-                continue
-    return out
 
 
 def run_method(
@@ -62,7 +52,7 @@ def run_method(
     if meta.exists() and json.loads(meta.read_text()).get("fingerprint") != fp:
         cache.unlink(missing_ok=True)  # the method changed: its old answers do not count
     meta.write_text(json.dumps({"method": method.name, "fingerprint": fp}) + "\n")
-    done = {d["file"]: d for d in _read_jsonl(cache) if "file" in d}
+    done = {d["file"]: d for d in read_jsonl(cache) if "file" in d}
     todo = [r for r in records if r["file"] not in done]
     with (
         open(cache, "a") as f,

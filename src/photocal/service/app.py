@@ -20,6 +20,7 @@ from importlib.resources import files
 from pathlib import Path, PurePosixPath
 
 from ..extras import require
+from ..jsonl import append_jsonl, read_jsonl, repair_jsonl
 from ..web import (
     AccessLog,
     BodyLimit,
@@ -31,7 +32,7 @@ from ..web import (
     sniff_image,
     strip_gps,
 )
-from .store import Store, append_line, read_lines
+from .store import Store, write_atomic
 from .workers import calibrate_upload, insert_job, make_pool
 
 __all__ = ["ServiceConfig", "create_app", "default_data_dir"]
@@ -323,10 +324,12 @@ def create_app(config: ServiceConfig):
     async def run_batch(job: dict) -> None:
         jdir = store.job_dir(job["id"])
         results = jdir / "results.jsonl"
-        done = {row["path"] for row in await asyncio.to_thread(read_lines, results)}
+        await asyncio.to_thread(repair_jsonl, results)
+        earlier = await asyncio.to_thread(read_jsonl, results)
+        done = {row["path"] for row in earlier}
         items = job["params"]["items"]
         counts = {"done": 0, "failed": 0}
-        for row in await asyncio.to_thread(read_lines, results):
+        for row in earlier:
             counts["failed" if "error" in row else "done"] += 1
         lock = asyncio.Lock()
         slots = asyncio.Semaphore(config.workers)
@@ -343,7 +346,8 @@ def create_app(config: ServiceConfig):
                     except ApiError as exc:
                         row = {"path": item["name"], "error": str(exc)}
                 async with lock:
-                    await asyncio.to_thread(append_line, results, row)
+                    # durable before it counts: an acknowledged line survives a power cut too
+                    await asyncio.to_thread(append_jsonl, results, row, True)
                     counts["failed" if "error" in row else "done"] += 1
                     n = counts["done"] + counts["failed"]
                     await asyncio.to_thread(
@@ -657,9 +661,9 @@ def _draw_overlay(photo: Path, result: dict, target: Path) -> None:
     from ..overlay import draw_estimate
 
     image = draw_estimate(open_photo(photo), CameraEstimate.from_json(result))
-    tmp = target.with_name(target.name + ".part")
-    image.save(tmp, "PNG")
-    os.replace(tmp, target)
+    buf = io.BytesIO()
+    image.save(buf, "PNG")
+    write_atomic(target, buf.getvalue())
 
 
 def _zip_entries(data: bytes, config: ServiceConfig) -> list[tuple[str, bytes]]:

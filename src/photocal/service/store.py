@@ -18,7 +18,7 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
-__all__ = ["Store", "ID_PATTERN", "new_id", "append_line", "read_lines"]
+__all__ = ["Store", "ID_PATTERN", "new_id", "write_atomic"]
 
 ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{16,32}$")
 
@@ -75,7 +75,7 @@ class Store:
         name = None
         if image is not None:
             name = rid + suffix
-            _write_atomic(self.root / "images" / name, image)
+            write_atomic(self.root / "images" / name, image)
         now = time.time()
         with self._c() as c:
             c.execute(
@@ -170,35 +170,8 @@ class Store:
         return len(old) + len(jobs)
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
+def write_atomic(path: Path, data: bytes) -> None:
     """Written whole or not at all (a killed process leaves no half file under the name)."""
     tmp = path.with_name(path.name + ".part")
     tmp.write_bytes(data)
     os.replace(tmp, path)
-
-
-def append_line(path: Path, row: dict) -> None:
-    """Append one JSON line and make it durable before returning (a result acknowledged is a
-    result kept across a kill)."""
-    with open(path, "a") as f:
-        f.write(json.dumps(row) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def read_lines(path: Path) -> list[dict]:
-    """The complete JSON lines of ``path``; a last line a kill cut short is dropped from it."""
-    if not path.exists():
-        return []
-    data = path.read_bytes()
-    if data and not data.endswith(b"\n"):
-        data = data[: data.rfind(b"\n") + 1]
-        with open(path, "r+b") as f:
-            f.truncate(len(data))
-    rows = []
-    for line in data.decode("utf-8", "replace").splitlines():
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return rows

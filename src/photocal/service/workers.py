@@ -45,25 +45,18 @@ def make_pool(workers: int, model: str | None, backend: str | None):
 
 
 def calibrate_upload(data: bytes, options: dict) -> dict:
-    """Calibrate an upload's bytes -> the calibrate JSON object, or ``{"error": ...}`` for a
-    bad image (said in one line)."""
-    deg = {k: options.get(k) for k in ("vfov_deg", "roll_deg", "pitch_deg")}
-    try:
-        est = _CALIBRATOR.calibrate(
-            data,
-            use_exif=options.get("exif", True),
-            vfov=math.radians(deg["vfov_deg"]) if deg["vfov_deg"] is not None else None,
-            focal_px=options.get("focal_px"),
-            roll=math.radians(deg["roll_deg"]) if deg["roll_deg"] is not None else None,
-            pitch=math.radians(deg["pitch_deg"]) if deg["pitch_deg"] is not None else None,
-            refine=options.get("refine", True),
-        )
-    except ValueError as exc:
-        message = str(exc)
-        return {"error": message[len("image: ") :] if message.startswith("image: ") else message}
-    row = est.to_json()
-    row["path"] = options.get("name")
-    return row
+    """Calibrate an upload's bytes -> the calibrate JSON object (its ``path`` the upload's
+    name), or ``{"path", "error"}`` for a bad image (said in one line, without the name)."""
+    row = _CALIBRATOR.calibrate_json(
+        data,
+        use_exif=options.get("exif", True),
+        vfov_deg=options.get("vfov_deg"),
+        focal_px=options.get("focal_px"),
+        roll_deg=options.get("roll_deg"),
+        pitch_deg=options.get("pitch_deg"),
+        refine=options.get("refine", True),
+    )
+    return {**row, "path": options.get("name")}
 
 
 def insert_job(db: str, job_id: str, photo: str, camera: dict, params: dict, out: str) -> dict:
