@@ -75,7 +75,7 @@ class _Calibrate:
 def calibrate_on_ray(
     inputs: list[str],
     model: str | None = None,
-    backend: str | None = "onnx",
+    backend: str | None = None,
     address: str | None = None,
     workers: int | None = None,
     batch_size: int = 8,
@@ -100,6 +100,8 @@ def calibrate_on_ray(
     for name in ("ray", "ray.data"):  # progress goes to photocal's bar; errors still show
         logging.getLogger(name).setLevel(logging.ERROR)
     warnings.filterwarnings("ignore", module="ray")
+    # Ray 2.61 deprecates passing actor options as keywords; the extra pins Ray below 2.64.
+    warnings.filterwarnings("ignore", message=".*ray_remote_args.*")
     started = False
     if not ray.is_initialized():
         kwargs = {"address": address} if address else {"num_cpus": workers}

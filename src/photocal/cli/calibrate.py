@@ -280,7 +280,7 @@ def _on_ray(args, files):
     for row in calibrate_on_ray(
         [str(f) for f in files],
         model=args.model,
-        backend=args.backend or "onnx",
+        backend=args.backend,  # the plain CLI's default: the same answers
         address=args.ray_address,
         workers=args.ray_workers,
         use_exif=not args.no_exif,

@@ -48,7 +48,8 @@ def _cmd_serve(args) -> int:
         zip_max_total_mb=args.zip_max_mb,
     )
     print(
-        f"photocal serve: http://{args.host}:{args.port}/ ({config.workers} workers"
+        f"photocal serve: http://{args.host}:{args.port}/ ({config.workers} worker"
+        f"{'s' * (config.workers != 1)}"
         f"{', bearer token required' if token else ''}; data in {data_dir})",
         file=sys.stderr,
     )

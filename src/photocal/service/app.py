@@ -723,7 +723,7 @@ def run(config: ServiceConfig, host: str, port: int) -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     app = create_app(config)
     LOG.info(
-        "serving on http://%s:%d with %d workers, data in %s",
+        "serving on http://%s:%d with %d worker(s), data in %s",
         host,
         port,
         config.workers,
