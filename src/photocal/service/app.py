@@ -77,6 +77,20 @@ class ApiError(Exception):
         self.status, self.headers = status, headers
 
 
+async def _within(future, seconds: float):
+    """The result of a worker's future, or TimeoutError once `seconds` have passed.
+
+    The pool checks its own time limit only between messages, so a task that answers soon
+    after its limit would still succeed; here the limit holds at the request, and a task
+    over it is cancelled, which ends its worker process (the pool starts a fresh one).
+    """
+    try:
+        return await asyncio.wait_for(asyncio.shield(asyncio.wrap_future(future)), seconds)
+    except TimeoutError:
+        future.cancel()
+        raise
+
+
 def _float(form, key: str, low: float | None = None, high: float | None = None):
     raw = form.get(key)
     if raw is None or str(raw).strip() == "":
@@ -184,7 +198,7 @@ def create_app(config: ServiceConfig):
                 calibrate_upload, args=(data, options), timeout=config.calibrate_timeout_s
             )
             try:
-                return await asyncio.wrap_future(future)
+                return await _within(future, config.calibrate_timeout_s)
             except TimeoutError:
                 raise ApiError(
                     504, f"calibration took longer than {config.calibrate_timeout_s:g} s"
@@ -306,7 +320,7 @@ def create_app(config: ServiceConfig):
             timeout=config.insert_timeout_s,
         )
         try:
-            info = await asyncio.wrap_future(future)
+            info = await _within(future, config.insert_timeout_s)
         except TimeoutError:
             raise ApiError(
                 504, f"the render took longer than {config.insert_timeout_s:g} s"
