@@ -28,11 +28,21 @@ def _pano(seed: int, w: int = 512) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def pano_folder(tmp_path_factory):
+    return write_pano_folder(tmp_path_factory.mktemp("panos"), 6)
+
+
+@pytest.fixture(scope="module")
+def twelve_panos(tmp_path_factory):
+    """Enough scenes that a short training run learns more than the training scenes."""
+    return write_pano_folder(tmp_path_factory.mktemp("panos12"), 12)
+
+
+def write_pano_folder(folder: Path, count: int) -> Path:
+    """``count`` synthetic HDR panoramas (sky above ground) and their manifest in ``folder``."""
     from photocal.imageio import write_image
 
-    folder = tmp_path_factory.mktemp("panos")
     records = []
-    for i in range(6):
+    for i in range(count):
         name = f"synth-{i}.exr"
         write_image(folder / name, _pano(i, 512 if i % 2 else 1024))
         records.append(

@@ -43,6 +43,10 @@ TINY = [
     (r"val_every=\d+", "val_every=2"),
     (r"^(photocal train (?!.*--set).*)$", r"\1 --set max_steps=2 val_every=2 batch_size=8"),
     (r"^(photocal train (?=.*--set)(?!.*max_steps).*)$", r"\1 max_steps=2 val_every=2"),
+    (
+        r"^(torchrun .*photocal\.cli train (?!.*--set).*)$",
+        r"\1 --set max_steps=2 val_every=2 batch_size=8",
+    ),
     (r"^(photocal insert .*)$", r"\1 --spp 4"),
 ]
 
@@ -206,7 +210,12 @@ MADE = {
     5: ["out.png", "meshes/bunny.off"],
     6: ["service/service.sqlite"],
     7: ["pairs/manifest.jsonl", "invites.csv", "analysis"],
-    8: ["crop.png", "runs/mine/best.safetensors", "runs/shipped/best.safetensors"],
+    8: [
+        "crop.png",
+        "runs/mine/best.safetensors",
+        "runs/ddp/best.safetensors",
+        "runs/shipped/best.safetensors",
+    ],
 }
 
 

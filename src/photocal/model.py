@@ -224,7 +224,7 @@ def save_checkpoint(
     from safetensors.torch import save_file
 
     tensors = {
-        f"model.{k}": (v.half() if half and v.is_floating_point() else v).contiguous()
+        f"model.{k}": (v.half() if half and v.is_floating_point() else v).cpu().contiguous()
         for k, v in model.state_dict().items()
     }
     for name, b in bins.items():

@@ -60,7 +60,12 @@ class ShardStream(IterableDataset):
     0.6-1.0 (:func:`~photocal.data.augment.zoom_crop`, labels adjusted); ``field`` adds each
     sample's :func:`field_targets` to its label as ``"field"``. With ``shuffle`` the
     shard order changes every epoch and samples pass a shuffle buffer. ``skip`` drops the first
-    samples of the epoch (to resume mid-epoch).
+    samples of the epoch, counted over all ranks (to resume mid-epoch).
+
+    Under distributed training ``rank`` of ``world`` processes keeps the samples whose place in
+    their shard is ``rank`` modulo ``world`` (every rank reads each of its workers' shards, but
+    decodes only its own samples), so an epoch passes each crop once over all ranks and
+    workers whatever the number of shards.
     """
 
     def __init__(
@@ -84,6 +89,7 @@ class ShardStream(IterableDataset):
             build = json.loads((Path(folder) / "config.json").read_text())["build"]
             self.rho_limit, self.vfov_min = build["rho_limit"], build["vfov_range"][0]
         self.seed, self.buffer, self.epoch, self.skip = seed, buffer, 0, 0
+        self.rank, self.world = 0, 1
 
     def _prepare(self, png: bytes, label: dict, rng: np.random.Generator):
         image = decode_png(png)
@@ -116,12 +122,14 @@ class ShardStream(IterableDataset):
         n = len(self.shards)
         order = order_rng.permutation(n) if self.shuffle else np.arange(n)
         mine = [self.shards[i] for i in order[wid::nw]]
-        rng = np.random.default_rng([self.seed, self.epoch, wid])
-        skip = int(math.ceil(self.skip / nw))
+        rng = np.random.default_rng([self.seed, self.epoch, self.rank * nw + wid])
+        skip = int(math.ceil(self.skip / (nw * self.world)))
 
         def raw():
             for shard in mine:
-                yield from iter_shard(shard, decode=False)
+                for i, sample in enumerate(iter_shard(shard, decode=False)):
+                    if i % self.world == self.rank:
+                        yield sample
 
         buf = []
         for png, label in raw():

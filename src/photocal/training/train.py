@@ -9,6 +9,12 @@ A run folder holds::
     last.pt            full state (model, optimiser, step, epoch, position, best score): resume
     best.safetensors   the best model by validation score, half precision, with preprocessing
     metrics.jsonl      one line per validation: step, epoch, losses, errors in degrees
+
+Under ``torchrun --nproc-per-node N`` the run is data-parallel (:mod:`.distributed`):
+``batch_size`` stays the global batch (each process takes ``batch_size / N`` crops of its own
+share of the stream), and only the first process validates and writes the run folder; the
+others follow its stop decisions. ``device`` picks a GPU where one exists; ``amp`` turns on
+mixed precision (bfloat16 where the device has it, else float16 with loss scaling).
 """
 
 from __future__ import annotations
@@ -37,6 +43,7 @@ from ..model import (
     save_checkpoint,
 )
 from ..preprocess import Preprocess
+from .distributed import Processes, join, leave
 
 __all__ = ["TrainConfig", "train", "evaluate_split", "resolve_config"]
 
@@ -80,6 +87,8 @@ class TrainConfig:
     # from its distributions to the model's, beside the loss on the labels
     distill_weight: float = 0.0
     distill_heads: str = "psi,rho"
+    device: str = "auto"  # auto (a CUDA GPU where there is one), cpu, cuda or cuda:N
+    amp: bool = False  # mixed precision
 
     def __post_init__(self):
         check_architecture(self.backbone, self.head)
@@ -147,7 +156,7 @@ def perceptual_weights(logits, labels, bins, strength: float) -> torch.Tensor:
     # and numpy's BLAS threads would spin against torch's (measured: 1.5 -> 7 s a step).
     est = {
         k: (
-            torch.softmax(logits[k].float(), -1)
+            torch.softmax(logits[k].detach().float().cpu(), -1)
             * torch.as_tensor(bins[k].centers, dtype=torch.float32)
         )
         .sum(-1)
@@ -164,8 +173,8 @@ def perceptual_weights(logits, labels, bins, strength: float) -> torch.Tensor:
 
 def field_loss(pred: torch.Tensor, labels: list[dict]) -> torch.Tensor:
     """Mean L1 between predicted and true perspective fields, ``(B, 3, 3, 3)`` each."""
-    target = torch.from_numpy(np.stack([x["field"] for x in labels]))
-    return (pred - target).abs().mean()
+    target = torch.from_numpy(np.stack([x["field"] for x in labels])).to(pred.device)
+    return (pred.float() - target).abs().mean()
 
 
 def _lr_lambda(decay: float):
@@ -176,9 +185,10 @@ def _lr_lambda(decay: float):
 def split_errors(model: CalibrationNet, loader, bins) -> tuple[dict[str, np.ndarray], float]:
     """Per-sample absolute errors in degrees (roll, pitch, vfov) and the summed KL loss."""
     model.eval()
+    device = next(model.parameters()).device
     loss_sum, errs = 0.0, {"roll": [], "pitch": [], "vfov": []}
     for images, labels in loader:
-        logits = model(images)
+        logits = {k: v.float().cpu() for k, v in model(images.to(device)).items()}
         loss, _ = kl_loss(logits, encode_targets(labels, bins, 0.0))
         loss_sum += float(loss) * len(labels)
         probs = {k: torch.softmax(logits[k], -1).numpy() for k in HEADS}
@@ -246,9 +256,9 @@ def _train_mode(model: torch.nn.Module, prefixes: tuple[str, ...]) -> None:
                 module.training = False  # this module only: a trained child keeps training
 
 
-def _run_folders(cfg: TrainConfig) -> tuple[Path, Path]:
-    """The dataset and run folders, checked; the run's config written (a run folder holding
-    another architecture or dataset is refused)."""
+def _run_folders(cfg: TrainConfig, write: bool = True) -> tuple[Path, Path]:
+    """The dataset and run folders, checked; the run's config written unless ``write`` is
+    false (a run folder holding another architecture or dataset is refused)."""
     if not cfg.data or not cfg.out:
         raise ValueError("training needs a dataset folder (--data) and a run folder (--out)")
     data, out = Path(cfg.data), Path(cfg.out)
@@ -256,7 +266,8 @@ def _run_folders(cfg: TrainConfig) -> tuple[Path, Path]:
         raise ValueError(
             f"{data}: not a photocal dataset (no config.json; run 'photocal data build' first)"
         )
-    out.mkdir(parents=True, exist_ok=True)
+    if write:
+        out.mkdir(parents=True, exist_ok=True)
     cfg_path = out / "config.json"
     if cfg_path.exists():
         saved = json.loads(cfg_path.read_text())
@@ -268,7 +279,8 @@ def _run_folders(cfg: TrainConfig) -> tuple[Path, Path]:
                 f"{out}: holds a run with other {', '.join(sorted(changed))}; "
                 "choose a new --out folder"
             )
-    cfg_path.write_text(json.dumps(asdict(cfg), indent=1) + "\n")
+    if write:
+        cfg_path.write_text(json.dumps(asdict(cfg), indent=1) + "\n")
     return data, out
 
 
@@ -306,18 +318,35 @@ def _optimizer(model, field_head, cfg: TrainConfig) -> torch.optim.Optimizer:
     )
 
 
-def _step_loss(model, field_head, teacher, images, labels, bins, cfg: TrainConfig, state: dict):
+class _Trainee(torch.nn.Module):
+    """What a training step runs forward: the network's logits and, when the perspective
+    field is trained, the field head's prediction from the same features (one module, so
+    that DistributedDataParallel averages both's gradients)."""
+
+    def __init__(self, model: CalibrationNet, field_head: torch.nn.Module | None):
+        super().__init__()
+        self.model, self.field_head = model, field_head
+
+    def forward(self, images):
+        features = self.model.feature_map(images)
+        field = self.field_head(features) if self.field_head is not None else None
+        return self.model.heads_from(features), field
+
+
+def _step_loss(trainee, teacher, images, labels, bins, cfg: TrainConfig, state: dict):
     """One batch's training loss: the KL to the labels' distributions (perceptually weighted if
     asked), plus distillation and the perspective field where configured; their running means
     go into ``state``."""
-    features = model.feature_map(images)
-    logits = model.heads_from(features)
+    logits, field_pred = trainee(images)
+    device = images.device
     weights = (
-        perceptual_weights(logits, labels, bins, cfg.perceptual_weight)
+        perceptual_weights(logits, labels, bins, cfg.perceptual_weight).to(device)
         if cfg.perceptual_weight > 0
         else None
     )
-    loss, _ = kl_loss(logits, encode_targets(labels, bins, cfg.label_smoothing), weights)
+    targets = encode_targets(labels, bins, cfg.label_smoothing)
+    logits = {k: v.float() for k, v in logits.items()}
+    loss, _ = kl_loss(logits, {k: v.to(device) for k, v in targets.items()}, weights)
     extras = []
     if teacher is not None:
         extras.append(
@@ -327,8 +356,8 @@ def _step_loss(model, field_head, teacher, images, labels, bins, cfg: TrainConfi
                 distill_loss(logits, teacher, images, cfg.distill_heads),
             )
         )
-    if field_head is not None:
-        extras.append(("field_loss", cfg.field_weight, field_loss(field_head(features), labels)))
+    if field_pred is not None:
+        extras.append(("field_loss", cfg.field_weight, field_loss(field_pred, labels)))
     for key, weight, extra in extras:
         loss = loss + weight * extra
         now = extra.item()
@@ -360,7 +389,7 @@ class _Run:
     )
     last_metrics: dict | None = None
 
-    def resume(self) -> dict:
+    def resume(self, announce: bool = True) -> dict:
         """Load ``last.pt`` if the run folder holds one; returns the run's state."""
         last = self.out / "last.pt"
         if last.exists():
@@ -374,7 +403,11 @@ class _Run:
                 self.field_head.load_state_dict(ck["field_head"])
             self.state = ck["state"]
             s = self.state
-            print(f"resuming {self.out} at step {s['step']} (epoch {s['epoch']})", file=sys.stderr)
+            if announce:
+                print(
+                    f"resuming {self.out} at step {s['step']} (epoch {s['epoch']})",
+                    file=sys.stderr,
+                )
         return self.state
 
     def save_last(self) -> None:
@@ -428,20 +461,43 @@ class _Run:
 
 
 def train(cfg: TrainConfig, progress: bool = True) -> dict:
-    """Train (or resume) a run; returns the best validation metrics."""
+    """Train (or resume) a run; returns the best validation metrics (on the main process; the
+    others of a distributed run return an empty dict)."""
+    procs = join(cfg.device)
+    try:
+        return _train(cfg, procs, progress)
+    finally:
+        leave(procs)
+
+
+def _train(cfg: TrainConfig, procs: Processes, progress: bool) -> dict:
     from torch.utils.data import DataLoader
     from tqdm import tqdm
 
-    data, out = _run_folders(cfg)
+    if cfg.batch_size % procs.world:
+        raise ValueError(
+            f"batch_size {cfg.batch_size} (the global batch) does not split evenly over "
+            f"{procs.world} processes"
+        )
+    if procs.main:
+        data, out = _run_folders(cfg)
+        procs.barrier()
+    else:  # the main process checks and writes the run folder first
+        procs.barrier()
+        data, out = _run_folders(cfg, write=False)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
+    device = procs.device
 
     bins = default_bins()
     pre = Preprocess(input_size=cfg.input_size, effective_height=cfg.effective_height)
     model, teacher = _starting_model(cfg)
     # the field's 1x1 convolution is a training aid: kept in last.pt, not in best.safetensors
     field_head = make_field_head() if cfg.field_weight > 0 else None
+    trainee = _Trainee(model, field_head).to(device)
+    if teacher is not None:
+        teacher.to(device)
     prefixes = _freeze_all_but(model, cfg.train_only)
     opt = _optimizer(model, field_head, cfg)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(cfg.lr_decay))
@@ -453,7 +509,12 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             model, multi_avg_fn=get_ema_multi_avg_fn(cfg.ema_decay), use_buffers=True
         )
     run = _Run(out, model, opt, sched, ema, field_head)
-    state = run.resume()
+    state = run.resume(announce=procs.main)
+    stepper = procs.wrap(trainee)  # after resuming: every process starts from rank 0's weights
+    amp_dtype = (
+        torch.bfloat16 if device.type == "cpu" or torch.cuda.is_bf16_supported() else torch.float16
+    )
+    scaler = torch.amp.GradScaler(device.type, enabled=cfg.amp and amp_dtype == torch.float16)
 
     train_ds = ShardStream(
         data,
@@ -465,6 +526,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         zoom=cfg.zoom,
         field=field_head is not None,
     )
+    train_ds.rank, train_ds.world = procs.rank, procs.world
     val_ds = ShardStream(data, "val", pre, augment=False, shuffle=False)
     val_loader = DataLoader(val_ds, batch_size=64, collate_fn=collate, num_workers=0)
     summary = json.loads((data / "summary.json").read_text())
@@ -472,18 +534,24 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     steps_per_epoch = math.ceil(n_train / cfg.batch_size)
     val_every = cfg.val_every or steps_per_epoch
 
-    save_last = run.save_last
+    def save_last():
+        procs.check_same(trainee)
+        if procs.main:
+            run.save_last()
 
     def validate():
-        improved = run.validate(val_loader, bins, pre, cfg, summary.get("train_mean_camera"))
-        metrics = run.last_metrics
-        print(
-            f"step {state['step']} epoch {state['epoch']}: val roll "
-            f"{metrics['roll_median_deg']:.2f} pitch {metrics['pitch_median_deg']:.2f} vfov "
-            f"{metrics['vfov_median_deg']:.2f} deg (median){' *' if improved else ''}",
-            file=sys.stderr,
-        )
-        _train_mode(model, prefixes)
+        """The main process validates; every process learns whether patience ran out."""
+        if procs.main:
+            improved = run.validate(val_loader, bins, pre, cfg, summary.get("train_mean_camera"))
+            metrics = run.last_metrics
+            print(
+                f"step {state['step']} epoch {state['epoch']}: val roll "
+                f"{metrics['roll_median_deg']:.2f} pitch {metrics['pitch_median_deg']:.2f} vfov "
+                f"{metrics['vfov_median_deg']:.2f} deg (median){' *' if improved else ''}",
+                file=sys.stderr,
+            )
+            _train_mode(model, prefixes)
+        return procs.main_says(state["bad_validations"] >= cfg.patience)
 
     t_start = time.perf_counter()
     seconds_at_start = state["seconds"]
@@ -491,55 +559,70 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     while state["epoch"] < cfg.epochs and not stop:
         if cfg.max_steps and state["step"] >= cfg.max_steps:
             break
-        if state["bad_validations"] >= cfg.patience:
-            print(f"early stop: {cfg.patience} validations without improvement", file=sys.stderr)
+        if procs.main_says(state["bad_validations"] >= cfg.patience):
+            if procs.main:
+                print(
+                    f"early stop: {cfg.patience} validations without improvement",
+                    file=sys.stderr,
+                )
             break
         train_ds.epoch, train_ds.skip = state["epoch"], state["seen_in_epoch"]
         loader = DataLoader(
             train_ds,
-            batch_size=cfg.batch_size,
+            batch_size=cfg.batch_size // procs.world,
             collate_fn=collate,
             num_workers=cfg.workers,
             persistent_workers=False,
+            pin_memory=device.type == "cuda",
         )
+        stepper.train()
         _train_mode(model, prefixes)
         bar = tqdm(
             total=steps_per_epoch,
             initial=state["seen_in_epoch"] // cfg.batch_size,
             desc=f"epoch {state['epoch'] + 1}/{cfg.epochs}",
             unit="step",
-            disable=not progress,
+            disable=not (progress and procs.main),
             file=sys.stderr,
         )
-        for images, labels in loader:
-            loss = _step_loss(model, field_head, teacher, images, labels, bins, cfg, state)
+        batches = iter(loader)
+        while True:
+            batch = next(batches, None)
+            if procs.any(batch is None):  # the epoch ends when any process's share does
+                break
+            images, labels = batch
+            images = images.to(device, non_blocking=True)
+            with torch.autocast(device.type, dtype=amp_dtype, enabled=cfg.amp):
+                loss = _step_loss(stepper, teacher, images, labels, bins, cfg, state)
             opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+            scaler.scale(loss).backward()
+            scaler.step(opt)
+            scaler.update()
             sched.step()
             if ema is not None:
                 ema.update_parameters(model)
             state["step"] += 1
-            state["seen_in_epoch"] += len(labels)
+            state["seen_in_epoch"] += len(labels) * procs.world
             state["seconds"] = seconds_at_start + time.perf_counter() - t_start
             bar.update(1)
             bar.set_postfix(
                 loss=f"{loss.item():.3f}",
                 **({"field": f"{state['field_loss']:.3f}"} if "field_loss" in state else {}),
             )
-            if state["step"] % val_every == 0:
-                validate()
-                if state["bad_validations"] >= cfg.patience:
-                    stop = True
+            if state["step"] % val_every == 0 and validate():
+                stop = True
             if cfg.max_steps and state["step"] >= cfg.max_steps:
                 stop = True
             if state["step"] % cfg.checkpoint_every == 0 or stop:
                 save_last()
-            if cfg.max_minutes and (time.perf_counter() - t_start) / 60 > cfg.max_minutes:
-                print(
-                    f"time budget of {cfg.max_minutes} min reached; rerun to resume",
-                    file=sys.stderr,
-                )
+            if cfg.max_minutes and procs.main_says(
+                (time.perf_counter() - t_start) / 60 > cfg.max_minutes
+            ):
+                if procs.main:
+                    print(
+                        f"time budget of {cfg.max_minutes} min reached; rerun to resume",
+                        file=sys.stderr,
+                    )
                 save_last()
                 bar.close()
                 return state["best_metrics"] or {}
@@ -548,8 +631,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         bar.close()
         if not stop:
             if state["step"] % val_every != 0:
-                validate()
+                validate()  # its stop decision is taken at the top of the loop
             state["epoch"] += 1
             state["seen_in_epoch"] = 0
             save_last()
-    return state["best_metrics"] or {}
+    return (state["best_metrics"] or {}) if procs.main else {}
