@@ -15,6 +15,7 @@ Two length units for the horizon:
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -288,9 +289,12 @@ class Camera:
             ]
         )
 
-    @property
+    @functools.cached_property
     def R(self) -> np.ndarray:
-        return rotation_matrix(self.pitch, self.roll)
+        """World-to-camera rotation (read-only; computed once: ray casting asks for it often)."""
+        r = rotation_matrix(self.pitch, self.roll)
+        r.setflags(write=False)
+        return r
 
     @property
     def horizon_offset(self) -> float:

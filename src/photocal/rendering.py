@@ -63,11 +63,24 @@ def default_variant() -> str:
     return "llvm_ad_rgb"
 
 
-def render(mi, scene: dict, seed: int) -> np.ndarray:
-    """Render a scene dictionary -> float32 ``(H, W, 3)`` (or ``(H, W)``) in photocal's frame."""
+def render(mi, scene: dict, seed: int, all_channels: bool = False) -> np.ndarray:
+    """Render a scene dictionary -> float32 ``(H, W, 3)`` (or ``(H, W)``) in photocal's frame;
+    ``all_channels`` keeps every channel the integrator writes (an ``aov`` integrator's albedo
+    and normals after the colour)."""
     img = np.array(mi.render(mi.load_dict(scene), seed=seed), dtype=np.float32)
     # Mitsuba's look_at camera has its x axis to the image's left: mirror into photocal's frame.
-    return img[:, ::-1, :3] if img.shape[2] >= 3 else img[:, ::-1]
+    if all_channels or img.shape[2] < 3:
+        return img[:, ::-1]
+    return img[:, ::-1, :3]
+
+
+def denoiser():
+    """Intel Open Image Denoise's ``denoise`` function (``pyoidn``), or None if not installed."""
+    try:
+        from pyoidn import denoise
+    except ImportError:
+        return None
+    return denoise
 
 
 def to_mitsuba_envmap(pano: np.ndarray, yaw: float = 0.0) -> np.ndarray:

@@ -15,6 +15,7 @@ mapping world to camera coordinates, looking along its +z.
 
 from __future__ import annotations
 
+import functools
 import math
 import sys
 import tempfile
@@ -27,19 +28,25 @@ import numpy as np
 
 from ..camera import Camera
 from ..colour import display_decode, display_encode
-from ..rendering import mitsuba, render, to_mitsuba_envmap
+from ..rendering import denoiser, mitsuba, render, to_mitsuba_envmap
 from ..spherical import direction, equirect_grid
 from .lighting import upward_irradiance
 
 __all__ = [
     "insert_object",
     "object_mask",
+    "DEFAULT_SPP",
     "InsertResult",
     "ground_point",
     "default_sky",
 ]
 
 MAX_DISTANCE = 500.0  # metres: a point further away is too close to the horizon to place
+
+
+# Samples per pixel of an insertion: with the denoiser, 16 is cleaner than 64 without it
+# (docs/BENCHMARKS.md, "Object insertion").
+DEFAULT_SPP = 16
 
 
 def ground_point(camera: Camera, x: float, y: float, camera_height: float) -> np.ndarray:
@@ -84,6 +91,13 @@ def default_sky(
     return img
 
 
+@functools.lru_cache(maxsize=4)
+def _default_env(yaw: float) -> np.ndarray:
+    """:func:`default_sky` as Mitsuba's environment map (made once: a batch of insertions
+    reuses it)."""
+    return to_mitsuba_envmap(default_sky(), yaw)  # Bitmap copies it: nothing writes to it
+
+
 @dataclass
 class InsertResult:
     image: np.ndarray  # uint8 RGB, the input's size
@@ -116,7 +130,9 @@ def _sensor(mi, camera: Camera, camera_height: float, spp: int, box: bool = True
 
 def _object_dict(mi, mesh, ply: Path, p: np.ndarray, yaw_deg: float, albedo, roughness) -> dict:
     tr = mi.ScalarTransform4f
-    mesh.export(ply)
+    # Smooth normals, split at creases: normals averaged across a sharp edge (a cone's rim)
+    # tilt away from the camera on the surfaces beside it, which then render black.
+    mesh.smooth_shaded.export(ply)
     return {
         "type": "ply",
         "filename": str(ply),
@@ -134,8 +150,9 @@ def _mask(mi, obj: dict, camera: Camera, camera_height: float, spp: int, seed: i
         "type": "scene",
         "integrator": {"type": "path", "max_depth": 1},
         "sensor": _sensor(mi, camera, camera_height, spp),
-        "object": {
+        "object": {  # face normals: the coverage is the geometry's, whatever the shading's
             **obj,
+            "face_normals": True,
             "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [1, 1, 1]}},
         },
     }
@@ -159,6 +176,19 @@ def object_mask(
         return _mask(mi, obj, camera, camera_height, spp, seed)
 
 
+def _denoise_shadow(ratio: np.ndarray, oidn, margin: int = 16) -> None:
+    """Denoise a shadow ratio image in place, over the box (grown by ``margin``) of what the
+    shadow darkens: the rest is exactly 1 (the plane's noise cancels) and stays so."""
+    rows, cols = np.nonzero((ratio < 0.985).any(-1))
+    if not len(rows):
+        return
+    h, w = ratio.shape[:2]
+    y0, y1 = max(0, rows.min() - margin), min(h, rows.max() + margin + 1)
+    x0, x1 = max(0, cols.min() - margin), min(w, cols.max() + margin + 1)
+    box = np.ascontiguousarray(ratio[y0:y1, x0:x1], dtype=np.float32)
+    ratio[y0:y1, x0:x1] = np.clip(oidn(box), 0.0, 1.0)
+
+
 def insert_object(
     image: np.ndarray,
     camera: Camera,
@@ -168,13 +198,14 @@ def insert_object(
     yaw_deg: float = 0.0,
     envmap: np.ndarray | None = None,
     envmap_yaw: float = 0.0,
-    spp: int = 64,
+    spp: int = DEFAULT_SPP,
     albedo: tuple[float, float, float] = (0.75, 0.75, 0.75),
     roughness: float = 0.35,
     seed: int = 0,
     progress: bool = False,
     on_progress=None,
     match_exposure: bool = True,
+    denoise: bool | None = None,
 ) -> InsertResult:
     """Render ``mesh`` (a ``trimesh.Trimesh`` standing on y = 0, see ``load_mesh``) into
     ``image`` (uint8 RGB) at pixel ``at``; ``envmap`` is an equirectangular float image in
@@ -183,16 +214,22 @@ def insert_object(
     given, is called after each (a service's job state). ``match_exposure`` scales the object
     so that the rendered ground matches the photo's around its base, brightness and white
     balance (for an environment at another exposure than the photo: a sky, a panorama);
-    ``False`` keeps the environment's own scale (one made from the photo itself)."""
+    ``False`` keeps the environment's own scale (one made from the photo itself).
+    ``denoise`` passes the object (with its albedo and normals) and the shadow through Intel
+    Open Image Denoise, which lets a low sample count look like a high one; None: where
+    ``pyoidn`` is installed."""
     from tqdm import tqdm
 
     t0 = time.perf_counter()
     mi = mitsuba("object insertion")
+    oidn = denoiser() if denoise is not False else None
+    if denoise and oidn is None:
+        raise RuntimeError("denoising needs pyoidn: pip install 'photocal[render]'")
     h, w = image.shape[:2]
     if (camera.width, camera.height) != (w, h):
         camera = camera.scaled(w, h)
     p = ground_point(camera, float(at[0]), float(at[1]), camera_height)
-    env = to_mitsuba_envmap(default_sky() if envmap is None else envmap, envmap_yaw)
+    env = _default_env(envmap_yaw) if envmap is None else to_mitsuba_envmap(envmap, envmap_yaw)
 
     photo = display_decode(image.astype(np.float32) / 255.0)
     size = float(np.max(mesh.extents))
@@ -264,7 +301,22 @@ def insert_object(
             crop_offset_x=w - x1, crop_offset_y=y0, crop_width=x1 - x0, crop_height=y1 - y0
         )
         bar.set_postfix_str("object")
-        appearance = render(mi, {**base, "sensor": crop_sensor, "object": obj}, seed)
+        scene = {**base, "sensor": crop_sensor, "object": obj}
+        if oidn is None:
+            appearance = render(mi, scene, seed)
+        else:  # the colour with the albedo and normals the denoiser is guided by
+            scene["integrator"] = {
+                "type": "aov",
+                "aovs": "albedo:albedo,nn:sh_normal",
+                "colour": base["integrator"],
+            }
+            layers = render(mi, scene, seed, all_channels=True)
+            appearance = oidn(
+                np.ascontiguousarray(layers[..., :3]),
+                np.ascontiguousarray(np.clip(layers[..., 3:6], 0, 1)),
+                np.ascontiguousarray(np.clip(layers[..., 6:9], -1, 1)),
+                hdr=True,
+            )
         passed()
         bar.close()
 
@@ -273,6 +325,8 @@ def insert_object(
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(smooth[1] > 1e-8, smooth[0] / smooth[1], 1.0)
     ratio = np.clip(ratio, 0.0, 1.0)
+    if oidn is not None:  # the shadow's own noise (the plane's cancels in the ratio)
+        _denoise_shadow(ratio, oidn)
     ratio[ratio > 0.985] = 1.0  # below about one grey level: the photo stays as it is
     # Exposure: the photo's ground around the base against the rendered plane there.
     ys, xs = np.mgrid[0:h, 0:w]

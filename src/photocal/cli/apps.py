@@ -90,6 +90,7 @@ def _cmd_insert(args) -> int:
         envmap_yaw=envmap_yaw,
         match_exposure=match,
         spp=args.spp,
+        denoise=False if args.no_denoise else None,
         progress=not args.quiet,
     )
     write_image(args.output, res.image)
@@ -234,7 +235,12 @@ def register(sub) -> None:
         default=0.0,
         help="the panorama longitude the photo faces (for crops of it)",
     )
-    i.add_argument("--spp", type=int, default=64, help="samples per pixel (64)")
+    i.add_argument("--spp", type=int, default=16, help="samples per pixel (16, denoised)")
+    i.add_argument(
+        "--no-denoise",
+        action="store_true",
+        help="keep the path tracer's noise (raise --spp to 64 or more)",
+    )
     i.add_argument("--model", help="checkpoint for estimating the camera")
     i.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     i.set_defaults(func=_cmd_insert)

@@ -29,6 +29,7 @@ def _cmd_pairs(args) -> int:
         seed=args.seed,
         size=args.size,
         spp=args.spp,
+        denoise=not args.no_denoise,
         objects_per_image=args.objects_per_image,
         min_object_px=args.min_object_px,
         min_sentinel_object_px=args.min_sentinel_object_px,
@@ -157,7 +158,8 @@ def register(sub) -> None:
     p.add_argument("--n", type=int, default=200, help="number of pairs (200)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--size", type=size, default=(480, 360), help="WIDTHxHEIGHT (480x360)")
-    p.add_argument("--spp", type=int, default=24, help="samples per pixel (24)")
+    p.add_argument("--spp", type=int, default=8, help="samples per pixel (8, denoised)")
+    p.add_argument("--no-denoise", action="store_true", help="keep the path tracer's noise")
     p.add_argument("--objects-per-image", type=int, default=2)
     p.add_argument(
         "--min-object-px",

@@ -20,6 +20,7 @@ import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from ..camera import Camera
@@ -34,7 +35,8 @@ class PairConfig:
     n: int = 200
     seed: int = 0
     size: tuple[int, int] = (480, 360)  # width, height of the study images
-    spp: int = 24
+    spp: int = 8
+    denoise: bool = True  # Intel Open Image Denoise on each render (pyoidn)
     objects_per_image: int = 2
     sentinel_every: int = 10  # every 10th pair is a sentinel
     single_share: float = 0.42  # share of pairs with one distorted parameter (paper: 4319/10266)
@@ -74,6 +76,34 @@ def distort(
     raise ValueError(f"cannot distort camera {truth}")
 
 
+def _projected_box(
+    camera: Camera, x: float, y: float, vertices: np.ndarray, yaw_deg: float, camera_height: float
+) -> np.ndarray:
+    """``(u0, v0, u1, v1)``: the image extent of an object (its vertices, in metres, standing on
+    y = 0) placed at pixel ``(x, y)`` and turned ``yaw_deg`` about the vertical as
+    :func:`~photocal.apps.insert.insert_object` places it. A triangle's projection lies within
+    its corners', so this is its silhouette's box."""
+    from ..apps.insert import ground_point
+
+    p = ground_point(camera, x, y, camera_height)
+    a = math.radians(yaw_deg)
+    turn = np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+    uv = camera.world_to_pixels(vertices @ turn.T + p - np.array([0.0, camera_height, 0.0]))
+    return np.r_[uv.min(0), uv.max(0)]
+
+
+def _drawn_height(
+    camera: Camera, x: float, y: float, mesh, scale: float, yaw_deg: float, camera_height: float
+) -> float:
+    """Rows (px) where the object covers more than half a pixel in a quick render of its
+    mask: the height its inserted mask has (``_bbox``)."""
+    from ..apps.insert import object_mask
+
+    mask = object_mask(camera, (x, y), mesh.copy().apply_scale(scale), camera_height, yaw_deg, 8)
+    rows = np.flatnonzero(mask.max(1) > 0.5)
+    return float(rows.max() + 1 - rows.min()) if len(rows) else 0.0
+
+
 def matching_height(
     truth: Camera,
     distorted: Camera,
@@ -85,21 +115,29 @@ def matching_height(
 ) -> float:
     """Height (m) of ``mesh`` under ``distorted`` whose silhouette at ``(x, y)`` is as tall in
     the image as that of the mesh, at its own height, under ``truth``."""
-    from ..apps.insert import object_mask
-
-    def silhouette(cam, m):
-        rows = np.flatnonzero(object_mask(cam, (x, y), m, camera_height, yaw_deg, 8).max(1) > 0.5)
-        return float(rows.max() + 1 - rows.min()) if len(rows) else 0.0
-
-    height = float(mesh.extents[1])
-    target = silhouette(truth, mesh)
-    h = height
+    target = _drawn_height(truth, x, y, mesh, 1.0, yaw_deg, camera_height)
+    k = 1.0
     for _ in range(3):  # the silhouette's height is nearly proportional to the object's
-        got = silhouette(distorted, mesh.copy().apply_scale(h / height))
+        got = _drawn_height(distorted, x, y, mesh, k, yaw_deg, camera_height)
         if got <= 0 or target <= 0:
             break
-        h *= target / got
-    return h
+        k *= target / got
+    return k * float(mesh.extents[1])
+
+
+def _matching_scale(
+    truth: Camera, distorted: Camera, x: float, y: float, vertices, yaw_deg, camera_height
+) -> float:
+    """The factor on ``vertices`` that makes the object's extent under ``distorted`` what it
+    is, unscaled, under ``truth`` (the quick, geometric form of :func:`matching_height`)."""
+    box = _projected_box(truth, x, y, vertices, yaw_deg, camera_height)
+    target, k = box[3] - box[1], 1.0
+    for _ in range(4):
+        box = _projected_box(distorted, x, y, k * vertices, yaw_deg, camera_height)
+        if box[3] - box[1] <= 0 or target <= 0:
+            break
+        k *= target / (box[3] - box[1])
+    return k
 
 
 def _bbox(mask: np.ndarray) -> dict:
@@ -129,8 +167,6 @@ def _make_pair(
 
     rng = np.random.default_rng([cfg.seed, i] + ([attempt] if attempt else []))
     w, h = cfg.size
-    import cv2
-
     photo = cv2.resize(read_rgb(folder / record["file"]), (w, h), interpolation=cv2.INTER_AREA)
     truth = (record["vfov_deg"], record["pitch_deg"], record["roll_deg"])
     sentinel = cfg.sentinel_every > 0 and i % cfg.sentinel_every == cfg.sentinel_every - 1
@@ -146,8 +182,17 @@ def _make_pair(
     cam_t = Camera.from_vfov(w, h, *(math.radians(a) for a in truth))
     names = [str(rng.choice(list(cfg.objects))) for _ in range(cfg.objects_per_image)]
     meshes = [meshes_by_name[n].copy() for n in names]
-    c = np.array([0.0, cfg.camera_height, 0.0])
+    hulls = [np.asarray(m.convex_hull.vertices) for m in meshes]
+    yaws = [float(rng.uniform(0, 360)) for _ in meshes]
     min_px = cfg.min_sentinel_object_px if sentinel else cfg.min_object_px
+
+    def fits(box: np.ndarray) -> None:
+        """The whole silhouette in the picture, a margin left, and tall enough to judge."""
+        if not (0.03 * h < box[1] and 0.02 * w < box[0] and box[2] < 0.98 * w and box[3] < h):
+            raise ValueError("object leaves the image")
+        if box[3] - box[1] < 1.05 * min_px:
+            raise ValueError("object too small to judge")
+
     best = (None, [])
     for _ in range(50):
         est = distort(truth, rng, which, sentinel)
@@ -155,20 +200,19 @@ def _make_pair(
         spots = []
         for _ in range(200):  # ground points below the horizon of both cameras
             x, y = rng.uniform(0.12 * w, 0.88 * w), rng.uniform(0.55 * h, 0.95 * h)
-            full = float(meshes[len(spots)].extents[1])
+            k, yaw = len(spots), yaws[len(spots)]
             for scale in (1.0, 0.7, 0.5, 0.35):  # smaller where a big one would not fit
                 try:
                     for cam in (cam_t, cam_d):
                         p = ground_point(cam, x, y, cfg.camera_height)
                         if np.hypot(p[0], p[2]) > 40:
                             raise ValueError("too far")
-                        # The whole object in the picture (its top inside, a margin left).
-                        top = p + np.array([0.0, full * scale, 0.0]) - c
-                        tu, tv = cam.world_to_pixels(top[None])[0]
-                        if not (0.03 * h < tv and 0.03 * w < tu < 0.97 * w):
-                            raise ValueError("object leaves the image")
-                        if y - tv < min_px:
-                            raise ValueError("object too small to judge")
+                    hull = scale * hulls[k]
+                    fits(_projected_box(cam_t, x, y, hull, yaw, cfg.camera_height))
+                    matched = hull * _matching_scale(
+                        cam_t, cam_d, x, y, hull, yaw, cfg.camera_height
+                    )
+                    fits(_projected_box(cam_d, x, y, matched, yaw, cfg.camera_height))
                 except ValueError:
                     continue
                 if all(abs(x - sx) > 0.2 * w for sx, _, _ in spots):
@@ -186,12 +230,12 @@ def _make_pair(
     names, meshes = names[: len(spots)], meshes[: len(spots)]
     objects = []
     img_t, img_d = photo, photo
-    for (x, y, scale), name, mesh in zip(spots, names, meshes, strict=True):
+    for (x, y, scale), name, mesh, yaw in zip(spots, names, meshes, yaws, strict=False):
         mesh = mesh.copy().apply_scale(scale)
         height = float(mesh.extents[1])
-        yaw = float(rng.uniform(0, 360))
         h_d = matching_height(cam_t, cam_d, x, y, mesh, yaw, cfg.camera_height)
-        rt = insert_object(img_t, cam_t, (x, y), mesh, cfg.camera_height, yaw, spp=cfg.spp, seed=i)
+        rt = insert_object(img_t, cam_t, (x, y), mesh, cfg.camera_height, yaw, spp=cfg.spp,
+                           seed=i, denoise=cfg.denoise)  # fmt: skip
         rd = insert_object(
             img_d,
             cam_d,
@@ -201,6 +245,7 @@ def _make_pair(
             yaw,
             spp=cfg.spp,
             seed=i,
+            denoise=cfg.denoise,
         )
         img_t, img_d = rt.image, rd.image
         for mask in (rt.mask, rd.mask):
