@@ -44,9 +44,10 @@ __all__ = [
 MAX_DISTANCE = 500.0  # metres: a point further away is too close to the horizon to place
 
 
-# Samples per pixel of an insertion: with the denoiser, 16 is cleaner than 64 without it
-# (docs/BENCHMARKS.md, "Object insertion").
-DEFAULT_SPP = 16
+# Samples per pixel of an insertion, denoised: cleaner than 64 without the denoiser, in a
+# quarter of the time (docs/BENCHMARKS.md, "Object insertion").
+DEFAULT_SPP = 32
+MASK_SPP = 128  # the object's coverage inside its box (cheap: one bounce, a few pixels)
 
 
 def ground_point(camera: Camera, x: float, y: float, camera_height: float) -> np.ndarray:
@@ -145,18 +146,56 @@ def _object_dict(mi, mesh, ply: Path, p: np.ndarray, yaw_deg: float, albedo, rou
     }
 
 
-def _mask(mi, obj: dict, camera: Camera, camera_height: float, spp: int, seed: int):
+def _crop_sensor(mi, camera: Camera, camera_height: float, spp: int, box) -> dict:
+    """A sensor whose image starts with the pixels ``x0 <= x < x1, y0 <= y < y1`` of ``box``
+    (cut them out with :func:`_in_box`).
+
+    Not the film's crop window: Mitsuba compiles a new kernel for every crop size and offset
+    (~0.3 s each, and every object has its own box). Here the film is a power of two on each
+    side and the box is reached by the camera's principal point and field of view, which
+    Mitsuba keeps out of its kernels: a few sizes, compiled once."""
+    x0, x1, y0, y1 = box
+    cw, ch = (max(32, 1 << int(math.ceil(math.log2(n)))) for n in (x1 - x0, y1 - y0))
+    sensor = _sensor(mi, camera, camera_height, spp)
+    # The film's centre against the principal point, in film sizes (Mitsuba's film is mirrored
+    # in x relative to photocal's image, see rendering.render).
+    dx = camera.width / 2 - x0 - cw / 2
+    dy = camera.height / 2 - y0 - ch / 2
+    sensor.update(
+        fov=math.degrees(2 * math.atan(ch / 2 / camera.focal_px)),
+        principal_point_offset_x=dx / cw,
+        principal_point_offset_y=-dy / ch,
+    )
+    sensor["film"].update(width=cw, height=ch)
+    return sensor
+
+
+def _in_box(image: np.ndarray, box) -> np.ndarray:
+    """The box's pixels of a :func:`_crop_sensor` render."""
+    return image[: box[3] - box[2], : box[1] - box[0]]
+
+
+def _mask(mi, obj: dict, camera: Camera, camera_height: float, spp: int, seed: int, box=None):
+    """The object's antialiased coverage, the whole image or (``box``) only inside a box."""
+    sensor = _sensor(mi, camera, camera_height, spp)
+    if box is not None:
+        sensor = _crop_sensor(mi, camera, camera_height, spp, box)
     scene = {
         "type": "scene",
         "integrator": {"type": "path", "max_depth": 1},
-        "sensor": _sensor(mi, camera, camera_height, spp),
+        "sensor": sensor,
         "object": {  # face normals: the coverage is the geometry's, whatever the shading's
             **obj,
             "face_normals": True,
             "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [1, 1, 1]}},
         },
     }
-    return np.clip(render(mi, scene, seed)[..., 0], 0.0, 1.0)
+    cover = np.clip(render(mi, scene, seed)[..., 0], 0.0, 1.0)
+    if box is None:
+        return cover
+    full = np.zeros((camera.height, camera.width), np.float32)
+    full[box[2] : box[3], box[0] : box[1]] = _in_box(cover, box)
+    return full
 
 
 def object_mask(
@@ -174,6 +213,16 @@ def object_mask(
     with tempfile.TemporaryDirectory() as tmp:
         obj = _object_dict(mi, mesh, Path(tmp) / "object.ply", p, yaw_deg, (1, 1, 1), 0.5)
         return _mask(mi, obj, camera, camera_height, spp, seed)
+
+
+def _shadow_ratio(shadowed: np.ndarray, plane: np.ndarray) -> np.ndarray:
+    """How much of the ground's light the object takes away, per pixel and channel (0-1):
+    the plane rendered with the object as a black occluder over the plane alone, each lightly
+    blurred (the same random numbers: the plane's own noise cancels)."""
+    smooth = [cv2.GaussianBlur(x, (0, 0), 1.0) for x in (shadowed, plane)]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(smooth[1] > 1e-8, smooth[0] / smooth[1], 1.0)
+    return np.clip(ratio, 0.0, 1.0).astype(np.float32)
 
 
 def _denoise_shadow(ratio: np.ndarray, oidn, margin: int = 16) -> None:
@@ -273,10 +322,16 @@ def insert_object(
                 on_progress(bar.n / bar.total)
 
         bar.set_postfix_str("coverage")
-        mask = _mask(mi, obj, camera, camera_height, max(16, spp // 2), seed)
-        passed()
-        if not (mask > 0).any():
+        # Where the object is (a quick look at the whole image), then its edges, finely
+        # sampled inside its box: the composite's silhouette is as smooth as the reference's.
+        coarse = _mask(mi, obj, camera, camera_height, 4, seed)
+        if not (coarse > 0).any():
             raise ValueError(f"the object at ({at[0]:g}, {at[1]:g}) is not visible in the image")
+        rows, cols = np.flatnonzero(coarse.max(1) > 0), np.flatnonzero(coarse.max(0) > 0)
+        box = (max(0, int(cols[0]) - 2), min(w, int(cols[-1]) + 3),
+               max(0, int(rows[0]) - 2), min(h, int(rows[-1]) + 3))  # fmt: skip
+        mask = _mask(mi, obj, camera, camera_height, MASK_SPP, seed, box)
+        passed()
         # The shadow: the plane with the object as a black occluder against the plane alone,
         # same random numbers. A black occluder only takes light away, so the light the object
         # would reflect onto the ground (faint, and the source of fireflies at low sample
@@ -285,32 +340,38 @@ def insert_object(
             **obj,
             "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0, 0, 0]}},
         }
+        # First the whole image at a few samples (where the shadow falls; the ground's
+        # brightness for the exposure), then the shadow's box at the full count.
         bar.set_postfix_str("shadow")
-        shadowed = render(mi, {**base, "object": black}, seed)
+        quick = {**base, "sensor": _sensor(mi, camera, camera_height, 4)}
+        plane_only = render(mi, quick, seed)
+        where = _shadow_ratio(render(mi, {**quick, "object": black}, seed), plane_only) < 0.985
+        rows, cols = np.nonzero(where.any(-1) | (mask > 0))
+        shade = (max(0, int(cols.min()) - 16), min(w, int(cols.max()) + 17),
+                 max(0, int(rows.min()) - 16), min(h, int(rows.max()) + 17))  # fmt: skip
         passed()
         bar.set_postfix_str("ground")
-        plane_only = render(mi, base, seed)
-        passed()
-        # The object itself, rendered only inside its bounding box.
-        rows, cols = np.flatnonzero(mask.max(1) > 0), np.flatnonzero(mask.max(0) > 0)
-        x0, x1 = int(cols[0]), int(cols[-1]) + 1
-        y0, y1 = int(rows[0]), int(rows[-1]) + 1
-        crop_sensor = _sensor(mi, camera, camera_height, spp)
-        # Mitsuba's film is mirrored in x relative to photocal's image (see rendering.render).
-        crop_sensor["film"].update(
-            crop_offset_x=w - x1, crop_offset_y=y0, crop_width=x1 - x0, crop_height=y1 - y0
+        fine = {**base, "sensor": _crop_sensor(mi, camera, camera_height, spp, shade)}
+        ratio = np.ones_like(plane_only)
+        ratio[shade[2] : shade[3], shade[0] : shade[1]] = _shadow_ratio(
+            _in_box(render(mi, {**fine, "object": black}, seed), shade),
+            _in_box(render(mi, fine, seed), shade),
         )
+        passed()
+        # The object itself, rendered only inside its box.
+        x0, x1, y0, y1 = box
+        crop_sensor = _crop_sensor(mi, camera, camera_height, spp, box)
         bar.set_postfix_str("object")
         scene = {**base, "sensor": crop_sensor, "object": obj}
         if oidn is None:
-            appearance = render(mi, scene, seed)
+            appearance = _in_box(render(mi, scene, seed), box)
         else:  # the colour with the albedo and normals the denoiser is guided by
             scene["integrator"] = {
                 "type": "aov",
                 "aovs": "albedo:albedo,nn:sh_normal",
                 "colour": base["integrator"],
             }
-            layers = render(mi, scene, seed, all_channels=True)
+            layers = _in_box(render(mi, scene, seed, all_channels=True), box)
             appearance = oidn(
                 np.ascontiguousarray(layers[..., :3]),
                 np.ascontiguousarray(np.clip(layers[..., 3:6], 0, 1)),
@@ -321,10 +382,6 @@ def insert_object(
         bar.close()
 
     lum = np.array([0.2126, 0.7152, 0.0722], np.float32)
-    smooth = [cv2.GaussianBlur(x, (0, 0), 1.0) for x in (shadowed, plane_only)]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(smooth[1] > 1e-8, smooth[0] / smooth[1], 1.0)
-    ratio = np.clip(ratio, 0.0, 1.0)
     if oidn is not None:  # the shadow's own noise (the plane's cancels in the ratio)
         _denoise_shadow(ratio, oidn)
     ratio[ratio > 0.985] = 1.0  # below about one grey level: the photo stays as it is

@@ -235,7 +235,7 @@ def register(sub) -> None:
         default=0.0,
         help="the panorama longitude the photo faces (for crops of it)",
     )
-    i.add_argument("--spp", type=int, default=16, help="samples per pixel (16, denoised)")
+    i.add_argument("--spp", type=int, default=32, help="samples per pixel (32, denoised)")
     i.add_argument(
         "--no-denoise",
         action="store_true",

@@ -118,7 +118,7 @@ def register(sub) -> None:
         "--zip-max-mb", type=float, default=1000.0, help="a zip's size once inflated (1000)"
     )
     s.add_argument(
-        "--insert-spp", type=int, default=16, help="samples per pixel of insertions (16, denoised)"
+        "--insert-spp", type=int, default=32, help="samples per pixel of insertions (32, denoised)"
     )
     s.set_defaults(func=_cmd_serve)
     needs(s, "service")

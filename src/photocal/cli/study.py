@@ -158,7 +158,7 @@ def register(sub) -> None:
     p.add_argument("--n", type=int, default=200, help="number of pairs (200)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--size", type=size, default=(480, 360), help="WIDTHxHEIGHT (480x360)")
-    p.add_argument("--spp", type=int, default=8, help="samples per pixel (8, denoised)")
+    p.add_argument("--spp", type=int, default=16, help="samples per pixel (16, denoised)")
     p.add_argument("--no-denoise", action="store_true", help="keep the path tracer's noise")
     p.add_argument("--objects-per-image", type=int, default=2)
     p.add_argument(

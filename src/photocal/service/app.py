@@ -60,7 +60,7 @@ class ServiceConfig:
     max_queue: int | None = None  # requests waiting beyond the busy workers; default 4 per worker
     calibrate_timeout_s: float = 30.0
     insert_timeout_s: float = 900.0
-    insert_spp: int = 16
+    insert_spp: int = 32
     rate_per_minute: float = 600.0
     cors_origins: tuple[str, ...] = ()
     batch_max_files: int = 1000  # files of one batch, as form fields or zip entries

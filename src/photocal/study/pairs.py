@@ -35,7 +35,7 @@ class PairConfig:
     n: int = 200
     seed: int = 0
     size: tuple[int, int] = (480, 360)  # width, height of the study images
-    spp: int = 8
+    spp: int = 16
     denoise: bool = True  # Intel Open Image Denoise on each render (pyoidn)
     objects_per_image: int = 2
     sentinel_every: int = 10  # every 10th pair is a sentinel
@@ -93,14 +93,27 @@ def _projected_box(
 
 
 def _drawn_height(
-    camera: Camera, x: float, y: float, mesh, scale: float, yaw_deg: float, camera_height: float
-) -> float:
-    """Rows (px) where the object covers more than half a pixel in a quick render of its
-    mask: the height its inserted mask has (``_bbox``)."""
-    from ..apps.insert import object_mask
+    camera: Camera, x: float, y: float, mesh, scale: float, yaw_deg: float, camera_height: float,
+    supersample: int = 4,
+) -> float:  # fmt: skip
+    """Rows (px) where the object covers more than half a pixel, the height of its rendered
+    mask (``_bbox``): the convex hull of its projected vertices, rasterised at ``supersample``
+    times the resolution (within a pixel of the render for the meshes shipped)."""
+    from ..apps.insert import ground_point
 
-    mask = object_mask(camera, (x, y), mesh.copy().apply_scale(scale), camera_height, yaw_deg, 8)
-    rows = np.flatnonzero(mask.max(1) > 0.5)
+    box_vertices = scale * np.asarray(mesh.convex_hull.vertices)
+    p = ground_point(camera, x, y, camera_height)
+    a = math.radians(yaw_deg)
+    turn = np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+    uv = camera.world_to_pixels(box_vertices @ turn.T + p - np.array([0.0, camera_height, 0.0]))
+    origin = np.floor(uv.min(0)) - 1
+    size = (np.ceil(uv.max(0)) + 1 - origin).astype(int)
+    k = supersample
+    canvas = np.zeros((size[1] * k, size[0] * k), np.uint8)
+    outline = cv2.convexHull(np.round((uv - origin) * k * 4).astype(np.int32))
+    cv2.fillConvexPoly(canvas, outline, 1, lineType=cv2.LINE_8, shift=2)
+    cover = canvas.reshape(size[1], k, size[0], k).mean((1, 3))
+    rows = np.flatnonzero(cover.max(1) > 0.5)
     return float(rows.max() + 1 - rows.min()) if len(rows) else 0.0
 
 
