@@ -62,6 +62,7 @@ def test_train_writes_a_run_and_resumes(tiny_dataset, tmp_path):
         ("pretrained=1", "'pretrained=1': expected true or false"),
         ("zoom=2", "zoom is a share of the training crops"),
         ("field_weight=1", "needs head=spatial"),
+        ("batch_size=0", "batch_size must be at least 1"),
     ],
 )
 def test_a_bad_override_is_named(override, message):

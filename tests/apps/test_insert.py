@@ -123,6 +123,21 @@ def test_named_meshes_stand_on_the_ground_and_are_sized():
         assert abs(m.bounds[:, 0].mean()) < 1e-9 and abs(m.bounds[:, 2].mean()) < 1e-9
 
 
+@pytest.mark.parametrize("name", ["cone", "rocket", "tower"])
+def test_pointed_and_creased_meshes_render_without_black_patches(name):
+    """Seen from below its tip (a tall object, a wide camera) and from above at a wide angle,
+    no part of a primitive turns black: a tip or a rim shared by faces facing many ways once
+    averaged their normals and shaded the surface beside them as facing away."""
+    m = load_mesh(name)
+    for height, camera, at in ((2.6, _camera(5.0, 0.0, 96.0), (100, 140)),
+                               (0.5, _camera(-15.0, 6.0, 112.0), (90, 135))):  # fmt: skip
+        mesh = m.copy().apply_scale(height / m.extents[1])
+        res = insert_object(_photo(), camera, at, mesh, spp=8, seed=1)
+        inside = res.mask > 0.9
+        assert inside.sum() > 60
+        assert (res.image[inside].max(1) < 40).mean() < 0.002, (name, height)
+
+
 def test_ground_point_rejects_the_sky():
     cam = _camera(pitch=0.0, roll=0.0)
     with pytest.raises(ValueError, match="above the horizon"):

@@ -65,7 +65,11 @@ def _trimesh():
 
 
 def _revolve(profile: np.ndarray, segments: int = 48):
-    """A surface of revolution about +Y from ``(radius, y)`` profile points (bottom to top)."""
+    """A surface of revolution about +Y from ``(radius, y)`` profile points (bottom to top).
+
+    A pointed tip is a tiny flat cap in the profiles below: one vertex shared by every face
+    of a point gets the average of their normals (straight up), and the side near the point,
+    shaded with it, turns black when seen from below."""
     trimesh = _trimesh()
 
     m = trimesh.creation.revolve(np.asarray(profile, float), sections=segments)  # axis: +Z
@@ -81,7 +85,7 @@ def _primitive(name: str):
     elif name == "box":
         m = trimesh.creation.box((1.0, 1.0, 1.0))
     elif name == "cone":
-        m = _revolve(np.array([[0, 0], [0.35, 0], [0, 1.0]]))
+        m = _revolve(np.array([[0, 0], [0.35, 0], [0.01, 1.0], [0, 1.0]]))
     elif name == "cylinder":
         m = _revolve(np.array([[0, 0], [0.3, 0], [0.3, 1.0], [0, 1.0]]))
     elif name == "barrel":
@@ -92,7 +96,17 @@ def _primitive(name: str):
         m = _revolve(np.r_[[[0, 0]], np.c_[r, t], [[0, 1.0]]])
     elif name == "rocket":
         body = _revolve(
-            np.array([[0, 0.15], [0.12, 0.15], [0.12, 0.75], [0.10, 0.85], [0.05, 0.95], [0, 1.0]])
+            np.array(
+                [
+                    [0, 0.15],
+                    [0.12, 0.15],
+                    [0.12, 0.75],
+                    [0.10, 0.85],
+                    [0.05, 0.95],
+                    [0.008, 1.0],
+                    [0, 1.0],
+                ]
+            )  # fmt: skip
         )
         nozzle = _revolve(np.array([[0, 0.0], [0.09, 0.0], [0.07, 0.15], [0, 0.15]]))
         fins = []
@@ -109,7 +123,7 @@ def _primitive(name: str):
             b.apply_translation((0, y + h / 2, 0))
             parts.append(b)
             y += h
-        spire = _revolve(np.array([[0, y], [0.12, y], [0, y + 0.3]]), segments=4)
+        spire = _revolve(np.array([[0, y], [0.12, y], [0.01, y + 0.3], [0, y + 0.3]]), segments=4)
         m = trimesh.util.concatenate([*parts, spire])
     else:
         raise KeyError(name)

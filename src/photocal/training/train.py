@@ -92,6 +92,11 @@ class TrainConfig:
 
     def __post_init__(self):
         check_architecture(self.backbone, self.head)
+        for key in ("batch_size", "epochs", "input_size", "checkpoint_every"):
+            if getattr(self, key) < 1:
+                raise ValueError(f"{key} must be at least 1; got {getattr(self, key)}")
+        if self.lr <= 0:
+            raise ValueError(f"lr must be positive; got {self.lr}")
         if not 0.0 <= self.zoom <= 1.0:
             raise ValueError(f"zoom is a share of the training crops, 0 to 1; got {self.zoom}")
         if self.distill_weight < 0 or (self.distill_weight > 0 and not self.init):
