@@ -39,6 +39,7 @@ def test_train_writes_a_run_and_resumes(tiny_dataset, tmp_path):
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert [m["step"] for m in lines] == [3, 6]  # 24 crops / 4 = 6 steps, validated every 3
     assert json.loads((run / "config.json").read_text())["batch_size"] == 4
+    assert (run / "best.safetensors").stat().st_mode & 0o044 == 0o044  # others can read it
 
     # Resume for a second epoch: the step count goes on from where it stopped.
     cfg2 = resolve_config(overrides + ["epochs=2"], data=str(tiny_dataset), out=str(run))

@@ -12,6 +12,7 @@ preprocessing and the bin edges, so inference can never disagree with training.
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Callable
 from pathlib import Path
 
@@ -239,6 +240,7 @@ def save_checkpoint(
     }
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     save_file(tensors, str(path), metadata=meta)
+    os.chmod(path, 0o644)  # safetensors creates it owner-only (0600); a model is for sharing
 
 
 def update_checkpoint_info(src: str | Path, dst: str | Path, updates: dict) -> None:
