@@ -225,17 +225,26 @@ def _shadow_ratio(shadowed: np.ndarray, plane: np.ndarray) -> np.ndarray:
     return np.clip(ratio, 0.0, 1.0).astype(np.float32)
 
 
+def _box_of(where: np.ndarray, margin: int) -> tuple[int, int, int, int] | None:
+    """``(x0, x1, y0, y1)``: the box of the true pixels of ``where`` grown by ``margin`` and
+    kept inside the image (None where none is true)."""
+    rows, cols = np.nonzero(where)
+    if not len(rows):
+        return None
+    h, w = where.shape[:2]
+    return (max(0, int(cols.min()) - margin), min(w, int(cols.max()) + margin + 1),
+            max(0, int(rows.min()) - margin), min(h, int(rows.max()) + margin + 1))  # fmt: skip
+
+
 def _denoise_shadow(ratio: np.ndarray, oidn, margin: int = 16) -> None:
     """Denoise a shadow ratio image in place, over the box (grown by ``margin``) of what the
     shadow darkens: the rest is exactly 1 (the plane's noise cancels) and stays so."""
-    rows, cols = np.nonzero((ratio < 0.985).any(-1))
-    if not len(rows):
+    box = _box_of((ratio < 0.985).any(-1), margin)
+    if box is None:
         return
-    h, w = ratio.shape[:2]
-    y0, y1 = max(0, rows.min() - margin), min(h, rows.max() + margin + 1)
-    x0, x1 = max(0, cols.min() - margin), min(w, cols.max() + margin + 1)
-    box = np.ascontiguousarray(ratio[y0:y1, x0:x1], dtype=np.float32)
-    ratio[y0:y1, x0:x1] = np.clip(oidn(box), 0.0, 1.0)
+    x0, x1, y0, y1 = box
+    part = np.ascontiguousarray(ratio[y0:y1, x0:x1], dtype=np.float32)
+    ratio[y0:y1, x0:x1] = np.clip(oidn(part), 0.0, 1.0)
 
 
 def insert_object(
@@ -324,12 +333,9 @@ def insert_object(
         bar.set_postfix_str("coverage")
         # Where the object is (a quick look at the whole image), then its edges, finely
         # sampled inside its box: the composite's silhouette is as smooth as the reference's.
-        coarse = _mask(mi, obj, camera, camera_height, 4, seed)
-        if not (coarse > 0).any():
+        box = _box_of(_mask(mi, obj, camera, camera_height, 4, seed) > 0, 2)
+        if box is None:
             raise ValueError(f"the object at ({at[0]:g}, {at[1]:g}) is not visible in the image")
-        rows, cols = np.flatnonzero(coarse.max(1) > 0), np.flatnonzero(coarse.max(0) > 0)
-        box = (max(0, int(cols[0]) - 2), min(w, int(cols[-1]) + 3),
-               max(0, int(rows[0]) - 2), min(h, int(rows[-1]) + 3))  # fmt: skip
         mask = _mask(mi, obj, camera, camera_height, MASK_SPP, seed, box)
         passed()
         # The shadow: the plane with the object as a black occluder against the plane alone,
@@ -346,9 +352,7 @@ def insert_object(
         quick = {**base, "sensor": _sensor(mi, camera, camera_height, 4)}
         plane_only = render(mi, quick, seed)
         where = _shadow_ratio(render(mi, {**quick, "object": black}, seed), plane_only) < 0.985
-        rows, cols = np.nonzero(where.any(-1) | (mask > 0))
-        shade = (max(0, int(cols.min()) - 16), min(w, int(cols.max()) + 17),
-                 max(0, int(rows.min()) - 16), min(h, int(rows.max()) + 17))  # fmt: skip
+        shade = _box_of(where.any(-1) | (mask > 0), 16)
         passed()
         bar.set_postfix_str("ground")
         fine = {**base, "sensor": _crop_sensor(mi, camera, camera_height, spp, shade)}

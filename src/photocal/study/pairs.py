@@ -76,36 +76,31 @@ def distort(
     raise ValueError(f"cannot distort camera {truth}")
 
 
-def _projected_box(
+def _projected(
     camera: Camera, x: float, y: float, vertices: np.ndarray, yaw_deg: float, camera_height: float
 ) -> np.ndarray:
-    """``(u0, v0, u1, v1)``: the image extent of an object (its vertices, in metres, standing on
-    y = 0) placed at pixel ``(x, y)`` and turned ``yaw_deg`` about the vertical as
-    :func:`~photocal.apps.insert.insert_object` places it. A triangle's projection lies within
-    its corners', so this is its silhouette's box."""
+    """``(N, 2)`` pixels of an object's vertices (metres, standing on y = 0) placed at pixel
+    ``(x, y)`` and turned ``yaw_deg`` about the vertical as
+    :func:`~photocal.apps.insert.insert_object` places it."""
     from ..apps.insert import ground_point
+    from ..spherical import yaw_matrix  # Mitsuba's rotate about +y, the same turn
 
     p = ground_point(camera, x, y, camera_height)
-    a = math.radians(yaw_deg)
-    turn = np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
-    uv = camera.world_to_pixels(vertices @ turn.T + p - np.array([0.0, camera_height, 0.0]))
-    return np.r_[uv.min(0), uv.max(0)]
+    turn = yaw_matrix(math.radians(yaw_deg))
+    return camera.world_to_pixels(vertices @ turn.T + p - np.array([0.0, camera_height, 0.0]))
 
 
-def _drawn_height(
-    camera: Camera, x: float, y: float, mesh, scale: float, yaw_deg: float, camera_height: float,
-    supersample: int = 4,
-) -> float:  # fmt: skip
-    """Rows (px) where the object covers more than half a pixel, the height of its rendered
-    mask (``_bbox``): the convex hull of its projected vertices, rasterised at ``supersample``
-    times the resolution (within a pixel of the render for the meshes shipped)."""
-    from ..apps.insert import ground_point
+def _box_height(uv: np.ndarray) -> float:
+    """The vertical extent of projected vertices: a triangle's projection lies within its
+    corners', so this is the silhouette's."""
+    return float(uv[:, 1].max() - uv[:, 1].min())
 
-    box_vertices = scale * np.asarray(mesh.convex_hull.vertices)
-    p = ground_point(camera, x, y, camera_height)
-    a = math.radians(yaw_deg)
-    turn = np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
-    uv = camera.world_to_pixels(box_vertices @ turn.T + p - np.array([0.0, camera_height, 0.0]))
+
+def _drawn_height(uv: np.ndarray, supersample: int = 4) -> float:
+    """Rows (px) where an object covers more than half a pixel, the height of its rendered
+    mask (``_bbox``): the convex hull of its projected vertices ``uv``, rasterised at
+    ``supersample`` times the resolution (within a pixel of the render for the meshes
+    shipped)."""
     origin = np.floor(uv.min(0)) - 1
     size = (np.ceil(uv.max(0)) + 1 - origin).astype(int)
     k = supersample
@@ -115,6 +110,19 @@ def _drawn_height(
     cover = canvas.reshape(size[1], k, size[0], k).mean((1, 3))
     rows = np.flatnonzero(cover.max(1) > 0.5)
     return float(rows.max() + 1 - rows.min()) if len(rows) else 0.0
+
+
+def _matching_factor(height, truth: Camera, distorted: Camera, iterations: int) -> float:
+    """The scale ``k`` of an object for which ``height(distorted, k)`` (px) is what
+    ``height(truth, 1)`` is: the silhouette's height is nearly proportional to the object's,
+    so a few proportional corrections settle it."""
+    target, k = height(truth, 1.0), 1.0
+    for _ in range(iterations):
+        got = height(distorted, k)
+        if got <= 0 or target <= 0:
+            break
+        k *= target / got
+    return k
 
 
 def matching_height(
@@ -128,14 +136,12 @@ def matching_height(
 ) -> float:
     """Height (m) of ``mesh`` under ``distorted`` whose silhouette at ``(x, y)`` is as tall in
     the image as that of the mesh, at its own height, under ``truth``."""
-    target = _drawn_height(truth, x, y, mesh, 1.0, yaw_deg, camera_height)
-    k = 1.0
-    for _ in range(3):  # the silhouette's height is nearly proportional to the object's
-        got = _drawn_height(distorted, x, y, mesh, k, yaw_deg, camera_height)
-        if got <= 0 or target <= 0:
-            break
-        k *= target / got
-    return k * float(mesh.extents[1])
+    hull = np.asarray(mesh.convex_hull.vertices)
+
+    def drawn(camera, k):
+        return _drawn_height(_projected(camera, x, y, k * hull, yaw_deg, camera_height))
+
+    return _matching_factor(drawn, truth, distorted, 3) * float(mesh.extents[1])
 
 
 def _matching_scale(
@@ -143,14 +149,11 @@ def _matching_scale(
 ) -> float:
     """The factor on ``vertices`` that makes the object's extent under ``distorted`` what it
     is, unscaled, under ``truth`` (the quick, geometric form of :func:`matching_height`)."""
-    box = _projected_box(truth, x, y, vertices, yaw_deg, camera_height)
-    target, k = box[3] - box[1], 1.0
-    for _ in range(4):
-        box = _projected_box(distorted, x, y, k * vertices, yaw_deg, camera_height)
-        if box[3] - box[1] <= 0 or target <= 0:
-            break
-        k *= target / (box[3] - box[1])
-    return k
+
+    def extent(camera, k):
+        return _box_height(_projected(camera, x, y, k * vertices, yaw_deg, camera_height))
+
+    return _matching_factor(extent, truth, distorted, 4)
 
 
 def _bbox(mask: np.ndarray) -> dict:
@@ -199,8 +202,10 @@ def _make_pair(
     yaws = [float(rng.uniform(0, 360)) for _ in meshes]
     min_px = cfg.min_sentinel_object_px if sentinel else cfg.min_object_px
 
-    def fits(box: np.ndarray) -> None:
-        """The whole silhouette in the picture, a margin left, and tall enough to judge."""
+    def fits(uv: np.ndarray) -> None:
+        """The whole silhouette (projected vertices ``uv``) in the picture, a margin left, and
+        tall enough to judge."""
+        box = np.r_[uv.min(0), uv.max(0)]
         if not (0.03 * h < box[1] and 0.02 * w < box[0] and box[2] < 0.98 * w and box[3] < h):
             raise ValueError("object leaves the image")
         if box[3] - box[1] < 1.05 * min_px:
@@ -221,11 +226,11 @@ def _make_pair(
                         if np.hypot(p[0], p[2]) > 40:
                             raise ValueError("too far")
                     hull = scale * hulls[k]
-                    fits(_projected_box(cam_t, x, y, hull, yaw, cfg.camera_height))
+                    fits(_projected(cam_t, x, y, hull, yaw, cfg.camera_height))
                     matched = hull * _matching_scale(
                         cam_t, cam_d, x, y, hull, yaw, cfg.camera_height
                     )
-                    fits(_projected_box(cam_d, x, y, matched, yaw, cfg.camera_height))
+                    fits(_projected(cam_d, x, y, matched, yaw, cfg.camera_height))
                 except ValueError:
                     continue
                 if all(abs(x - sx) > 0.2 * w for sx, _, _ in spots):
