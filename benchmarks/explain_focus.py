@@ -2,6 +2,7 @@
 
     python benchmarks/explain_focus.py --folder testset/ [--per-scene 10] [--samples 25] \
         [--gallery docs/gallery/]
+    python benchmarks/explain_focus.py --rendered 24 --panoramas panoramas/ [--crops-per-scene 6]
 
 For crops of a labelled folder (``--per-scene`` of each scene), the smoothed guided
 backpropagation map of each head (``photocal.eval.explain``) against the line segments LSD finds
@@ -10,6 +11,11 @@ share of pixels there (their ratio: 1 = no preference for lines), by head and by
 time of one ``focus_map`` on a 640-px photo with 25 samples. ``--gallery`` also writes the
 roll head's map over the two crops with the most segments and the two with the fewest
 (``focus_lines_N.jpg``, ``focus_few_N.jpg``).
+
+``--rendered N`` instead renders N new outdoor scenes of the second scene generator (seeds no
+training set uses) with their sky masks — the renderer's own record of which rays hit nothing —
+and cuts Table 1 crops from them: the share of each head's mass within 3 px of the sky/ground
+boundary against the share of pixels there, for crops with and without line segments.
 """
 
 from __future__ import annotations
@@ -38,15 +44,99 @@ def near_segments(image: np.ndarray, px: int = 3) -> np.ndarray:
     return cv2.dilate(mask, np.ones((2 * px + 1, 2 * px + 1), np.uint8)) > 0
 
 
+def near_boundary(sky: np.ndarray, px: int = 3) -> np.ndarray:
+    """Pixels within ``px`` of the boundary between sky (True) and the rest."""
+    kernel = np.ones((2 * px + 1, 2 * px + 1), np.uint8)
+    sky = sky.astype(np.uint8)
+    return (cv2.dilate(sky, kernel) > 0) & (cv2.dilate(1 - sky, kernel) > 0)
+
+
+def share(focus: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
+    """(share of the map's mass in ``mask``, share of the pixels there)."""
+    return float(focus[mask].sum() / focus.sum()), float(mask.mean())
+
+
+def rendered_scenes(calib, net, args) -> None:
+    from photocal.camera import Camera
+    from photocal.data.augment import tonemap
+    from photocal.data.render import (
+        GENERATORS,
+        render_panorama,
+        render_sky_mask,
+        training_skies,
+    )
+    from photocal.data.sampling import sample_cameras
+    from photocal.panorama import Panorama, crop_from_panorama
+
+    skies = training_skies(args.panoramas)
+    rng = np.random.default_rng(7)
+    rows = defaultdict(list)  # (lines or not, head) -> [(mass share, pixel share)]
+    scenes = crops = 0
+    seed = 7_000_000  # training sets render seeds below 100000 * their --seed
+    while scenes < args.rendered:
+        seed += 1
+        scene, eye, kind, _ = GENERATORS[2](seed, skies)
+        if kind in ("room", "corridor", "hall"):
+            continue  # no sky
+        pano = Panorama(render_panorama(scene, eye, 1024, 16, seed=seed), hdr=True)
+        sky = Panorama(render_sky_mask(scene, eye, 1024)[..., None])
+        scenes += 1
+        cams = sample_cameras(200, rng)
+        made = 0
+        for vfov, pitch, roll, aspect in zip(cams["vfov"], cams["pitch"], cams["roll"],
+                                             cams["aspect"]):  # fmt: skip
+            if made == args.crops_per_scene:
+                break
+            if not (np.radians(25) < vfov < np.radians(85)) or abs(roll) > np.radians(45):
+                continue
+            cam = Camera.from_vfov(int(round(360 * aspect)), 360, vfov, pitch, roll)
+            yaw = float(rng.uniform(-np.pi, np.pi))
+            mask = crop_from_panorama(sky, cam, yaw)[..., 0] > 0.5
+            if not 0.05 < mask.mean() < 0.95:
+                continue  # no boundary to look at
+            img = tonemap(crop_from_panorama(pano, cam, yaw), rng)
+            boundary = near_boundary(mask)
+            lines = near_segments(img).mean() >= 0.02
+            for param in HEAD_OF:
+                f = focus_map(calib, img, param, samples=args.samples, net=net)
+                rows[lines, param].append(share(f, boundary))
+            made += 1
+        crops += made
+    print(f"{scenes} rendered outdoor scenes, {crops} crops with sky and ground")
+    print("| crops | head | n | focus mass near the skyline | pixels near it | ratio |")
+    print("|---|---|---|---|---|---|")
+    for param in HEAD_OF:
+        for name, pick in (
+            ("with lines", (True,)),
+            ("few lines", (False,)),
+            ("all", (True, False)),
+        ):
+            pairs = [p for k in pick for p in rows[k, param]]
+            if pairs:
+                mass, pixels = np.mean(pairs, 0)
+                print(f"| {name} | {param} | {len(pairs)} | {mass:.3f} | {pixels:.3f} | "
+                      f"{mass / pixels:.2f} |")  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--folder", type=Path, required=True)
+    ap.add_argument("--folder", type=Path)
     ap.add_argument("--per-scene", type=int, default=10)
     ap.add_argument("--samples", type=int, default=25)
     ap.add_argument("--gallery", type=Path)
+    ap.add_argument("--rendered", type=int, help="outdoor scenes to render (needs --panoramas)")
+    ap.add_argument("--panoramas", type=Path, help="the panoramas that light rendered scenes")
+    ap.add_argument("--crops-per-scene", type=int, default=6)
     args = ap.parse_args()
+    if (args.folder is None) == (args.rendered is None):
+        ap.error("give --folder or --rendered")
+    if args.rendered and args.panoramas is None:
+        ap.error("--rendered needs --panoramas")
     calib = Calibrator.load()
     net = guided(calib.model)
+    if args.rendered:
+        rendered_scenes(calib, net, args)
+        return
     by_scene = defaultdict(list)
     for lab in load_labels(args.folder):
         if len(by_scene[lab.get("scene", "")]) < args.per_scene:
@@ -61,7 +151,7 @@ def main() -> None:
                 continue
             for param in HEAD_OF:
                 f = focus_map(calib, img, param, samples=args.samples, net=net)
-                rows[scene, param].append((f[near].sum() / f.sum(), near.mean()))
+                rows[scene, param].append(share(f, near))
                 if param == "roll":
                     seen.append((near.mean(), lab["file"], f))
     print("| scene | head | crops | focus mass near segments | pixels near segments | ratio |")
@@ -82,10 +172,10 @@ def main() -> None:
         args.gallery.mkdir(parents=True, exist_ok=True)
         seen.sort(key=lambda t: t[0])
         for name, picks in (("few", seen[:2]), ("lines", seen[-2:][::-1])):
-            for i, (share, file, f) in enumerate(picks, 1):
+            for i, (pixels, file, f) in enumerate(picks, 1):
                 img = read_rgb(args.folder / file)
                 write_image(args.gallery / f"focus_{name}_{i}.jpg", focus_overlay(img, f))
-                print(f"focus_{name}_{i}.jpg: {file}, {100 * share:.1f} % of pixels near segments")
+                print(f"focus_{name}_{i}.jpg: {file}, {100 * pixels:.1f} % of pixels near segments")
     photo = read_rgb(example_photo_path())
     photo = cv2.resize(photo, (640, 480), interpolation=cv2.INTER_AREA)
     t0 = time.perf_counter()

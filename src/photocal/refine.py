@@ -446,17 +446,19 @@ def refine_camera(
     fix_roll: bool = False,
     fix_pitch: bool = False,
     seed: int = 0,
+    work_side: int = WORK_SIDE,
 ) -> Refinement:
     """Fuse the network's ``belief`` with the lines of an RGB uint8 ``image``.
 
     ``roll``, ``pitch``, ``vfov`` (radians) are the network's answer, returned unchanged when no
     model of the lines beats it; ``fix_*`` hold a parameter at its given value (EXIF, the user,
-    an IMU's gravity), so the lines improve only the rest.
+    an IMU's gravity), so the lines improve only the rest. Segments are detected with the
+    photo's long side at ``work_side`` pixels.
     """
     # Lines are found at one working resolution, so the answer does not depend on the size of
     # the file (a small photo is upsampled, a large one area-averaged).
     h0, w0 = image.shape[:2]
-    k = WORK_SIDE / max(h0, w0)
+    k = work_side / max(h0, w0)
     if k != 1.0:
         image = cv2.resize(
             image,
@@ -466,7 +468,7 @@ def refine_camera(
     h, w = image.shape[:2]
     s = max(w, h) / 2.0
     h_norm = h / s
-    seg_px, _ = detect_segments(image, max_side=WORK_SIDE, max_segments=MAX_SEGMENTS)
+    seg_px, _ = detect_segments(image, max_side=work_side, max_segments=MAX_SEGMENTS)
     n = len(seg_px)
     network_evidence = LINE_WEIGHT * n * _LOG_UNIFORM
 

@@ -7,6 +7,7 @@ right) and its environment maps are resampled from photocal's panorama conventio
 
 from __future__ import annotations
 
+import math
 import os
 
 import cv2
@@ -15,7 +16,7 @@ import numpy as np
 from .extras import require
 from .spherical import equirect_pixel, lonlat, yaw_matrix
 
-__all__ = ["mitsuba", "render", "to_mitsuba_envmap"]
+__all__ = ["mitsuba", "perspective_sensor", "render", "to_mitsuba_envmap"]
 
 
 def mitsuba(feature: str):
@@ -72,6 +73,30 @@ def render(mi, scene: dict, seed: int, all_channels: bool = False) -> np.ndarray
     if all_channels or img.shape[2] < 3:
         return img[:, ::-1]
     return img[:, ::-1, :3]
+
+
+def perspective_sensor(mi, camera, camera_height: float, spp: int, box: bool = True) -> dict:
+    """A Mitsuba sensor for a photocal :class:`~photocal.camera.Camera` standing
+    ``camera_height`` above the world's origin (y up); its image is photocal's once
+    :func:`render` has mirrored it."""
+    t = mi.ScalarTransform4f
+    c = np.array([0.0, camera_height, 0.0])
+    fwd = camera.R.T @ np.array([0.0, 0.0, 1.0])
+    up = camera.R.T @ np.array([0.0, 1.0, 0.0])
+    return {
+        "type": "perspective",
+        "fov_axis": "y",
+        "fov": math.degrees(camera.vfov),
+        "to_world": t().look_at(origin=c.tolist(), target=(c + fwd).tolist(), up=up.tolist()),
+        "film": {
+            "type": "hdrfilm",
+            "width": camera.width,
+            "height": camera.height,
+            "rfilter": {"type": "box" if box else "gaussian"},
+            "pixel_format": "rgb",
+        },
+        "sampler": {"type": "independent", "sample_count": spp},
+    }
 
 
 def denoiser():

@@ -42,9 +42,8 @@ def test_envmap_resampling_matches_photocal_crops():
     """Mitsuba sees the panorama exactly as photocal's own crops do (orientation and mirror)."""
     from pathlib import Path
 
-    from photocal.apps.insert import _sensor
     from photocal.panorama import crop_from_panorama, load_panorama
-    from photocal.rendering import default_variant, mitsuba, render
+    from photocal.rendering import default_variant, mitsuba, perspective_sensor, render
 
     pano = load_panorama(Path(__file__).parents[1] / "fixtures" / "courtyard.exr")
     cam = Camera.from_vfov(96, 72, math.radians(60), math.radians(10), math.radians(-8))
@@ -54,7 +53,7 @@ def test_envmap_resampling_matches_photocal_crops():
     scene = {
         "type": "scene",
         "integrator": {"type": "path"},
-        "sensor": _sensor(mi, cam, 1.6, 16),
+        "sensor": perspective_sensor(mi, cam, 1.6, 16),
         "env": {"type": "envmap", "bitmap": mi.Bitmap(to_mitsuba_envmap(pano.image, yaw))},
     }
     img = render(mi, scene, 0)

@@ -7,7 +7,12 @@ import pytest
 
 pytest.importorskip("mitsuba")
 
-from photocal.data.render import KINDS, render_panorama, render_scenes  # noqa: E402
+from photocal.data.render import (  # noqa: E402
+    KINDS,
+    render_panorama,
+    render_scenes,
+    render_sky_mask,
+)
 
 SPLIT = {"val_scenes": 1, "test_scenes": 1}
 
@@ -34,6 +39,34 @@ def test_cube_faces_stitch_back_into_the_environment():
 
     assert err(out) < 0.06
     assert err(out[:, ::-1]) > 3 * err(out) and err(out[::-1]) > 3 * err(out)
+
+
+def test_the_sky_mask_is_where_rays_hit_nothing():
+    """A ground plane 1.6 m below the eye and one box: sky above the horizon, ground below it,
+    and the box's solid angle taken out of the sky."""
+    from photocal.rendering import mitsuba
+
+    mi = mitsuba("test")
+    box = {
+        "type": "cube",  # 2 m wide and deep, 3 m tall, 10 m ahead (+z)
+        "to_world": mi.ScalarTransform4f().translate([0.0, 1.5, 10.0]).scale([1.0, 1.5, 1.0]),
+    }
+    plane = {
+        "type": "rectangle",
+        "to_world": mi.ScalarTransform4f().rotate([1, 0, 0], -90).scale(1e4),
+    }
+    scene = {"type": "scene", "ground": plane, "box": box}
+    sky = render_sky_mask(scene, (0.0, 1.6, 0.0), width=256)
+    assert sky.shape == (128, 256) and 0.0 <= sky.min() and sky.max() <= 1.0
+    rows = np.arange(128) + 0.5
+    lat = 90.0 - rows * 180.0 / 128
+    assert sky[lat > 1.0].mean() > 0.97 and sky[lat < -1.0].max() == 0.0
+    # the box straight ahead (+z is the panorama's centre column; its near face 1 m wide each
+    # side at 9 m: 6.3 deg, 4.5 px) up to 1.4 m above the eye (8.8 deg)
+    top = math.degrees(math.atan2(1.4, 9.0))
+    centre, ahead = sky[:, 125:131], lat[:, None] < top - 1.5
+    assert centre[np.broadcast_to(ahead, centre.shape)].max() == 0.0
+    assert sky[(lat > 1.0) & (lat < top - 1.5), :64].mean() > 0.97  # none of it behind
 
 
 def test_render_scenes_is_resumable_and_train_only(pano_folder, tmp_path):

@@ -28,7 +28,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..colour import display_decode, display_encode
-from ..rendering import denoiser, mitsuba, render, to_mitsuba_envmap
+from ..rendering import denoiser, mitsuba, perspective_sensor, render, to_mitsuba_envmap
 from ..spherical import direction, equirect_grid
 from .lighting import upward_irradiance
 
@@ -108,27 +108,6 @@ class InsertResult:
     seconds: float
 
 
-def _sensor(mi, camera: Camera, camera_height: float, spp: int, box: bool = True) -> dict:
-    t = mi.ScalarTransform4f
-    c = np.array([0.0, camera_height, 0.0])
-    fwd = camera.R.T @ np.array([0.0, 0.0, 1.0])
-    up = camera.R.T @ np.array([0.0, 1.0, 0.0])
-    return {
-        "type": "perspective",
-        "fov_axis": "y",
-        "fov": math.degrees(camera.vfov),
-        "to_world": t().look_at(origin=c.tolist(), target=(c + fwd).tolist(), up=up.tolist()),
-        "film": {
-            "type": "hdrfilm",
-            "width": camera.width,
-            "height": camera.height,
-            "rfilter": {"type": "box" if box else "gaussian"},
-            "pixel_format": "rgb",
-        },
-        "sampler": {"type": "independent", "sample_count": spp},
-    }
-
-
 def _object_dict(mi, mesh, ply: Path, p: np.ndarray, yaw_deg: float, albedo, roughness) -> dict:
     tr = mi.ScalarTransform4f
     # Smooth normals, split at creases: normals averaged across a sharp edge (a cone's rim)
@@ -156,7 +135,7 @@ def _crop_sensor(mi, camera: Camera, camera_height: float, spp: int, box) -> dic
     Mitsuba keeps out of its kernels: a few sizes, compiled once."""
     x0, x1, y0, y1 = box
     cw, ch = (max(32, 1 << int(math.ceil(math.log2(n)))) for n in (x1 - x0, y1 - y0))
-    sensor = _sensor(mi, camera, camera_height, spp)
+    sensor = perspective_sensor(mi, camera, camera_height, spp)
     # The film's centre against the principal point, in film sizes (Mitsuba's film is mirrored
     # in x relative to photocal's image, see rendering.render).
     dx = camera.width / 2 - x0 - cw / 2
@@ -177,7 +156,7 @@ def _in_box(image: np.ndarray, box) -> np.ndarray:
 
 def _mask(mi, obj: dict, camera: Camera, camera_height: float, spp: int, seed: int, box=None):
     """The object's antialiased coverage, the whole image or (``box``) only inside a box."""
-    sensor = _sensor(mi, camera, camera_height, spp)
+    sensor = perspective_sensor(mi, camera, camera_height, spp)
     if box is not None:
         sensor = _crop_sensor(mi, camera, camera_height, spp, box)
     scene = {
@@ -319,7 +298,7 @@ def insert_object(
         base = {
             "type": "scene",
             "integrator": {"type": "path", "max_depth": 6},
-            "sensor": _sensor(mi, camera, camera_height, spp),
+            "sensor": perspective_sensor(mi, camera, camera_height, spp),
             "env": emitter,
             "ground": plane,
         }
@@ -349,7 +328,7 @@ def insert_object(
         # First the whole image at a few samples (where the shadow falls; the ground's
         # brightness for the exposure), then the shadow's box at the full count.
         bar.set_postfix_str("shadow")
-        quick = {**base, "sensor": _sensor(mi, camera, camera_height, 4)}
+        quick = {**base, "sensor": perspective_sensor(mi, camera, camera_height, 4)}
         plane_only = render(mi, quick, seed)
         where = _shadow_ratio(render(mi, {**quick, "object": black}, seed), plane_only) < 0.985
         shade = _box_of(where.any(-1) | (mask > 0), 16)

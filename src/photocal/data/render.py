@@ -36,6 +36,8 @@ from ..spherical import cube_to_equirect
 
 __all__ = [
     "render_panorama",
+    "render_sky_mask",
+    "training_skies",
     "random_scene",
     "random_scene_with_terrain",
     "render_scenes",
@@ -91,6 +93,33 @@ def render_panorama(
         }
         faces.append(render(mi, {**scene, "sensor": sensor}, seed))
     return faces_to_equirect(faces, width)
+
+
+def render_sky_mask(scene: dict, eye: tuple[float, float, float], width: int = 1024) -> np.ndarray:
+    """Where ``scene`` seen from ``eye`` shows its sky: an equirectangular float32 ``(H, W)``
+    share of each pixel's rays that hit nothing (the renderer's ground truth; 1 = sky)."""
+    depth_only = {**scene, "integrator": {"type": "aov", "aovs": "dd.y:depth"}}
+    # one ray a pixel at twice the size, area-averaged: a sky share at the skyline's pixels
+    hit = render_panorama(depth_only, eye, 2 * width, spp=1)[..., 0] > 0
+    sky = (~hit).astype(np.float32)
+    return cv2.resize(sky, (width, width // 2), interpolation=cv2.INTER_AREA)
+
+
+def training_skies(
+    panoramas: str | Path, val_scenes: int = 4, test_scenes: int = 4, split_seed: int = 0
+) -> list[Path]:
+    """The panoramas of ``panoramas`` that light rendered scenes: its training split, as
+    ``photocal data build`` with the same ``val_scenes``, ``test_scenes`` and seed assigns it."""
+    from .build import assign_splits
+    from .sources import read_manifest
+
+    panoramas = Path(panoramas)
+    real = read_manifest(panoramas)
+    split = assign_splits(real, val_scenes, test_scenes, split_seed)
+    skies = sorted({panoramas / r["file"] for r in real if split[r["scene"]] == "train"})
+    if not skies:
+        raise ValueError(f"{panoramas}: no training panoramas to light the scenes with")
+    return skies
 
 
 # --------------------------------------------------------------------------- textures
@@ -758,15 +787,9 @@ def render_scenes(
     from tqdm import tqdm
 
     from ..imageio import write_image
-    from .build import assign_splits
-    from .sources import read_manifest
 
-    out, panoramas = Path(out), Path(panoramas)
-    real = read_manifest(panoramas)
-    split = assign_splits(real, val_scenes, test_scenes, split_seed)
-    skies = sorted({panoramas / r["file"] for r in real if split[r["scene"]] == "train"})
-    if not skies:
-        raise ValueError(f"{panoramas}: no training panoramas to light the scenes with")
+    out = Path(out)
+    skies = training_skies(panoramas, val_scenes, test_scenes, split_seed)
     out.mkdir(parents=True, exist_ok=True)
     manifest = out / "manifest.json"
     records = json.loads(manifest.read_text())["panoramas"] if manifest.exists() else []
