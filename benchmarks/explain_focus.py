@@ -3,6 +3,7 @@
     python benchmarks/explain_focus.py --folder testset/ [--per-scene 10] [--samples 25] \
         [--gallery docs/gallery/]
     python benchmarks/explain_focus.py --rendered 24 --panoramas panoramas/ [--crops-per-scene 6]
+    python benchmarks/explain_focus.py --drawings
 
 For crops of a labelled folder (``--per-scene`` of each scene), the smoothed guided
 backpropagation map of each head (``photocal.eval.explain``) against the line segments LSD finds
@@ -15,7 +16,11 @@ roll head's map over the two crops with the most segments and the two with the f
 ``--rendered N`` instead renders N new outdoor scenes of the second scene generator (seeds no
 training set uses) with their sky masks — the renderer's own record of which rays hit nothing —
 and cuts Table 1 crops from them: the share of each head's mass within 3 px of the sky/ground
-boundary against the share of pixels there, for crops with and without line segments.
+boundary against the share of pixels there, and the same near segments, for the crops with
+more and with fewer segments than the median.
+
+``--drawings``: the roll head on line drawings of a Manhattan world (the tests' helper), 20, 8
+and 4 lines, 4 drawings each: the same ratio for lines where nothing else is in the image.
 """
 
 from __future__ import annotations
@@ -70,8 +75,8 @@ def rendered_scenes(calib, net, args) -> None:
 
     skies = training_skies(args.panoramas)
     rng = np.random.default_rng(7)
-    rows = defaultdict(list)  # (lines or not, head) -> [(mass share, pixel share)]
-    scenes = crops = 0
+    found = []  # per crop: (share of pixels near segments, {head: (skyline, segments)})
+    scenes = 0
     seed = 7_000_000  # training sets render seeds below 100000 * their --seed
     while scenes < args.rendered:
         seed += 1
@@ -95,27 +100,51 @@ def rendered_scenes(calib, net, args) -> None:
             if not 0.05 < mask.mean() < 0.95:
                 continue  # no boundary to look at
             img = tonemap(crop_from_panorama(pano, cam, yaw), rng)
-            boundary = near_boundary(mask)
-            lines = near_segments(img).mean() >= 0.02
-            for param in HEAD_OF:
-                f = focus_map(calib, img, param, samples=args.samples, net=net)
-                rows[lines, param].append(share(f, boundary))
+            boundary, near = near_boundary(mask), near_segments(img)
+            maps = {p: focus_map(calib, img, p, samples=args.samples, net=net) for p in HEAD_OF}
+            found.append(
+                (near.mean(), {p: (share(f, boundary), share(f, near)) for p, f in maps.items()})
+            )
             made += 1
-        crops += made
-    print(f"{scenes} rendered outdoor scenes, {crops} crops with sky and ground")
-    print("| crops | head | n | focus mass near the skyline | pixels near it | ratio |")
-    print("|---|---|---|---|---|---|")
+    split = float(np.median([n for n, _ in found]))
+    print(f"{scenes} rendered outdoor scenes, {len(found)} crops with sky and ground; "
+          f"median share of pixels within 3 px of a segment {100 * split:.1f} %")  # fmt: skip
+    print("| crops | head | n | mass near the skyline | pixels there | ratio | "
+          "mass near segments | pixels there | ratio |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|")
     for param in HEAD_OF:
         for name, pick in (
-            ("with lines", (True,)),
-            ("few lines", (False,)),
-            ("all", (True, False)),
+            ("more segments", lambda n: n >= split),
+            ("fewer segments", lambda n: n < split),
+            ("all", lambda n: True),
         ):
-            pairs = [p for k in pick for p in rows[k, param]]
-            if pairs:
-                mass, pixels = np.mean(pairs, 0)
-                print(f"| {name} | {param} | {len(pairs)} | {mass:.3f} | {pixels:.3f} | "
-                      f"{mass / pixels:.2f} |")  # fmt: skip
+            got = np.array([h[param] for n, h in found if pick(n)])  # (crops, 2, 2)
+            if len(got):
+                (sm, sp), (lm, lp) = got.mean(0)
+                print(f"| {name} | {param} | {len(got)} | {sm:.3f} | {sp:.3f} | {sm / sp:.2f} | "
+                      f"{lm:.3f} | {lp:.3f} | {lm / lp:.2f} |")  # fmt: skip
+
+
+def line_drawings(calib, net, args) -> None:
+    import math
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parents[1] / "tests"))
+    from manhattan import manhattan_image
+
+    from photocal.camera import Camera
+
+    cam = Camera.from_vfov(480, 360, math.radians(55), math.radians(5), math.radians(8))
+    print("| lines drawn | focus mass near them | pixels near them | ratio |")
+    print("|---|---|---|---|")
+    for n in (20, 8, 4):
+        got = []
+        for seed in range(4):
+            img = manhattan_image(cam, seed=seed, n=n)
+            near = cv2.dilate((img.min(-1) < 150).astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+            got.append(share(focus_map(calib, img, "roll", samples=args.samples, net=net), near))
+        mass, pixels = np.mean(got, 0)
+        print(f"| {n} | {mass:.3f} | {pixels:.3f} | {mass / pixels:.2f} |")
 
 
 def main() -> None:
@@ -127,15 +156,19 @@ def main() -> None:
     ap.add_argument("--rendered", type=int, help="outdoor scenes to render (needs --panoramas)")
     ap.add_argument("--panoramas", type=Path, help="the panoramas that light rendered scenes")
     ap.add_argument("--crops-per-scene", type=int, default=6)
+    ap.add_argument("--drawings", action="store_true", help="line drawings instead")
     args = ap.parse_args()
-    if (args.folder is None) == (args.rendered is None):
-        ap.error("give --folder or --rendered")
+    if sum(x is not None for x in (args.folder, args.rendered)) + args.drawings != 1:
+        ap.error("give one of --folder, --rendered, --drawings")
     if args.rendered and args.panoramas is None:
         ap.error("--rendered needs --panoramas")
     calib = Calibrator.load()
     net = guided(calib.model)
     if args.rendered:
         rendered_scenes(calib, net, args)
+        return
+    if args.drawings:
+        line_drawings(calib, net, args)
         return
     by_scene = defaultdict(list)
     for lab in load_labels(args.folder):
