@@ -10,9 +10,9 @@ training split) are path traced straight through a Table 1 camera at ``--side`` 
 side — sharp edges at any size — tone-mapped like training crops and written as JPEGs with their
 labels (``--render`` is a labelled folder; a rerun renders only what is missing). Then, for
 every photo decoded at full size, the network once and the fusion with its segments found at
-each long side of ``--caps``: median absolute errors (roll / pitch / vFoV, degrees), the share
-of photos the lines decide, and the fusion's median time (resizing and detection included, one
-thread).
+each long side of ``--caps``, against the network alone: median absolute errors (roll / pitch /
+vFoV, degrees), the share of photos the lines decide, and the fusion's median time (resizing and
+detection included, one thread).
 """
 
 from __future__ import annotations
@@ -101,12 +101,16 @@ def main() -> None:
     errors = {c: [] for c in caps}
     times = {c: [] for c in caps}
     lines = {c: 0 for c in caps}
+    network = []
     for lab in tqdm(load_labels(args.render), desc="calibrating", unit="photo"):
         img = read_rgb(args.render / lab["file"])
         truth = [lab[f"{k}_deg"] for k in ("roll", "pitch", "vfov")]
         net = calib.calibrate(img, refine=False)
         if net.pitch is None:
             continue
+        network.append(
+            [abs(math.degrees(v) - t) for v, t in zip((net.roll, net.pitch, net.vfov), truth)]
+        )
         belief = Belief.from_distributions(net.distributions, calib.bins)
         for c in caps:
             t0 = time.perf_counter()
@@ -116,11 +120,13 @@ def main() -> None:
                 [abs(math.degrees(v) - t) for v, t in zip((r.roll, r.pitch, r.vfov), truth)]
             )
             lines[c] += r.model != "network"
-    rows = {}
+    med = np.median(network, 0)
+    rows = {"network": {"n": len(network), "median_deg": med.tolist()}}
     print(
         "| lines found at (long side) | photos | roll / pitch / vFoV | lines decide | fusion ms |"
     )
     print("|---|---|---|---|---|")
+    print(f"| (network alone) | {len(network)} | {med[0]:.2f} / {med[1]:.2f} / {med[2]:.2f} | | |")
     for c in caps:
         med = np.median(errors[c], 0)
         rows[c] = {
