@@ -87,6 +87,28 @@ def test_a_two_peaked_belief_lets_the_lines_choose_the_peak():
     assert blank.model == "network" and math.degrees(blank.vfov) == pytest.approx(55)
 
 
+def test_the_belief_is_a_smooth_density_that_keeps_its_mass():
+    """The fusion's Laplace evidence reads the prior's curvature: it must not jump between bin
+    centres (a log-density linear between them has zero curvature there and a kink at each,
+    and rounding-level changes of the network's output then moved the fused camera)."""
+    bins, p_vfov = _two_peaked_vfov((40, 70))
+    vfov = Belief.from_distributions(
+        {"psi": np.ones(len(bins["psi"].centers)), "rho": np.ones(len(bins["rho"].centers)),
+         "vfov": p_vfov},
+        bins,
+    ).vfov  # fmt: skip
+    step = float(np.median(np.diff(bins["vfov"].centers)))
+    x = rad(40) + np.arange(-3 * step, 3 * step, step / 20)  # six bins over one peak
+    f = np.array([vfov(v) for v in x])
+    curvature = (f[2:] - 2 * f[1:-1] + f[:-2]) / (step / 20) ** 2
+    assert np.abs(curvature).max() > 0  # a peak: curved
+    assert np.abs(np.diff(curvature)).max() < 0.05 * np.abs(curvature).max()
+    lo, hi = bins["vfov"].range
+    grid = np.linspace(lo - 0.05, hi + 0.05, 20001)
+    mass = np.exp([vfov(v) for v in grid]).sum() * (grid[1] - grid[0])
+    assert mass == pytest.approx(1.0, abs=0.02)
+
+
 def test_a_sharp_belief_holds_the_lines_and_a_flat_one_lets_them_decide():
     cam = Camera.from_vfov(640, 480, *rad([60, 5, -2]))
     img = manhattan_image(cam, seed=3, yaw_deg=40, n=30)

@@ -70,6 +70,7 @@ NOISE_PX = 1.0  # endpoint noise, pixels of the working image: sigma of a short 
 # Segments along one edge or texture are not independent observations: each counts this much.
 LINE_WEIGHT = 1.0
 PRIOR_FLOOR = 0.001  # share of each network distribution spread uniformly over its range
+KERNEL_WIDTH = 1.5  # the belief's smoothing kernel, in bin widths (docs/EXPERIMENTS.md)
 # Prior log-odds of a structure of lines against the network alone, by whether it has a
 # vertical direction. Chance alignments of a few segments on terrain and foliage (ridges,
 # furrows, shadows: nearly horizontal, never vertical) look like horizontal vanishing points,
@@ -90,8 +91,12 @@ def _vfov_of(logf: float, h_norm: float) -> float:
 
 @dataclass(frozen=True)
 class _Density:
-    """A 1-D log-density, linear between grid points; beyond ``[lo, hi]`` a Gaussian fall-off of
-    width ``tail`` (the outermost bins of a head hold everything beyond its range)."""
+    """A smooth 1-D log-density through values at grid points: each point carries its mass
+    as a Gaussian kernel ``KERNEL_WIDTH`` grid spacings wide, so the density's derivatives exist
+    everywhere (the Laplace evidence reads its curvature; a density linear between grid points
+    has a curvature that is zero or a kink, and rounding-level changes of the network's output
+    then moved the fusion's answer). Beyond ``[lo, hi]`` a Gaussian fall-off of width ``tail``
+    on top (the outermost bins of a head hold everything beyond its range)."""
 
     grid: np.ndarray
     logp: np.ndarray
@@ -99,10 +104,24 @@ class _Density:
     hi: float
     step: float  # finite-difference step for its derivatives
     tail: float
+    _log_amp: np.ndarray = field(init=False, repr=False, compare=False)
+    _width: np.ndarray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        spacing = np.gradient(self.grid)
+        width = KERNEL_WIDTH * spacing
+        log_amp = self.logp + np.log(spacing / (width * math.sqrt(2 * math.pi)))
+        object.__setattr__(self, "_width", width)
+        object.__setattr__(self, "_log_amp", log_amp)
 
     def __call__(self, x: float) -> float:
+        i = int(np.searchsorted(self.grid, x))
+        near = slice(max(0, min(i, len(self.grid) - 1) - 10), i + 10)  # kernels within reach
+        z = (x - self.grid[near]) / self._width[near]
+        terms = self._log_amp[near] - 0.5 * z * z
+        top = float(terms.max())
         beyond = max(self.lo - x, x - self.hi, 0.0)
-        return float(np.interp(x, self.grid, self.logp)) - 0.5 * (beyond / self.tail) ** 2
+        return top + math.log(float(np.exp(terms - top).sum())) - 0.5 * (beyond / self.tail) ** 2
 
     def moments(self) -> tuple[float, float]:
         p = np.exp(self.logp - self.logp.max())
