@@ -160,11 +160,11 @@ def main() -> None:
     args = ap.parse_args()
     if sum(x is not None for x in (args.folder, args.rendered)) + args.drawings != 1:
         ap.error("give one of --folder, --rendered, --drawings")
-    if args.rendered and args.panoramas is None:
-        ap.error("--rendered needs --panoramas")
+    if args.rendered is not None and (args.rendered < 1 or args.panoramas is None):
+        ap.error("--rendered needs a number of scenes (at least 1) and --panoramas")
     calib = Calibrator.load()
     net = guided(calib.model)
-    if args.rendered:
+    if args.rendered is not None:
         rendered_scenes(calib, net, args)
         return
     if args.drawings:

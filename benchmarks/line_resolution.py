@@ -12,7 +12,8 @@ labels (``--render`` is a labelled folder; a rerun renders only what is missing)
 every photo decoded at full size, the network once and the fusion with its segments found at
 each long side of ``--caps``, against the network alone: median absolute errors (roll / pitch /
 vFoV, degrees), the share of photos the lines decide, and the fusion's median time (resizing and
-detection included, one thread).
+detection included, one thread). Photos are decoded whole here; ``photocal calibrate`` decodes a
+JPEG at a 480-px draft first, which at 512 px and below gives the same segments' resolution.
 """
 
 from __future__ import annotations
@@ -93,7 +94,12 @@ def main() -> None:
     ap.add_argument("--caps", default="384,512,768,1024,1600")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
-    caps = [int(c) for c in args.caps.split(",")]
+    try:
+        caps = [int(c) for c in args.caps.split(",")]
+    except ValueError:
+        ap.error(f"--caps must be comma-separated whole numbers of pixels, got {args.caps!r}")
+    if min(caps) < 64:
+        ap.error("--caps: each long side must be at least 64 px")
     if args.panoramas is not None:
         render_photos(args.render, args.panoramas, args.n, args.side, args.spp)
     cv2.setNumThreads(1)

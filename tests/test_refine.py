@@ -87,25 +87,31 @@ def test_a_two_peaked_belief_lets_the_lines_choose_the_peak():
     assert blank.model == "network" and math.degrees(blank.vfov) == pytest.approx(55)
 
 
-def test_the_belief_is_a_smooth_density_that_keeps_its_mass():
+@pytest.mark.parametrize("head,at_deg", [("vfov", 40.0), ("psi", 48.0), ("psi", 0.0)])
+def test_the_belief_is_a_smooth_density_that_keeps_its_mass(head, at_deg):
     """The fusion's Laplace evidence reads the prior's curvature: it must not jump between bin
     centres (a log-density linear between them has zero curvature there and a kink at each,
-    and rounding-level changes of the network's output then moved the fused camera)."""
-    bins, p_vfov = _two_peaked_vfov((40, 70))
-    vfov = Belief.from_distributions(
-        {"psi": np.ones(len(bins["psi"].centers)), "rho": np.ones(len(bins["rho"].centers)),
-         "vfov": p_vfov},
-        bins,
-    ).vfov  # fmt: skip
-    step = float(np.median(np.diff(bins["vfov"].centers)))
-    x = rad(40) + np.arange(-3 * step, 3 * step, step / 20)  # six bins over one peak
-    f = np.array([vfov(v) for v in x])
+    and rounding-level changes of the network's output then moved the fused camera), also
+    where the roll bins widen (48 deg)."""
+    bins = default_bins()
+    c = bins[head].centers
+    probs = {k: np.ones(len(bins[k].centers)) for k in ("psi", "rho", "vfov")}
+    probs[head] = np.exp(-0.5 * ((c - rad(at_deg)) / rad(3)) ** 2) + 1e-4
+    belief = Belief.from_distributions(probs, bins)
+    density = belief.vfov if head == "vfov" else belief.roll
+    i = int(np.argmin(np.abs(c - rad(at_deg))))
+    step = float(c[i + 1] - c[i])
+    x = c[i] + np.arange(-3 * step, 3 * step, step / 20)  # six bins about the peak
+    f = np.array([density(v) for v in x])
     curvature = (f[2:] - 2 * f[1:-1] + f[:-2]) / (step / 20) ** 2
     assert np.abs(curvature).max() > 0  # a peak: curved
     assert np.abs(np.diff(curvature)).max() < 0.05 * np.abs(curvature).max()
-    lo, hi = bins["vfov"].range
-    grid = np.linspace(lo - 0.05, hi + 0.05, 20001)
-    mass = np.exp([vfov(v) for v in grid]).sum() * (grid[1] - grid[0])
+    # no step anywhere: at each grid point, against the next representable number above it
+    jumps = [abs(density(g) - density(float(np.nextafter(g, np.inf)))) for g in density.grid]
+    assert max(jumps) < 1e-9
+    lo, hi = bins[head].range
+    grid = np.linspace(lo - 0.05, hi + 0.05, 40001)
+    mass = np.exp([density(v) for v in grid]).sum() * (grid[1] - grid[0])
     assert mass == pytest.approx(1.0, abs=0.02)
 
 

@@ -19,10 +19,10 @@ which geometric model the lines follow:
     no line explains anything better than chance: the network's answer stands.
 
 **Prior.** The network's whole belief (``Belief``): its 256-bin distributions over roll, the
-horizon offset rho and the vertical field of view, as interpolated log-densities with a small
-uniform share (its tails are never exactly zero), carried to (roll, pitch, log focal) with the
-Jacobian of that change of variables. A flat or two-peaked field-of-view belief lets the lines
-decide; a sharp one holds them.
+horizon offset rho and the vertical field of view, as smooth densities (a Gaussian kernel on
+each bin) with a small uniform share (its tails are never exactly zero), carried to (roll,
+pitch, log focal) with the Jacobian of that change of variables. A flat or two-peaked
+field-of-view belief lets the lines decide; a sharp one holds them.
 
 **Likelihood.** Each LSD segment is explained by one of the model's vanishing points or is an
 outlier: a mixture of a Gaussian in the angle between the segment and the ray from its midpoint
@@ -92,11 +92,13 @@ def _vfov_of(logf: float, h_norm: float) -> float:
 @dataclass(frozen=True)
 class _Density:
     """A smooth 1-D log-density through values at grid points: each point carries its mass
-    as a Gaussian kernel ``KERNEL_WIDTH`` grid spacings wide, so the density's derivatives exist
-    everywhere (the Laplace evidence reads its curvature; a density linear between grid points
-    has a curvature that is zero or a kink, and rounding-level changes of the network's output
-    then moved the fusion's answer). Beyond ``[lo, hi]`` a Gaussian fall-off of width ``tail``
-    on top (the outermost bins of a head hold everything beyond its range)."""
+    (its value times its ``cell``, the width it stands for) as a Gaussian kernel
+    ``KERNEL_WIDTH`` cells wide, mirrored at ``lo`` and ``hi`` so no mass leaks out of the range;
+    the density's derivatives exist everywhere (the Laplace evidence reads its curvature; a
+    density linear between grid points has a curvature that is zero or a kink, and
+    rounding-level changes of the network's output then moved the fusion's answer). Beyond
+    ``[lo, hi]`` a Gaussian fall-off of width ``tail`` on top (the outermost bins of a head hold
+    everything beyond its range)."""
 
     grid: np.ndarray
     logp: np.ndarray
@@ -104,21 +106,31 @@ class _Density:
     hi: float
     step: float  # finite-difference step for its derivatives
     tail: float
-    _log_amp: np.ndarray = field(init=False, repr=False, compare=False)
-    _width: np.ndarray = field(init=False, repr=False, compare=False)
+    cell: np.ndarray | None = None  # None: the grid's spacing
+    _kernels: tuple = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
-        spacing = np.gradient(self.grid)
-        width = KERNEL_WIDTH * spacing
-        log_amp = self.logp + np.log(spacing / (width * math.sqrt(2 * math.pi)))
-        object.__setattr__(self, "_width", width)
-        object.__setattr__(self, "_log_amp", log_amp)
+        cell = np.gradient(self.grid) if self.cell is None else np.asarray(self.cell, float)
+        width = KERNEL_WIDTH * cell
+        log_amp = self.logp + np.log(cell / (width * math.sqrt(2 * math.pi)))
+        centre = np.concatenate(
+            [2 * self.lo - self.grid[::-1], self.grid, 2 * self.hi - self.grid[::-1]]
+        )
+        width, log_amp = (np.concatenate([a[::-1], a, a[::-1]]) for a in (width, log_amp))
+        # the kernels within reach of x (8 widths) are a run of them: its bounds, made monotone
+        reach_right = np.maximum.accumulate(centre + 8 * width)
+        reach_left = np.minimum.accumulate((centre - 8 * width)[::-1])[::-1]
+        object.__setattr__(self, "_kernels", (centre, width, log_amp, reach_right, reach_left))
 
     def __call__(self, x: float) -> float:
-        i = int(np.searchsorted(self.grid, x))
-        near = slice(max(0, min(i, len(self.grid) - 1) - 10), i + 10)  # kernels within reach
-        z = (x - self.grid[near]) / self._width[near]
-        terms = self._log_amp[near] - 0.5 * z * z
+        if not math.isfinite(x):
+            return -math.inf
+        centre, width, log_amp, reach_right, reach_left = self._kernels
+        a = int(np.searchsorted(reach_right, x))
+        b = max(int(np.searchsorted(reach_left, x, side="right")), a + 1)
+        a = min(a, len(centre) - 1)
+        z = (x - centre[a:b]) / width[a:b]
+        terms = log_amp[a:b] - 0.5 * z * z
         top = float(terms.max())
         beyond = max(self.lo - x, x - self.hi, 0.0)
         return top + math.log(float(np.exp(terms - top).sum())) - 0.5 * (beyond / self.tail) ** 2
@@ -137,7 +149,7 @@ def _density_from_bins(p: np.ndarray, bins: Bins, floor: float, tail: float) -> 
     width = np.diff(bins.edges)
     lo, hi = bins.range
     dens = (1.0 - floor) * p / width + floor / (hi - lo)
-    return _Density(bins.centers, np.log(dens), lo, hi, float(np.median(width)), tail)
+    return _Density(bins.centers, np.log(dens), lo, hi, float(np.median(width)), tail, width)
 
 
 def _gaussian_density(mean: float, sigma: float) -> _Density:

@@ -43,13 +43,15 @@ def test_cube_faces_stitch_back_into_the_environment():
 
 def test_the_sky_mask_is_where_rays_hit_nothing():
     """A ground plane 1.6 m below the eye and one box: sky above the horizon, ground below it,
-    and the box's solid angle taken out of the sky."""
+    and the box's solid angle taken out of the sky where photocal's panoramas put it (to the
+    right of the centre for +x: a mirrored mask would fail)."""
     from photocal.rendering import mitsuba
+    from photocal.spherical import equirect_pixel, lonlat
 
     mi = mitsuba("test")
     box = {
-        "type": "cube",  # 2 m wide and deep, 3 m tall, 10 m ahead (+z)
-        "to_world": mi.ScalarTransform4f().translate([0.0, 1.5, 10.0]).scale([1.0, 1.5, 1.0]),
+        "type": "cube",  # 2 m wide and deep, 3 m tall, 4 m to the right (+x), 10 m ahead (+z)
+        "to_world": mi.ScalarTransform4f().translate([4.0, 1.5, 10.0]).scale([1.0, 1.5, 1.0]),
     }
     plane = {
         "type": "rectangle",
@@ -58,15 +60,19 @@ def test_the_sky_mask_is_where_rays_hit_nothing():
     scene = {"type": "scene", "ground": plane, "box": box}
     sky = render_sky_mask(scene, (0.0, 1.6, 0.0), width=256)
     assert sky.shape == (128, 256) and 0.0 <= sky.min() and sky.max() <= 1.0
-    rows = np.arange(128) + 0.5
-    lat = 90.0 - rows * 180.0 / 128
+    lat = 90.0 - (np.arange(128) + 0.5) * 180.0 / 128
     assert sky[lat > 1.0].mean() > 0.97 and sky[lat < -1.0].max() == 0.0
-    # the box straight ahead (+z is the panorama's centre column; its near face 1 m wide each
-    # side at 9 m: 6.3 deg, 4.5 px) up to 1.4 m above the eye (8.8 deg)
+    # the box's near face spans about +-5 deg about its centre's azimuth, up to 1.4 m above the
+    # eye at 9 m (8.8 deg)
+    lon, _ = lonlat(np.array([4.0, 0.0, 10.0]))
+    col, _ = equirect_pixel(lon, 0.0, 256, 128)
+    c = int(round(float(col)))
     top = math.degrees(math.atan2(1.4, 9.0))
-    centre, ahead = sky[:, 125:131], lat[:, None] < top - 1.5
-    assert centre[np.broadcast_to(ahead, centre.shape)].max() == 0.0
-    assert sky[(lat > 1.0) & (lat < top - 1.5), :64].mean() > 0.97  # none of it behind
+    below_top = (lat > 1.0) & (lat < top - 1.5)
+    assert sky[below_top, c - 2 : c + 3].max() == 0.0
+    mirrored = 255 - c
+    assert sky[below_top, mirrored - 2 : mirrored + 3].min() > 0.97
+    assert sky[below_top, :64].mean() > 0.97  # none of it behind
 
 
 def test_render_scenes_is_resumable_and_train_only(pano_folder, tmp_path):

@@ -65,10 +65,16 @@ def faces_to_equirect(faces: list[np.ndarray], width: int) -> np.ndarray:
 
 
 def render_panorama(
-    scene: dict, eye: tuple[float, float, float], width: int = 1024, spp: int = 16, seed: int = 0
+    scene: dict,
+    eye: tuple[float, float, float],
+    width: int = 1024,
+    spp: int = 16,
+    seed: int = 0,
+    per_face=None,
 ) -> np.ndarray:
     """Path trace ``scene`` (a Mitsuba scene dict without a sensor) as an equirectangular
-    float32 panorama seen from ``eye``."""
+    float32 panorama seen from ``eye``; ``per_face`` maps each rendered cube face before the
+    faces are resampled (a test on raw values must not see interpolated ones)."""
     from ..rendering import mitsuba, render
 
     mi = mitsuba("rendering training scenes")
@@ -91,7 +97,8 @@ def render_panorama(
             },
             "sampler": {"type": "independent", "sample_count": spp},
         }
-        faces.append(render(mi, {**scene, "sensor": sensor}, seed))
+        face = render(mi, {**scene, "sensor": sensor}, seed)
+        faces.append(face if per_face is None else per_face(face))
     return faces_to_equirect(faces, width)
 
 
@@ -99,10 +106,13 @@ def render_sky_mask(scene: dict, eye: tuple[float, float, float], width: int = 1
     """Where ``scene`` seen from ``eye`` shows its sky: an equirectangular float32 ``(H, W)``
     share of each pixel's rays that hit nothing (the renderer's ground truth; 1 = sky)."""
     depth_only = {**scene, "integrator": {"type": "aov", "aovs": "dd.y:depth"}}
+
+    def missed(face):  # a depth of 0: the ray hit nothing (before any resampling)
+        return (face[..., :1] <= 0).astype(np.float32)
+
     # one ray a pixel at twice the size, area-averaged: a sky share at the skyline's pixels
-    hit = render_panorama(depth_only, eye, 2 * width, spp=1)[..., 0] > 0
-    sky = (~hit).astype(np.float32)
-    return cv2.resize(sky, (width, width // 2), interpolation=cv2.INTER_AREA)
+    sky = render_panorama(depth_only, eye, 2 * width, spp=1, per_face=missed)[..., 0]
+    return cv2.resize(np.clip(sky, 0, 1), (width, width // 2), interpolation=cv2.INTER_AREA)
 
 
 def training_skies(
