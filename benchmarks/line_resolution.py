@@ -31,6 +31,7 @@ from tqdm import tqdm
 from photocal import Calibrator
 from photocal.eval.labels import load_labels
 from photocal.imageio import read_rgb, write_image
+from photocal.metrics import angle_errors
 from photocal.refine import Belief, refine_camera
 
 SEED0 = 8_000_000  # scene seeds: training sets render below 100000 * their --seed
@@ -114,17 +115,13 @@ def main() -> None:
         net = calib.calibrate(img, refine=False)
         if net.pitch is None:
             continue
-        network.append(
-            [abs(math.degrees(v) - t) for v, t in zip((net.roll, net.pitch, net.vfov), truth)]
-        )
+        network.append(angle_errors(np.degrees([net.roll, net.pitch, net.vfov]), truth))
         belief = Belief.from_distributions(net.distributions, calib.bins)
         for c in caps:
             t0 = time.perf_counter()
             r = refine_camera(img, belief, net.roll, net.pitch, net.vfov, work_side=c)
             times[c].append(time.perf_counter() - t0)
-            errors[c].append(
-                [abs(math.degrees(v) - t) for v, t in zip((r.roll, r.pitch, r.vfov), truth)]
-            )
+            errors[c].append(angle_errors(np.degrees([r.roll, r.pitch, r.vfov]), truth))
             lines[c] += r.model != "network"
     med = np.median(network, 0)
     rows = {"network": {"n": len(network), "median_deg": med.tolist()}}
