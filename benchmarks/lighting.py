@@ -1,13 +1,15 @@
-"""Light from the photo against the default sky, on crops of held-out panoramas.
+"""Light from the photo against the default sky, on crops of panoramas the network did not train on.
 
-    python benchmarks/lighting.py --panoramas panoramas/ --labels testset/ [--crops 16]
+    python benchmarks/lighting.py --panoramas panoramas/ --labels testset/ [--crops 24]
 
-Each crop (320x240, a test-split camera, a random yaw) of a held-out panorama gets an object
-inserted three ways: lit by the panorama itself (the truth), by the environment made from the
-crop (``--light photo``) and by the built-in sky (``--light sky``). Against the true-light
-composite, over the pixels any of them changes (object and shadow): the mean absolute error in
-linear light, and the angle between the shadows' directions where both cast one. Prints a
-Markdown table and the medians; ``--gallery DIR`` writes before/after images.
+Each crop (320x240, a split's camera, a random yaw) of a panorama gets an object inserted three
+ways: lit by the panorama itself at the crop's own exposure (the truth: the object as it would
+have been photographed with the scene), by the environment made from the crop (``--light
+photo``) and by the built-in sky (``--light sky``, its exposure matched to the ground). Against
+the true-light composite, over the pixels any of them changes (object and shadow): the mean
+absolute error in linear light, and the angle between the shadows' directions where both cast
+one. Prints a Markdown table and the medians; ``--gallery DIR`` writes before/after images.
+Choices are made with ``--labels valset/`` (validation scenes), reported on the test split.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from photocal.apps.insert import ground_point, insert_object
-from photocal.apps.lighting import environment_from_photo, shadow_direction
+from photocal.apps.lighting import GROUND_ALBEDO, environment_from_photo, shadow_direction
 from photocal.apps.meshes import load_mesh
 from photocal.camera import Camera
 from photocal.colour import display_decode, display_encode
@@ -37,11 +39,14 @@ def _linear(img):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--panoramas", type=Path, required=True)
-    ap.add_argument("--labels", type=Path, required=True, help="the test split's exported crops")
-    ap.add_argument("--crops", type=int, default=16)
+    ap.add_argument(
+        "--labels", type=Path, required=True, help="crops of a split: valset/ or testset/"
+    )
+    ap.add_argument("--crops", type=int, default=24)
     ap.add_argument("--spp", type=int, default=32)
     ap.add_argument("--gallery", type=Path)
     ap.add_argument("--sun-ratio", type=float, default=1.0, help="environment_from_photo's")
+    ap.add_argument("--ground-albedo", type=float, default=GROUND_ALBEDO, help="the same")
     args = ap.parse_args()
     files = {r["scene"]: r["file"] for r in
              json.loads((args.panoramas / "manifest.json").read_text())["panoramas"]}  # fmt: skip
@@ -71,10 +76,11 @@ def main() -> None:
         exposure = 0.18 / max(float(np.median(pano.image)), 1e-6)
         lin = crop_from_panorama(pano, cam, yaw)[..., :3] * exposure
         photo = (np.clip(display_encode(lin), 0, 1) * 255 + 0.5).astype(np.uint8)
-        found = environment_from_photo(photo, cam, sun_ratio=args.sun_ratio)
+        found = environment_from_photo(photo, cam, sun_ratio=args.sun_ratio, ground_at=at,
+                                       ground_albedo=args.ground_albedo)  # fmt: skip
         common = {"spp": args.spp, "seed": k}
         truth = insert_object(photo, cam, at, mesh, envmap=pano.image[..., :3] * exposure,
-                              envmap_yaw=yaw, **common)  # fmt: skip
+                              envmap_yaw=yaw, match_exposure=False, **common)  # fmt: skip
         mine = insert_object(photo, cam, at, mesh, envmap=found.envmap, match_exposure=False,
                              **common)  # fmt: skip
         sky = insert_object(photo, cam, at, mesh, **common)
@@ -101,7 +107,7 @@ def main() -> None:
             strip = np.concatenate([photo, truth.image, mine.image, sky.image], 1)
             write_image(args.gallery / f"lighting_{len(rows)}_{scene}.jpg", strip)
     ratio = [r["mae_photo"] / max(r["mae_sky"], 1e-9) for r in rows]
-    print(f"\n{len(rows)} crops of {len(scenes)} held-out scenes, {args.spp} spp")
+    print(f"\n{len(rows)} crops of {len(scenes)} scenes ({args.labels}), {args.spp} spp")
     med = {n: 100 * np.median([r[f"mae_{n}"] for r in rows]) for n in ("photo", "sky")}
     print(f"median MAE (x100, linear): photo {med['photo']:.2f}, sky {med['sky']:.2f}; "
           f"median photo / sky {np.median(ratio):.2f}; photo better on "

@@ -30,7 +30,7 @@ from ..camera import Camera
 from ..colour import display_decode, display_encode
 from ..rendering import denoiser, mitsuba, perspective_sensor, render, to_mitsuba_envmap
 from ..spherical import direction, equirect_grid
-from .lighting import upward_irradiance
+from .lighting import ground_patch, upward_irradiance
 
 __all__ = [
     "insert_object",
@@ -271,9 +271,7 @@ def insert_object(
     photo = display_decode(image.astype(np.float32) / 255.0)
     size = float(np.max(mesh.extents))
     # Ground colour for the light the plane bounces onto the object: the photo around the point.
-    r = max(2, int(0.02 * h))
-    xi, yi = int(np.clip(at[0], 0, w - 1)), int(np.clip(at[1], 0, h - 1))
-    patch = photo[max(0, yi - r) : yi + r + 1, max(0, xi - r) : xi + r + 1].reshape(-1, 3)
+    patch = ground_patch(photo, at)
     if envmap is not None and not match_exposure:
         # The environment shares the photo's exposure (it was made from it): the ground's
         # albedo is its radiance over the light falling on it, pi L / E.

@@ -11,6 +11,14 @@ bright it really is, so a small disc is added there whose light on a horizontal 
 the right way. A light the photo cannot see (behind the camera, outside the frame) cannot be
 found: the object is then lit by the reprojected photo and the bands alone, softly.
 
+What the photo shows of the ground where the object stands sets how much light there is: its
+pixel is its albedo times the light falling on it over pi, the albedo taken as
+``GROUND_ALBEDO``. The reprojected photo alone misjudges that light — its highlights are
+clipped, a lamp or the sun is brighter than any pixel can say, what lights the object's visible
+side is behind the camera — so the whole environment, with its light in view, is scaled to
+give the ground its pixel. A ground far paler or darker than that (snow, fresh asphalt) gives
+an object too bright or too dark.
+
 The environment is in photocal's panorama convention with the camera facing longitude 0 (pass
 ``envmap_yaw=0`` to :func:`photocal.apps.insert.insert_object`).
 """
@@ -27,13 +35,23 @@ from ..camera import Camera
 from ..colour import display_decode
 from ..spherical import direction, equirect_grid, lonlat
 
-__all__ = ["PhotoLight", "environment_from_photo", "shadow_direction", "upward_irradiance"]
+__all__ = [
+    "PhotoLight",
+    "environment_from_photo",
+    "ground_patch",
+    "shadow_direction",
+    "upward_irradiance",
+]
 
 CLIPPED = 0.985  # display value at or above which a pixel is taken as saturated
 MIN_LIGHT = 2e-4  # a saturated region under this share of the frame is a glint, not a light
 ROUND = 0.65  # the least share of its bounding box a light's saturated core fills
 HALO = 0.9  # display value of the bright region around a light ...
 HALO_SIZE = 4.0  # ... which is at most this many times the light's saturated core
+# The albedo taken for the ground (fresh asphalt about 0.05, worn 0.12, grass 0.25, concrete
+# 0.3-0.4); chosen among 0.1-0.4 ranges and 0.15 / 0.2 / 0.25 on validation crops.
+GROUND_ALBEDO = 0.15
+LUMINANCE = np.array([0.2126, 0.7152, 0.0722], np.float32)
 
 
 @dataclass(frozen=True)
@@ -84,9 +102,12 @@ def environment_from_photo(
     width: int = 512,
     sun_ratio: float = 1.0,
     sun_radius_deg: float = 1.5,
+    ground_at: tuple[float, float] | None = None,
+    ground_albedo: float = GROUND_ALBEDO,
 ) -> PhotoLight:
     """An environment map lighting an object as the photo ``image`` (uint8 RGB) is lit,
-    seen by ``camera``."""
+    seen by ``camera``; ``ground_at`` (pixel) is where the object stands, whose ground sets the
+    light's strength (without it, the photo's pixels alone do)."""
     h_img, w_img = image.shape[:2]
     if (camera.width, camera.height) != (w_img, h_img):
         camera = camera.scaled(w_img, h_img)
@@ -122,7 +143,20 @@ def environment_from_photo(
     light, n_light = _dominant_light(image, camera)
     if light is not None:
         env = _add_sun(env, dirs, light, sun_ratio, sun_radius_deg)
+    if ground_at is not None:  # as much light as the ground's pixel says it gets
+        ground = max(float(ground_patch(photo, ground_at).mean(0) @ LUMINANCE), 1e-5)
+        have = float(upward_irradiance(env) @ LUMINANCE)
+        env = env * np.float32(math.pi * ground / ground_albedo / have)
     return PhotoLight(env, float(seen.mean()), light, n_light)
+
+
+def ground_patch(photo: np.ndarray, at: tuple[float, float]) -> np.ndarray:
+    """The pixels (``(N, 3)``) of the ground around ``at`` in an ``(H, W, 3)`` image: a square
+    of 4 % of its height."""
+    h, w = photo.shape[:2]
+    r = max(2, int(0.02 * h))
+    xi, yi = int(np.clip(at[0], 0, w - 1)), int(np.clip(at[1], 0, h - 1))
+    return photo[max(0, yi - r) : yi + r + 1, max(0, xi - r) : xi + r + 1].reshape(-1, 3)
 
 
 def _dominant_light(image: np.ndarray, camera: Camera) -> tuple[np.ndarray | None, int]:
@@ -165,7 +199,7 @@ def _dominant_light(image: np.ndarray, camera: Camera) -> tuple[np.ndarray | Non
 def _add_sun(env, dirs, light, ratio, radius_deg):
     """A disc at ``light`` whose irradiance on a horizontal surface is ``ratio`` times the
     environment's own (cosine-weighted over the upper hemisphere)."""
-    lum_weights = np.array([0.2126, 0.7152, 0.0722])
+    lum_weights = LUMINANCE
     solid = _solid_angles(*env.shape[:2])
     sky_irradiance = float(upward_irradiance(env) @ lum_weights)
     disc = dirs @ light > math.cos(math.radians(radius_deg))

@@ -61,7 +61,7 @@ def _cmd_insert(args) -> int:
     if light == "photo":
         from ..apps.lighting import environment_from_photo
 
-        found = environment_from_photo(image, cam)
+        found = environment_from_photo(image, cam, ground_at=tuple(args.at))
         envmap, envmap_yaw, match = found.envmap, 0.0, False
         if not args.quiet:
             where = (

@@ -85,15 +85,16 @@ def insert_job(db: str, job_id: str, photo: str, camera: dict, params: dict, out
         math.radians(camera["roll_deg"]),
     )
     mesh = load_mesh(params["mesh"])
+    at = (params["x"] * w / camera["width"], params["y"] * h / camera["height"])
     envmap = None
     if params.get("light", "photo") == "photo":
         from ..apps.lighting import environment_from_photo
 
-        envmap = environment_from_photo(image, cam).envmap
+        envmap = environment_from_photo(image, cam, ground_at=at).envmap
     res = insert_object(
         image,
         cam,
-        (params["x"] * w / camera["width"], params["y"] * h / camera["height"]),
+        at,
         mesh,
         camera_height=params["camera_height"],
         spp=params["spp"],
