@@ -34,7 +34,7 @@ from photocal.eval.uncertainty import (
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--fit", required=True, type=Path)
+    ap.add_argument("--fit", required=True, type=Path, action="append", help="repeat to pool")
     ap.add_argument("--test", required=True, type=Path)
     ap.add_argument("--model")
     ap.add_argument(
@@ -58,9 +58,10 @@ def main() -> None:
             f"low-confidence threshold: pitch sigma {threshold:.2f} deg flags "
             f"{100 * STEEP_FLAGGED:.0f} % of {fitted['n_steep']} steep validation crops"
         )
+    fit = ", ".join(map(str, args.fit))
     for s in REFINED:
         print(
-            f"fitted on {args.fit}: {fitted['n_fit'][s]} images {s}; floors (deg) "
+            f"fitted on {fit}: {fitted['n_fit'][s]} images {s}; floors (deg) "
             + ", ".join(f"{k} {v:.2f}" for k, v in floors[s].items())
         )
     calib.std_floor = {}  # test coverage before (the refinement's raw sigma) and after

@@ -3,7 +3,15 @@ import pytest
 import torch
 
 from photocal.bins import default_bins
-from photocal.model import HEADS, CalibrationNet, kl_loss, load_checkpoint, save_checkpoint
+from photocal.model import (
+    HEADS,
+    CalibrationNet,
+    PairedNet,
+    kl_loss,
+    load_checkpoint,
+    pair_checkpoints,
+    save_checkpoint,
+)
 from photocal.preprocess import Preprocess
 
 
@@ -101,3 +109,50 @@ def test_bad_checkpoints(tmp_path):
         CalibrationNet("resnet9000")
     with pytest.raises(ValueError, match="unknown head"):
         CalibrationNet(head="attention")
+
+
+def test_a_paired_checkpoint_reads_roll_and_horizon_from_one_network_and_vfov_from_the_other(
+    bins, tmp_path
+):
+    pre = Preprocess(input_size=64, effective_height=40)
+    nets = []
+    for name, head, seed in (("a", "spatial", 0), ("b", "pool", 1)):
+        torch.manual_seed(seed)
+        net = CalibrationNet("efficientnet-lite0", pretrained=False, head=head).eval()
+        info = {"note": name, "uncertainty_scale": {"network": {"roll": 0.3}}}
+        save_checkpoint(tmp_path / f"{name}.safetensors", net, bins, pre, info=info)
+        nets.append(load_checkpoint(tmp_path / f"{name}.safetensors")[0])
+    out = tmp_path / "pair.safetensors"
+    pair_checkpoints(tmp_path / "a.safetensors", tmp_path / "b.safetensors", out)
+    paired, pbins, ppre, info = load_checkpoint(out)
+    assert isinstance(paired, PairedNet) and ppre == pre
+    assert [info["paired"][r]["info"] for r in ("angles", "vfov")] == [{"note": "a"}, {"note": "b"}]
+    assert len(info["paired"]["vfov"]["sha256"]) == 64  # each source named, its sigmas not kept
+    x = torch.randn(3, 3, 64, 64)
+    with torch.no_grad():
+        got, a, b = paired(x), nets[0](x), nets[1](x)
+    for k, want in (("psi", a), ("rho", a), ("vfov", b)):
+        assert torch.equal(got[k], want[k]), k
+    assert not torch.allclose(a["vfov"], b["vfov"])  # the two networks do differ
+
+    other = {**bins, "vfov": type(bins["vfov"])(np.linspace(0.2, 2.0, 257))}
+    save_checkpoint(tmp_path / "c.safetensors", nets[1], other, pre)
+    with pytest.raises(ValueError, match="different vfov bins"):
+        pair_checkpoints(tmp_path / "a.safetensors", tmp_path / "c.safetensors", out)
+    with pytest.raises(ValueError, match="already a paired checkpoint"):
+        pair_checkpoints(out, tmp_path / "b.safetensors", tmp_path / "again.safetensors")
+
+
+def test_cli_model_pair(bins, tmp_path, capsys):
+    from photocal.cli import main
+
+    net = CalibrationNet("efficientnet-lite0", pretrained=False).eval()
+    save_checkpoint(tmp_path / "a.safetensors", net, bins, Preprocess(input_size=64))
+    out = tmp_path / "pair.safetensors"
+    args = ["model", "pair", "--angles", str(tmp_path / "a.safetensors"), "-o", str(out)]
+    assert main(args + ["--vfov", str(tmp_path / "a.safetensors")]) == 0
+    assert isinstance(load_checkpoint(out)[0], PairedNet)
+    assert "fit-uncertainty" in capsys.readouterr().err
+    assert main(args + ["--vfov", str(tmp_path / "missing.safetensors")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "missing.safetensors: no such checkpoint" in err and "\n" not in err

@@ -145,6 +145,13 @@ def test_fine_tune_from_a_checkpoint_with_perceptual_weights(tiny_dataset, tmp_p
             ),
             progress=False,
         )
+    from photocal.model import pair_checkpoints
+
+    pair = tmp_path / "pair.safetensors"
+    pair_checkpoints(first / "best.safetensors", tmp_path / "b" / "best.safetensors", pair)
+    with pytest.raises(ValueError, match="paired checkpoint holds two networks"):
+        train(resolve_config(base + [f"init={pair}"], data=str(tiny_dataset),
+                             out=str(tmp_path / "d")), progress=False)  # fmt: skip
 
 
 def test_max_steps_stops_an_equal_step_comparison(tiny_dataset, tmp_path):

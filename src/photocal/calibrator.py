@@ -467,10 +467,13 @@ class Calibrator:
 
     def _exif_prior(self, net: CameraEstimate, image: LoadedImage):
         """(vfov, sigma, "exif", notes) of the EXIF field of view, with a note where the
-        network's estimate ``net`` puts it beyond 3 sigma."""
+        network's estimate ``net`` puts it beyond 3 sigma — in log focal length, where a crop
+        is a factor (sigma_log_f = sigma_vfov / sin(vfov)): 3 sigma of vFoV reach from a wide
+        answer to any telephoto value and end short of a few degrees wider."""
         exif_v = image.exif_vfov
         notes = ()
-        if abs(net.vfov - exif_v) > 3 * net.vfov_std:
+        log_ratio = math.log(math.tan(net.vfov / 2) / math.tan(exif_v / 2))
+        if abs(log_ratio) > 3 * net.vfov_std / math.sin(net.vfov):
             notes = (
                 f"the EXIF field of view ({math.degrees(exif_v):.1f}°) is beyond 3σ of what "
                 f"the photo shows ({net.vfov_deg:.0f}° ± {math.degrees(net.vfov_std):.0f}°): "

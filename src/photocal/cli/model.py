@@ -1,4 +1,4 @@
-"""``photocal model info | fit-uncertainty``."""
+"""``photocal model info | fit-uncertainty | export-onnx | pair``."""
 
 from __future__ import annotations
 
@@ -33,11 +33,12 @@ def _cmd_model_fit_uncertainty(args) -> int:
     from ..model import update_checkpoint_info
 
     src = Path(args.model) if args.model else default_model_path()
-    load_labels(args.fit)  # a bad folder fails before the model loads
+    for folder in args.fit:
+        load_labels(folder)  # a bad folder fails before the model loads
     if args.steep:
         require("data", "reading the --steep panoramas")
     calib = Calibrator.load(src)
-    fitted = fit_uncertainty(calib, Path(args.fit), args.steep or [], progress=not args.quiet)
+    fitted = fit_uncertainty(calib, args.fit, args.steep or [], progress=not args.quiet)
     keys = ("uncertainty_scale", "uncertainty_floor_deg", "low_confidence_pitch_std_deg")
     update_checkpoint_info(src, args.out, {k: fitted[k] for k in keys if k in fitted})
     print(json.dumps(fitted, indent=1))
@@ -58,6 +59,18 @@ def _cmd_model_export_onnx(args) -> int:
     return 0
 
 
+def _cmd_model_pair(args) -> int:
+    from ..model import pair_checkpoints
+
+    for path in (args.angles, args.vfov):
+        if not Path(path).exists():
+            raise ValueError(f"{path}: no such checkpoint")
+    pair_checkpoints(args.angles, args.vfov, args.out)
+    print(f"{args.out}: roll and horizon from {args.angles}, field of view from {args.vfov}; "
+          "fit its sigmas with 'photocal model fit-uncertainty'", file=sys.stderr)  # fmt: skip
+    return 0
+
+
 def register(sub) -> None:
     mo = sub.add_parser("model", help="inspect a checkpoint or calibrate its uncertainties")
     msub = mo.add_subparsers(dest="model_command", parser_class=Parser, required=True)
@@ -72,7 +85,12 @@ def register(sub) -> None:
         "confidence pitch threshold) on a labelled validation folder, and write a checkpoint "
         "carrying them.",
     )
-    mf.add_argument("--fit", required=True, help="labelled validation folder (data export)")
+    mf.add_argument(
+        "--fit",
+        required=True,
+        action="append",
+        help="a labelled validation folder (data export); repeat to pool several",
+    )
     mf.add_argument("--model", help="checkpoint to calibrate (default: the shipped one)")
     mf.add_argument("-o", "--out", required=True, help="the calibrated checkpoint to write")
     mf.add_argument(
@@ -95,3 +113,17 @@ def register(sub) -> None:
     mx.add_argument("--model", help="a .safetensors checkpoint (default: the shipped one)")
     mx.set_defaults(func=_cmd_model_export_onnx)
     needs(mx, "torch", "export")
+    mp = msub.add_parser(
+        "pair",
+        help="one checkpoint of two networks: roll and horizon from one, vFoV from another",
+        description="Write a checkpoint that runs two networks on each photo and reads the "
+        "slope and offset heads (roll, horizon) of --angles and the field-of-view head of "
+        "--vfov (e.g. a fine-tune on wide cameras whose roll got worse). They must share bins "
+        "and preprocessing. The sigmas' calibration is not carried over: run "
+        "'photocal model fit-uncertainty' on the result.",
+    )
+    mp.add_argument("--angles", required=True, help="the checkpoint for roll and horizon")
+    mp.add_argument("--vfov", required=True, help="the checkpoint for the field of view")
+    mp.add_argument("-o", "--out", required=True, help="the paired checkpoint to write")
+    mp.set_defaults(func=_cmd_model_pair)
+    needs(mp, "torch")

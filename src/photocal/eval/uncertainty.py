@@ -43,21 +43,24 @@ REFINED = tuple(m for m in MODELS if m != "network")
 STEEP_FLAGGED = 0.8
 
 
-def collect(calib, folder: Path, refine: bool = True, progress: bool = True) -> dict:
-    """(error, sigma) pairs in degrees, ``{source: {parameter: [...]}}``, over a labelled folder;
-    the source is the model of the lines that changed the answer, or "network"."""
-    folder = Path(folder)
+def collect(calib, folders, refine: bool = True, progress: bool = True) -> dict:
+    """(error, sigma) pairs in degrees, ``{source: {parameter: [...]}}``, over one labelled
+    folder or several; the source is the model of the lines that changed the answer, or
+    "network"."""
+    folders = [Path(folders)] if isinstance(folders, (str, Path)) else [Path(f) for f in folders]
     out = {s: {k: [] for k in KEYS} for s in ("network", *REFINED)}
-    for lab in tqdm(load_labels(folder), desc=folder.name, unit="img", disable=not progress):
-        est = calib.calibrate(read_rgb(folder / lab["file"]), refine=refine)
-        if est.pitch is None:
-            continue
-        src = est.refined_by or "network"
-        for k in KEYS:
-            sd = getattr(est, f"{k}_std")
-            err = math.degrees(getattr(est, k)) - lab[f"{k}_deg"]
-            if sd and sd > 0:
-                out[src][k].append((err, math.degrees(sd)))
+    for folder in folders:
+        bar = tqdm(load_labels(folder), desc=folder.name, unit="img", disable=not progress)
+        for lab in bar:
+            est = calib.calibrate(read_rgb(folder / lab["file"]), refine=refine)
+            if est.pitch is None:
+                continue
+            src = est.refined_by or "network"
+            for k in KEYS:
+                sd = getattr(est, f"{k}_std")
+                err = math.degrees(getattr(est, k)) - lab[f"{k}_deg"]
+                if sd and sd > 0:
+                    out[src][k].append((err, math.degrees(sd)))
     return out
 
 
@@ -107,11 +110,12 @@ def coverage(z, scale=1.0) -> float:
     return float((z <= 1.0).mean() * 100) if len(z) else float("nan")
 
 
-def fit_uncertainty(calib, folder: Path, steep: list[Path] = (), progress: bool = True) -> dict:
+def fit_uncertainty(calib, folder, steep: list[Path] = (), progress: bool = True) -> dict:
     """Fit the scales, floors and (with ``steep`` panoramas) the low-confidence threshold on a
-    labelled validation folder; returns the checkpoint metadata the calibrator reads
-    (``uncertainty_scale``, ``uncertainty_floor_deg``, ``low_confidence_pitch_std_deg``) and
-    ``n_fit`` (images per model of the lines). ``calib`` ends up calibrated with them."""
+    labelled validation folder, or several pooled (Table 1's cameras and wide ones); returns
+    the checkpoint metadata the calibrator reads (``uncertainty_scale``,
+    ``uncertainty_floor_deg``, ``low_confidence_pitch_std_deg``) and ``n_fit`` (images per
+    model of the lines). ``calib`` ends up calibrated with them."""
     # The network's sigmas first, on every image with the refinement off (what the network
     # says does not depend on whether lines follow); the refinement's prior is the scaled
     # network, so its own posterior sigmas are fitted in a second pass with those scales on.

@@ -36,6 +36,7 @@ from ..decode import decode_distributions
 from ..model import (
     HEADS,
     CalibrationNet,
+    PairedNet,
     check_architecture,
     kl_loss,
     load_checkpoint,
@@ -296,6 +297,11 @@ def _starting_model(cfg: TrainConfig):
     if not cfg.init:
         return model, None
     start = load_checkpoint(cfg.init)[0]
+    if isinstance(start, PairedNet):
+        raise ValueError(
+            f"{cfg.init}: a paired checkpoint holds two networks; start a run from one of them "
+            "(its info names both)"
+        )
     if start.head_type != cfg.head or start.backbone_name != cfg.backbone:
         raise ValueError(
             f"{cfg.init}: a {start.backbone_name}/{start.head_type} checkpoint "
