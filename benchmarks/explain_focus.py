@@ -162,7 +162,7 @@ def main() -> None:
         ap.error("give one of --folder, --rendered, --drawings")
     if args.rendered is not None and (args.rendered < 1 or args.panoramas is None):
         ap.error("--rendered needs a number of scenes (at least 1) and --panoramas")
-    calib = Calibrator.load()
+    calib = Calibrator.load(backend="torch")  # gradients: the PyTorch network
     net = guided(calib.model)
     if args.rendered is not None:
         rendered_scenes(calib, net, args)

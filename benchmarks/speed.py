@@ -39,6 +39,7 @@ def peak_memory_mib() -> tuple[float, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model")
+    ap.add_argument("--backend", choices=("torch", "onnx"), help="default: the library's")
     ap.add_argument("--panorama", default="tests/fixtures/courtyard.exr")
     args = ap.parse_args()
     peak, cold = peak_memory_mib()
@@ -56,10 +57,14 @@ def main() -> None:
             times.append(time.perf_counter() - t)
         return float(np.median(times))
 
+    def load(threads: int = 1, refine: bool = False) -> Calibrator:
+        # threads: ONNX Runtime's, fixed when its session starts (torch's are set below)
+        return Calibrator.load(args.model, refine=refine, backend=args.backend, threads=threads)
+
     t = time.perf_counter()
-    calib = Calibrator.load(args.model, refine=False)
+    calib = load()
     load_s = time.perf_counter() - t
-    load_s = min(load_s, _median_time(lambda: Calibrator.load(args.model), 5))
+    load_s = min(load_s, _median_time(load, 5))
     rng = np.random.default_rng(0)
     photo = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)
 
@@ -70,7 +75,7 @@ def main() -> None:
     rows.append(
         ("latency, batch 1, 1 thread (with mirror averaging)", f"{lat * 1000:.1f} ms / image")
     )
-    plain = Calibrator(calib.model, calib.bins, calib.preprocess, flip_tta=False, refine=False)
+    plain = Calibrator(calib.net, calib.bins, calib.preprocess, flip_tta=False, refine=False)
     lat1 = _median_time(lambda: plain.calibrate(photo), 50)
     rows.append(
         ("latency, batch 1, 1 thread, network alone (no mirror)", f"{lat1 * 1000:.1f} ms / image")
@@ -83,7 +88,7 @@ def main() -> None:
     from photocal.imageio import read_rgb
 
     lines = cv2.resize(read_rgb(example_photo_path()), (640, 480), interpolation=cv2.INTER_AREA)
-    full = Calibrator.load(args.model)
+    full = load(refine=True)
     full.calibrate(lines)
     lat2 = _median_time(lambda: full.calibrate(lines), 30)
     rows.append(
@@ -96,8 +101,9 @@ def main() -> None:
     batch = [photo] * 32
     for threads in (1, 2):
         torch.set_num_threads(threads)
-        calib.calibrate_batch(batch)
-        dt = _median_time(lambda: calib.calibrate_batch(batch), 5)
+        many = load(threads)
+        many.calibrate_batch(batch)
+        dt = _median_time(lambda many=many: many.calibrate_batch(batch), 5)
         rows.append(
             (
                 f"throughput, batch 32, {threads} thread{'s' if threads > 1 else ''}",
@@ -124,7 +130,8 @@ def main() -> None:
 
     print(
         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, "
-        f"Python {platform.python_version()}, torch {torch.__version__}\n"
+        f"Python {platform.python_version()}, torch {torch.__version__}, backend "
+        f"{args.backend or 'default'}\n"
     )
     print("| measure | value |\n|---|---|")
     for k, v in rows:

@@ -202,7 +202,7 @@ def test_the_low_confidence_threshold_comes_from_the_checkpoint(calib, crops):
 
     def warned(threshold_deg):
         info = {**calib.info, "low_confidence_pitch_std_deg": threshold_deg}
-        c = Calibrator(calib.model, calib.bins, calib.preprocess, info, refine=False)
+        c = Calibrator(calib.net, calib.bins, calib.preprocess, info, refine=False)
         return any("low confidence" in w for w in c.calibrate(img).warnings)
 
     sigma = math.degrees(calib.calibrate(img, refine=False).pitch_std)

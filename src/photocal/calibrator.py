@@ -57,11 +57,11 @@ def default_model_path(backend: str = "torch") -> Path:
     return Path(__file__).parent / "models" / f"default.{suffix}"
 
 
-def default_backend() -> str:
-    """PyTorch where it is installed, else ONNX Runtime."""
-    import importlib.util
-
-    return "torch" if importlib.util.find_spec("torch") is not None else "onnx"
+def default_backend(path: str | Path | None = None) -> str:
+    """The backend a model runs on unless one is named: PyTorch for a ``.safetensors``
+    checkpoint, ONNX Runtime (a core dependency, and about five times faster for the network,
+    docs/BENCHMARKS.md) for the shipped model and any ``.onnx`` file."""
+    return "torch" if path is not None and Path(path).suffix == ".safetensors" else "onnx"
 
 
 def example_photo_path() -> Path:
@@ -284,9 +284,9 @@ class Calibrator:
 
         ``refine`` (default) fits the estimate to the image's lines where it has enough of them
         (``photocal.refine``); ``False`` gives the network alone. ``backend`` "torch" or "onnx"
-        (ONNX Runtime, no torch needed); by default an ``.onnx`` path runs on ONNX Runtime and
-        the shipped model on PyTorch where it is installed. ``threads`` caps ONNX Runtime's
-        threads (0: its default, every core).
+        (ONNX Runtime, no torch needed); by default a ``.safetensors`` checkpoint runs on
+        PyTorch, the shipped model and an ``.onnx`` path on ONNX Runtime (``default_backend``).
+        ``threads`` caps ONNX Runtime's threads (0: its default, every core).
         """
         if backend is not None and backend not in BACKENDS:
             raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
@@ -294,7 +294,7 @@ class Calibrator:
             if backend == "torch":
                 raise ValueError(f"{path}: an ONNX model runs on the onnx backend")
             backend = "onnx"
-        backend = backend or default_backend()
+        backend = backend or default_backend(path)
         if backend == "onnx":
             from .runtime import load_onnx
 
@@ -375,7 +375,7 @@ class Calibrator:
         ``use_exif`` (default) takes the focal length from the photo's EXIF as a prior (sigma
         2 % of it; the lines may move it within that) where the file is consistent with it
         (``photocal.exif.exif_prior``), with a warning where it is not used or where the
-        network's belief puts it beyond 3 sigma (the photo may be cropped);
+        network's belief puts it beyond 3 sigma (the photo may be cropped, or its EXIF wrong);
         ``vfov`` (radians) or ``focal_px`` fix the field of view; ``roll`` / ``pitch`` (radians,
         e.g. gravity from a phone's IMU) fix those. What is fixed constrains the rest through
         the line refinement. ``refine`` overrides the calibrator's setting for this call.
@@ -477,7 +477,7 @@ class Calibrator:
             notes = (
                 f"the EXIF field of view ({math.degrees(exif_v):.1f}°) is beyond 3σ of what "
                 f"the photo shows ({net.vfov_deg:.0f}° ± {math.degrees(net.vfov_std):.0f}°): "
-                "the photo may be cropped",
+                "the photo may be cropped (or its EXIF wrong)",
             )
         # sigma of the focal length 2 %: d vfov = sin(vfov) d log f
         return exif_v, EXIF_FOCAL_REL_STD * math.sin(exif_v), "exif", notes

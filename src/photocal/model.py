@@ -334,7 +334,7 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu"):
     n = int(meta["num_bins"])
     model = CalibrationNet(meta["backbone"], num_bins=n, head=meta.get("head", "pool"))
     if "vfov_backbone" in meta:
-        vfov = CalibrationNet(meta["vfov_backbone"], num_bins=n, head=meta["vfov_head"])
+        vfov = CalibrationNet(meta["vfov_backbone"], num_bins=n, head=meta.get("vfov_head", "pool"))
         model = PairedNet(model, vfov)
     # Checkpoints from before the ImageNet classifier was dropped still carry it: skip it.
     state = {

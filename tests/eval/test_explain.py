@@ -32,7 +32,7 @@ def test_guided_backprop_matches_a_hand_computed_gradient():
 
 @pytest.fixture(scope="module")
 def calib():
-    return Calibrator.load()
+    return Calibrator.load(backend="torch")  # gradients: the PyTorch network
 
 
 def test_the_roll_head_looks_at_the_lines_of_a_line_drawing(calib):

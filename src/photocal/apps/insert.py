@@ -377,6 +377,8 @@ def insert_object(
     # what differs is the light's colour), kept within a factor 2 of the brightness ratio.
     per_channel = np.median(photo[steady], 0) / np.maximum(np.median(plane_only[steady], 0), 1e-8)
     k_rgb = np.clip(per_channel, 0.5 * k, 2.0 * k).astype(np.float32)
+    if envmap is not None and not match_exposure:  # already the photo's exposure: kept
+        k_rgb = np.ones(3, np.float32)
 
     obj_lin = np.zeros_like(photo)
     obj_lin[y0:y1, x0:x1] = appearance

@@ -51,6 +51,7 @@ HALO_SIZE = 4.0  # ... which is at most this many times the light's saturated co
 # The albedo taken for the ground (fresh asphalt about 0.05, worn 0.12, grass 0.25, concrete
 # 0.3-0.4); chosen among 0.1-0.4 ranges and 0.15 / 0.2 / 0.25 on validation crops.
 GROUND_ALBEDO = 0.15
+MAX_SCALE = 32.0  # the most the ground's pixel may scale the photo's own light, either way
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722], np.float32)
 
 
@@ -146,7 +147,9 @@ def environment_from_photo(
     if ground_at is not None:  # as much light as the ground's pixel says it gets
         ground = max(float(ground_patch(photo, ground_at).mean(0) @ LUMINANCE), 1e-5)
         have = float(upward_irradiance(env) @ LUMINANCE)
-        env = env * np.float32(math.pi * ground / ground_albedo / have)
+        # at most 5 stops either way: a black sky over a lit ground is not lit by nothing
+        scale = np.clip(math.pi * ground / ground_albedo / have, 1 / MAX_SCALE, MAX_SCALE)
+        env = env * np.float32(scale)
     return PhotoLight(env, float(seen.mean()), light, n_light)
 
 

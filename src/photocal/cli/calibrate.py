@@ -421,8 +421,8 @@ def register(sub) -> None:
     c.add_argument(
         "--backend",
         choices=("torch", "onnx"),
-        help="run the network on PyTorch or ONNX Runtime (default: torch where installed; "
-        "an .onnx model runs on onnx)",
+        help="run the network on PyTorch or ONNX Runtime (default: onnx for the shipped model "
+        "and .onnx files, torch for a .safetensors checkpoint)",
     )
     c.add_argument(
         "--no-exif",

@@ -20,7 +20,7 @@ def _cmd_explain(args) -> int:
     if args.samples < 1:
         raise UsageError(f"--samples {args.samples} is impossible: give 1 or more")
     image = read_rgb(args.photo)
-    calib = Calibrator.load(args.model)
+    calib = Calibrator.load(args.model, backend="torch")  # gradients: the PyTorch network
     net = guided(calib.model)
     params = list(HEAD_OF) if args.param == "all" else [args.param]
     maps = [focus_map(calib, image, p, samples=args.samples, net=net) for p in params]

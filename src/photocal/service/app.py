@@ -151,13 +151,11 @@ def create_app(config: ServiceConfig):
     )
     from starlette.exceptions import HTTPException
 
-    from ..calibrator import default_model_path
+    from ..calibrator import default_backend, default_model_path
     from ..registry import sha256_file
 
     store = Store(config.data_dir, config.result_ttl_s)
-    if config.backend is None:  # ONNX Runtime is the faster, unless a checkpoint is given
-        torch_model = bool(config.model) and Path(config.model).suffix == ".safetensors"
-        config.backend = "torch" if torch_model else "onnx"
+    config.backend = config.backend or default_backend(config.model)
     model_file = Path(config.model) if config.model else default_model_path(config.backend)
     digest = sha256_file(model_file)
     registry = CollectorRegistry()
