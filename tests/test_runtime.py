@@ -12,7 +12,7 @@ import pytest
 from photocal import Calibrator
 from photocal.calibrator import default_model_path, example_photo_path
 from photocal.cli import main
-from photocal.runtime import load_onnx
+from photocal.runtime import load_onnx, read_checkpoint_info
 
 FIXTURES = Path(__file__).parent / "fixtures"
 PHOTOS = [example_photo_path(), *sorted(FIXTURES.glob("*.jpg"))]
@@ -57,6 +57,10 @@ def test_export_onnx_writes_a_complete_model(tmp_path, capsys):
     assert all(np.allclose(probs[0][k], probs[1][k], atol=1e-6) for k in probs[0])
     assert main(["calibrate", "--example", "--json", "--model", str(out)]) == 0
     assert json.loads(capsys.readouterr().out.splitlines()[0])["vfov_deg"] > 0
+    assert main(["model", "info", str(out)]) == 0  # an export's metadata reads like its source
+    printed = capsys.readouterr()
+    assert json.loads(printed.out) == read_checkpoint_info(default_model_path())
+    assert "roll and horizon from" in printed.err and "field of view from" in printed.err
 
 
 def test_backend_choices_are_checked(tmp_path):

@@ -85,9 +85,12 @@ class OnnxNet:
 
 
 def read_checkpoint_info(path: str | Path) -> dict:
-    """A checkpoint's ``info`` metadata (training config, validation metrics, ...), no weights."""
+    """A checkpoint's ``info`` metadata (training config, validation metrics, ...), no weights;
+    of a ``.safetensors`` checkpoint or an ``.onnx`` export."""
     from safetensors import safe_open
 
+    if Path(path).suffix == ".onnx":
+        return load_onnx(path, threads=1)[3]
     try:
         with safe_open(str(path), framework="np") as f:
             return json.loads((f.metadata() or {}).get("info", "{}"))

@@ -182,6 +182,7 @@ def test_cli_insert_and_its_errors(tmp_path, capsys):
         (["--at", "100,120", "--mesh", "no-such-mesh"], "no such mesh", 1),
         (["--at", "100,120", "--vfov-deg", "50"], "all three", 2),  # a usage error
         (["--at", "100,120", "--vfov-deg", "-50"], "strictly between 0 and 180", 2),
+        (["--at", "100,120", "--spp", "0"], "1 or more samples per pixel", 2),
     ]
     for extra, message, code in cases:
         args = [

@@ -55,3 +55,5 @@ def test_cli_explain_writes_the_overlay_and_the_maps(calib, tmp_path):
     maps = np.load(npy)
     assert maps.shape == (3, 600, 800) and read_rgb(out).shape == (600, 3 * 800 + 16, 3)
     assert main(args + ["--param", "vfov", "--samples", "0"]) == 2
+    onnx = ["--model", str(example_photo_path().parents[1] / "models" / "default.onnx")]
+    assert main(args + onnx) == 2  # gradients need the PyTorch checkpoint

@@ -28,6 +28,8 @@ def _cmd_insert(args) -> int:
 
     angles = (args.vfov_deg, args.pitch_deg, args.roll_deg)
     check_camera_flags(args)
+    if args.spp < 1:
+        raise UsageError(f"--spp {args.spp} is impossible: give 1 or more samples per pixel")
     if any(a is not None for a in angles) and any(a is None for a in angles):
         raise UsageError(
             "give all three of --vfov-deg, --pitch-deg and --roll-deg, or none "

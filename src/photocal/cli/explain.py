@@ -19,6 +19,9 @@ def _cmd_explain(args) -> int:
 
     if args.samples < 1:
         raise UsageError(f"--samples {args.samples} is impossible: give 1 or more")
+    if args.model and not str(args.model).endswith(".safetensors"):
+        raise UsageError(f"--model {args.model}: explain needs a .safetensors checkpoint "
+                         "(the gradients come from the PyTorch network)")  # fmt: skip
     image = read_rgb(args.photo)
     calib = Calibrator.load(args.model, backend="torch")  # gradients: the PyTorch network
     net = guided(calib.model)

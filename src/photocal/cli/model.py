@@ -20,7 +20,13 @@ def _cmd_model_info(args) -> int:
     path = Path(args.model) if args.model else default_model_path()
     if not path.exists():
         raise ValueError(f"{path}: no such checkpoint")
-    print(json.dumps(read_checkpoint_info(path), indent=1))
+    info = read_checkpoint_info(path)
+    print(json.dumps(info, indent=1))
+    if "paired" in info:
+        a, v = (info["paired"][r] for r in ("angles", "vfov"))
+        print(f"{path.name}: a pair of networks: roll and horizon from {a['file']} (sha256 "
+              f"{a['sha256'][:12]}), field of view from {v['file']} (sha256 {v['sha256'][:12]})",
+              file=sys.stderr)  # fmt: skip
     return 0
 
 
@@ -75,12 +81,14 @@ def register(sub) -> None:
     mo = sub.add_parser("model", help="inspect a checkpoint or calibrate its uncertainties")
     msub = mo.add_subparsers(dest="model_command", parser_class=Parser, required=True)
     mi = msub.add_parser("info", help="print a checkpoint's metadata (training, metrics, sigmas)")
-    mi.add_argument("model", nargs="?", help="a .safetensors checkpoint (default: the shipped one)")
+    mi.add_argument(
+        "model", nargs="?", help="a .safetensors checkpoint or .onnx (default: the shipped one)"
+    )
     mi.set_defaults(func=_cmd_model_info)
     mf = msub.add_parser(
         "fit-uncertainty",
         help="fit the sigma scales, floors and low-confidence threshold on validation images",
-        description="Fit the factors that make +-1 sigma hold the truth for 68 %% of images "
+        description="Fit the factors that make +-1 sigma hold the truth for 68 % of images "
         "(network scales, per-model floors of the line fusion, and with --steep the low-"
         "confidence pitch threshold) on a labelled validation folder, and write a checkpoint "
         "carrying them.",
