@@ -46,8 +46,8 @@ def test_the_onnx_backend_calibrates_without_importing_torch():
 def test_export_onnx_writes_a_complete_model(tmp_path, capsys):
     out = tmp_path / "m.onnx"
     assert main(["model", "export-onnx", str(out)]) == 0
-    # float32 weights of the two networks (10.6 M parameters), nothing else of size
-    assert "opset" in capsys.readouterr().err and out.stat().st_size < 45e6
+    # the two networks' 10.6 M weights stored in half precision, nothing else of size
+    assert "opset" in capsys.readouterr().err and out.stat().st_size < 25e6
     assert [p.name for p in tmp_path.iterdir()] == ["m.onnx"]  # one self-contained file
     calib = Calibrator.load(out)  # an .onnx path runs on ONNX Runtime
     shipped = Calibrator.load(backend="onnx")

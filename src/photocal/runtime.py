@@ -117,6 +117,25 @@ def load_onnx(path: str | Path, threads: int = 0):
     return net, bins, pre, info
 
 
+def _store_half(proto) -> None:
+    """Store each float32 weight that half precision holds exactly as float16, cast back to
+    float32 when the graph is loaded (the arithmetic stays float32): half the file, the same
+    numbers."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    casts = []
+    for t in proto.graph.initializer:
+        a = numpy_helper.to_array(t)
+        if a.dtype != np.float32 or not np.array_equal(a.astype(np.float16), a):
+            continue
+        name = t.name
+        t.CopyFrom(numpy_helper.from_array(a.astype(np.float16), name + "_f16"))
+        casts.append(helper.make_node("Cast", [name + "_f16"], [name], to=TensorProto.FLOAT))
+    nodes = casts + list(proto.graph.node)
+    del proto.graph.node[:]
+    proto.graph.node.extend(nodes)
+
+
 def export_onnx(checkpoint: str | Path, out: str | Path) -> Path:
     """Export a safetensors checkpoint to one self-contained ONNX file (dynamic batch, opset
     ``OPSET``; bins, preprocessing and metadata in its metadata)."""
@@ -124,6 +143,7 @@ def export_onnx(checkpoint: str | Path, out: str | Path) -> Path:
 
     require("export", "exporting to ONNX")
     import onnx
+    import onnxscript.optimizer
     import torch
 
     from .model import load_checkpoint
@@ -144,12 +164,17 @@ def export_onnx(checkpoint: str | Path, out: str | Path) -> Path:
     batch = torch.export.Dim("batch", min=1, max=4096)
     example = torch.zeros(2, 3, pre.input_size, pre.input_size)
     tmp = out.with_suffix(".tmp.onnx")
+    # Batch norm unfolded, so that the checkpoint's half-precision weights stay exact in half
+    # precision: exported unoptimised, stored half, then optimised (a weight behind a Cast is
+    # not folded into its convolution; ONNX Runtime folds both when it loads the file).
     torch.onnx.export(Heads(model.eval()), (example,), str(tmp), input_names=["image"],
                       output_names=list(HEADS), dynamic_shapes={"image": {0: batch}},
-                      opset_version=OPSET, dynamo=True, verbose=False)  # fmt: skip
+                      opset_version=OPSET, dynamo=True, verbose=False, optimize=False)  # fmt: skip
     proto = onnx.load(str(tmp))  # weights and all, from the exporter's side file
     for f in tmp.parent.glob(tmp.name + "*"):
         f.unlink()
+    _store_half(proto)
+    proto = onnxscript.optimizer.optimize(proto)
     meta = {
         "photocal_bins": json.dumps({k: np.asarray(b.edges).tolist() for k, b in bins.items()}),
         "photocal_preprocess": json.dumps(pre.as_dict()),
