@@ -8,7 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["display_encode", "display_decode"]
+__all__ = ["LUMINANCE", "display_encode", "display_decode"]
+
+# Rec. 709 / sRGB weights of linear R, G, B in luminance
+LUMINANCE = np.array([0.2126, 0.7152, 0.0722], np.float32)
 
 
 def display_encode(linear: np.ndarray) -> np.ndarray:

@@ -269,12 +269,16 @@ def save_checkpoint(
 def update_checkpoint_info(src: str | Path, dst: str | Path, updates: dict) -> None:
     """Copy a checkpoint to ``dst`` with ``updates`` merged into its ``info`` metadata, through
     :func:`save_checkpoint` (weights kept in the precision they were stored in)."""
+    model, bins, pre, info = load_checkpoint(src)
+    save_checkpoint(dst, model, bins, pre, {**info, **updates}, half=_stored_half(src))
+
+
+def _stored_half(path: str | Path) -> bool:
+    """Whether a checkpoint's weights are stored in half precision."""
     from safetensors import safe_open
 
-    with safe_open(str(src), framework="pt", device="cpu") as f:
-        half = any(f.get_slice(k).get_dtype() == "F16" for k in f.keys())
-    model, bins, pre, info = load_checkpoint(src)
-    save_checkpoint(dst, model, bins, pre, {**info, **updates}, half=half)
+    with safe_open(str(path), framework="pt", device="cpu") as f:
+        return any(f.get_slice(k).get_dtype() == "F16" for k in f.keys())
 
 
 def pair_checkpoints(angles: str | Path, vfov: str | Path, out: str | Path) -> None:
@@ -283,21 +287,17 @@ def pair_checkpoints(angles: str | Path, vfov: str | Path, out: str | Path) -> N
     names both (file, sha256, their own info) and keeps the first's training split's mean
     camera (``train_mean_camera``, the constant baseline's); the sigmas' calibration is not
     carried over (a paired network's are fitted again, ``photocal model fit-uncertainty``)."""
-    import hashlib
-
-    from safetensors import safe_open
+    from .registry import sha256_file
 
     loaded, about = [], {}
     for role, path in (("angles", angles), ("vfov", vfov)):
         model, bins, pre, info = load_checkpoint(path)
         if isinstance(model, PairedNet):
             raise ValueError(f"{path}: already a paired checkpoint")
-        with safe_open(str(path), framework="pt", device="cpu") as f:
-            half = any(f.get_slice(k).get_dtype() == "F16" for k in f.keys())
-        loaded.append((model, bins, pre, half))
+        loaded.append((model, bins, pre, _stored_half(path)))
         about[role] = {
             "file": Path(path).name,
-            "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest(),
+            "sha256": sha256_file(Path(path)),
             "info": {k: v for k, v in info.items() if not k.startswith(CALIBRATION_KEYS)},
         }
     (a, bins_a, pre_a, half_a), (v, bins_v, pre_v, half_v) = loaded

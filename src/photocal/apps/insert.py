@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from ..camera import Camera
-from ..colour import display_decode, display_encode
+from ..colour import LUMINANCE, display_decode, display_encode
 from ..rendering import denoiser, mitsuba, perspective_sensor, render, to_mitsuba_envmap
 from ..spherical import direction, equirect_grid
 from .lighting import ground_patch, upward_irradiance
@@ -226,6 +226,24 @@ def _denoise_shadow(ratio: np.ndarray, oidn, margin: int = 16) -> None:
     ratio[y0:y1, x0:x1] = np.clip(oidn(part), 0.0, 1.0)
 
 
+def _matched_exposure(photo, plane_only, ratio, mask, at) -> np.ndarray:
+    """Per channel, what the rendered plane's light must be scaled by to match the photo's
+    ground around the base: the brightness ratio, and for white balance the same ratio per
+    channel (the ground's colour is the plane's albedo, so what differs is the light's colour),
+    kept within a factor 2 of it."""
+    h, w = photo.shape[:2]
+    ys, xs = np.mgrid[0:h, 0:w]
+    near = ((xs - at[0]) ** 2 + (ys - at[1]) ** 2 < (0.25 * h) ** 2) & (mask == 0)
+    steady = near & np.all(ratio == 1.0, axis=-1) & (plane_only @ LUMINANCE > 1e-6)
+    if steady.sum() < 10:
+        steady = near | (mask == 0)
+    k = float(
+        np.median(photo[steady] @ LUMINANCE) / max(np.median(plane_only[steady] @ LUMINANCE), 1e-8)
+    )
+    per_channel = np.median(photo[steady], 0) / np.maximum(np.median(plane_only[steady], 0), 1e-8)
+    return np.clip(per_channel, 0.5 * k, 2.0 * k).astype(np.float32)
+
+
 def insert_object(
     image: np.ndarray,
     camera: Camera,
@@ -362,23 +380,13 @@ def insert_object(
         passed()
         bar.close()
 
-    lum = np.array([0.2126, 0.7152, 0.0722], np.float32)
     if oidn is not None:  # the shadow's own noise (the plane's cancels in the ratio)
         _denoise_shadow(ratio, oidn)
     ratio[ratio > 0.985] = 1.0  # below about one grey level: the photo stays as it is
-    # Exposure: the photo's ground around the base against the rendered plane there.
-    ys, xs = np.mgrid[0:h, 0:w]
-    near = ((xs - at[0]) ** 2 + (ys - at[1]) ** 2 < (0.25 * h) ** 2) & (mask == 0)
-    steady = near & np.all(ratio == 1.0, axis=-1) & (plane_only @ lum > 1e-6)
-    if steady.sum() < 10:
-        steady = near | (mask == 0)
-    k = float(np.median(photo[steady] @ lum) / max(np.median(plane_only[steady] @ lum), 1e-8))
-    # White balance: the same ratio per channel (the ground's colour is the plane's albedo, so
-    # what differs is the light's colour), kept within a factor 2 of the brightness ratio.
-    per_channel = np.median(photo[steady], 0) / np.maximum(np.median(plane_only[steady], 0), 1e-8)
-    k_rgb = np.clip(per_channel, 0.5 * k, 2.0 * k).astype(np.float32)
     if envmap is not None and not match_exposure:  # already the photo's exposure: kept
         k_rgb = np.ones(3, np.float32)
+    else:
+        k_rgb = _matched_exposure(photo, plane_only, ratio, mask, at)
 
     obj_lin = np.zeros_like(photo)
     obj_lin[y0:y1, x0:x1] = appearance

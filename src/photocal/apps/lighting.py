@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 
 from ..camera import Camera
-from ..colour import display_decode
+from ..colour import LUMINANCE, display_decode
 from ..spherical import direction, equirect_grid, lonlat
 
 __all__ = [
@@ -52,7 +52,6 @@ HALO_SIZE = 4.0  # ... which is at most this many times the light's saturated co
 # 0.3-0.4); chosen among 0.1-0.4 ranges and 0.15 / 0.2 / 0.25 on validation crops.
 GROUND_ALBEDO = 0.15
 MAX_SCALE = 32.0  # the most the ground's pixel may scale the photo's own light, either way
-LUMINANCE = np.array([0.2126, 0.7152, 0.0722], np.float32)
 
 
 @dataclass(frozen=True)
@@ -202,9 +201,8 @@ def _dominant_light(image: np.ndarray, camera: Camera) -> tuple[np.ndarray | Non
 def _add_sun(env, dirs, light, ratio, radius_deg):
     """A disc at ``light`` whose irradiance on a horizontal surface is ``ratio`` times the
     environment's own (cosine-weighted over the upper hemisphere)."""
-    lum_weights = LUMINANCE
     solid = _solid_angles(*env.shape[:2])
-    sky_irradiance = float(upward_irradiance(env) @ lum_weights)
+    sky_irradiance = float(upward_irradiance(env) @ LUMINANCE)
     disc = dirs @ light > math.cos(math.radians(radius_deg))
     if not disc.any():  # the disc is smaller than a pixel: take the nearest one
         disc = dirs @ light >= (dirs @ light).max()
@@ -214,7 +212,7 @@ def _add_sun(env, dirs, light, ratio, radius_deg):
     colour = env[disc].mean(0)
     colour = colour / max(float(colour.max()), 1e-6)
     out = env.copy()
-    out[disc] = radiance * colour / max(float(colour @ lum_weights), 1e-6)
+    out[disc] = radiance * colour / max(float(colour @ LUMINANCE), 1e-6)
     return out
 
 

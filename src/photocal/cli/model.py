@@ -68,10 +68,7 @@ def _cmd_model_export_onnx(args) -> int:
 def _cmd_model_pair(args) -> int:
     from ..model import pair_checkpoints
 
-    for path in (args.angles, args.vfov):
-        if not Path(path).exists():
-            raise ValueError(f"{path}: no such checkpoint")
-    pair_checkpoints(args.angles, args.vfov, args.out)
+    pair_checkpoints(args.angles, args.vfov, args.out)  # a missing file: "no such checkpoint"
     print(f"{args.out}: roll and horizon from {args.angles}, field of view from {args.vfov}; "
           "fit its sigmas with 'photocal model fit-uncertainty'", file=sys.stderr)  # fmt: skip
     return 0

@@ -10,12 +10,14 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from ..colour import LUMINANCE
+
 __all__ = ["tonemap", "degrade", "colour_jitter", "zoom_crop"]
 
 
 def tonemap(linear: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """HDR crop -> uint8 photo-like image: random exposure, curve and gamma."""
-    lum = linear @ np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
+    lum = linear @ LUMINANCE
     ref = float(np.percentile(lum, 50)) + 1e-6
     key = float(np.exp(rng.uniform(np.log(0.08), np.log(0.4))))
     x = linear * (key / ref)

@@ -26,7 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..colour import display_decode
+from ..colour import LUMINANCE, display_decode
 from ..spherical import equirect_grid, equirect_pixel
 
 __all__ = ["read_landscape_ini", "landscape_rgba", "composite_sky", "native_width"]
@@ -211,7 +211,7 @@ def composite_sky(
         cv2.INTER_LINEAR,
         borderMode=cv2.BORDER_WRAP,
     )
-    lum = lambda im: im @ np.array([0.2126, 0.7152, 0.0722], np.float32)  # noqa: E731
+    lum = lambda im: im @ LUMINANCE  # noqa: E731
     alpha = land[..., 3:4]
     near = (np.abs(lat) < np.radians(20.0)) & (alpha[..., 0] > 0.99)
     land_level = float(np.median(lum(land[..., :3])[near])) if near.any() else 0.18
