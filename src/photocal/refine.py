@@ -122,18 +122,27 @@ class _Density:
         reach_left = np.minimum.accumulate((centre - 8 * width)[::-1])[::-1]
         object.__setattr__(self, "_kernels", (centre, width, log_amp, reach_right, reach_left))
 
-    def __call__(self, x: float) -> float:
-        if not math.isfinite(x):
-            return -math.inf
+    def __call__(self, x):
+        """The log-density at ``x`` (a float, or an array of points evaluated at once)."""
+        xs = np.asarray(x, float).reshape(-1)
+        lo_x, hi_x = xs.min(), xs.max()
+        if not (math.isfinite(lo_x) and math.isfinite(hi_x)):  # nowhere: minus infinity
+            out = np.full(xs.shape, -np.inf)
+            ok = np.isfinite(xs)
+            if ok.any():
+                out[ok] = self(xs[ok])
+            return float(out[0]) if np.ndim(x) == 0 else out
         centre, width, log_amp, reach_right, reach_left = self._kernels
-        a = int(np.searchsorted(reach_right, x))
-        b = max(int(np.searchsorted(reach_left, x, side="right")), a + 1)
+        # the kernels within reach of any of the points: a run of them
+        a = int(reach_right.searchsorted(lo_x))
+        b = max(int(reach_left.searchsorted(hi_x, side="right")), a + 1)
         a = min(a, len(centre) - 1)
-        z = (x - centre[a:b]) / width[a:b]
+        z = (xs[:, None] - centre[a:b]) / width[a:b]
         terms = log_amp[a:b] - 0.5 * z * z
-        top = float(terms.max())
-        beyond = max(self.lo - x, x - self.hi, 0.0)
-        return top + math.log(float(np.exp(terms - top).sum())) - 0.5 * (beyond / self.tail) ** 2
+        top = terms.max(1)
+        beyond = np.maximum(np.maximum(self.lo - xs, xs - self.hi), 0.0)
+        out = top + np.log(np.exp(terms - top[:, None]).sum(1)) - 0.5 * (beyond / self.tail) ** 2
+        return float(out[0]) if np.ndim(x) == 0 else out
 
     def moments(self) -> tuple[float, float]:
         p = np.exp(self.logp - self.logp.max())
@@ -204,14 +213,16 @@ class Belief:
         """The same belief with a Gaussian field of view (EXIF, or a value the user gives)."""
         return replace(self, vfov=_gaussian_density(vfov, sigma))
 
-    def log_prior(self, roll: float, pitch: float, logf: float, h_norm: float) -> float:
-        """Log-density in (roll, pitch, log focal), focal in units of half the long side."""
-        vfov = _vfov_of(logf, h_norm)
-        t = math.tan(vfov / 2)
-        rho = -math.tan(pitch) / t
+    def log_prior(self, roll, pitch, logf, h_norm: float):
+        """Log-density in (roll, pitch, log focal), focal in units of half the long side
+        (floats, or arrays of as many cameras)."""
+        vfov = focal_to_vfov(np.exp(logf), h_norm)
+        t = np.tan(vfov / 2)
+        rho = -np.tan(pitch) / t
         # d rho / d pitch = -sec^2(pitch) / tan(vfov / 2);  d vfov / d log f = -sin(vfov)
-        jac = math.log(1.0 / (math.cos(pitch) ** 2 * t)) + math.log(math.sin(vfov))
-        return self.roll(roll) + self.rho(rho) + self.vfov(vfov) + jac
+        jac = np.log(np.sin(vfov) / (np.cos(pitch) ** 2 * t))
+        out = self.roll(roll) + self.rho(rho) + self.vfov(vfov) + jac
+        return float(out) if np.ndim(out) == 0 else out
 
 
 @dataclass
@@ -256,21 +267,25 @@ class _Structure:
 
     def vanishing_points(self, roll, pitch, f, azimuths) -> np.ndarray:
         """Homogeneous vanishing points ``(K, 3)`` (normalised image units, y down)."""
-        rot = rotation_matrix_scalar(pitch, roll)
-        dirs = []
-        if self.vertical:
-            dirs.append(rot[:, 1])
-        az = list(azimuths)
+        one = np.ones(1)
+        return self.vanishing_points_many(roll * one, pitch * one, f * one, [azimuths])[0]
+
+    def vanishing_points_many(self, roll, pitch, f, azimuths) -> np.ndarray:
+        """``(M, K, 3)`` vanishing points of ``M`` cameras (arrays ``(M,)``; ``azimuths``
+        ``(M, n_azimuths)``)."""
+        cp, sp, cr, sr = np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
+        # the columns of the world-to-camera rotation Rz(roll) Rx(pitch): the images of the
+        # world's x, up and z axes
+        x_axis = np.stack([cr, sr, np.zeros_like(cr)], -1)
+        up = np.stack([-sr * cp, cr * cp, sp], -1)
+        z_axis = np.stack([sr * sp, -cr * sp, cp], -1)
+        az = np.asarray(azimuths, float).reshape(len(cr), -1)
         if self.pair:
-            a = az.pop(0)
-            dirs += [rot @ _horizontal(a), rot @ _horizontal(a + math.pi / 2)]
-        dirs += [rot @ _horizontal(a) for a in az]
-        d = np.array(dirs).reshape(-1, 3)
-        return d * np.array([f, -f, 1.0])
-
-
-def _horizontal(azimuth: float) -> np.ndarray:
-    return np.array([math.sin(azimuth), 0.0, math.cos(azimuth)])
+            az = np.concatenate([az[:, :1], az[:, :1] + math.pi / 2, az[:, 1:]], 1)
+        dirs = np.sin(az)[..., None] * x_axis[:, None] + np.cos(az)[..., None] * z_axis[:, None]
+        if self.vertical:
+            dirs = np.concatenate([up[:, None], dirs], 1)
+        return dirs * np.stack([f, -f, np.ones_like(f)], -1)[:, None]
 
 
 def _signed_residuals(vps: np.ndarray, mid: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -315,67 +330,91 @@ class _Problem:
         cam[self.free] = theta[: self.n_cam]
         return cam[0], cam[1], cam[2], theta[self.n_cam :]
 
+    def cameras(self, thetas: np.ndarray) -> np.ndarray:
+        """``(M, 3)`` (roll, pitch, log f) of ``(M, n)`` rows of parameters."""
+        cams = np.tile(self.base, (len(thetas), 1))
+        cams[:, self.free] = thetas[:, : self.n_cam]
+        return cams
+
+    def residuals_many(self, thetas: np.ndarray) -> np.ndarray:
+        """``(M, K, N)`` residuals of ``(M, n)`` rows of parameters, in one pass."""
+        cams = self.cameras(thetas)
+        vps = self.s.vanishing_points_many(
+            cams[:, 0], cams[:, 1], np.exp(cams[:, 2]), thetas[:, self.n_cam :]
+        ).reshape(-1, 3)
+        r = _signed_residuals(vps, self.lines.mid, self.lines.d)
+        return r.reshape(len(thetas), -1, self.lines.n)
+
     def residuals(self, theta) -> np.ndarray:
-        roll, pitch, logf, az = self.camera(theta)
-        vps = self.s.vanishing_points(roll, pitch, math.exp(logf), az)
-        return _signed_residuals(vps, self.lines.mid, self.lines.d)
+        return self.residuals_many(np.asarray(theta, float)[None])[0]
 
-    def log_prior(self, theta) -> float:
-        roll, pitch, logf, _ = self.camera(theta)
-        if not abs(pitch) < math.pi / 2 - 1e-3:
-            return -1e12
-        return self.belief.log_prior(roll, pitch, logf, self.h_norm)
-
-    def log_components(self, r, scale, weights) -> np.ndarray:
-        """``(K + 1, N)`` log of weight times density, the outlier last."""
-        sig = self.lines.sigma * scale
-        inl = -0.5 * (r / sig) ** 2 - np.log(sig * math.sqrt(2 * math.pi))
-        out = np.full((1, self.lines.n), _LOG_UNIFORM)
-        return np.log(weights)[:, None] + np.vstack([inl, out])
-
-    def log_likelihood(self, theta, weights, scale=1.0) -> tuple[float, np.ndarray]:
-        comp = self.log_components(self.residuals(theta), scale, weights)
-        top = comp.max(0)
-        total = top + np.log(np.exp(comp - top).sum(0))
-        return LINE_WEIGHT * float(total.sum()), np.exp(comp - total)
-
-    def prior_derivatives(self, theta) -> tuple[np.ndarray, np.ndarray]:
-        """Gradient and (clipped, diagonal) curvature of the negative log prior."""
-        n = len(theta)
-        g, c = np.zeros(n), np.zeros(n)
-        steps = np.array([self.belief.roll.step, 2e-3, 4e-3])[self.free]
-        f0 = -self.log_prior(theta)
-        for k in range(self.n_cam):
-            e = np.zeros(n)
-            e[k] = steps[k]
-            fp, fm = -self.log_prior(theta + e), -self.log_prior(theta - e)
-            g[k] = (fp - fm) / (2 * steps[k])
-            c[k] = max((fp - 2 * f0 + fm) / steps[k] ** 2, 0.0)
-        return g, c
-
-    def jacobian(self, theta, r) -> np.ndarray:
-        """``(n, K, N)`` derivatives of the residuals (forward differences)."""
-        eps = 1e-6
-        out = np.empty((len(theta),) + r.shape)
-        for k in range(len(theta)):
-            t2 = theta.copy()
-            t2[k] += eps
-            out[k] = (self.residuals(t2) - r) / eps
+    def log_prior_many(self, thetas: np.ndarray) -> np.ndarray:
+        """``(M,)`` log prior of ``(M, n)`` rows of parameters."""
+        cams = self.cameras(thetas)
+        out = np.full(len(cams), -1e12)
+        ok = np.abs(cams[:, 1]) < math.pi / 2 - 1e-3
+        if ok.any():
+            out[ok] = self.belief.log_prior(cams[ok, 0], cams[ok, 1], cams[ok, 2], self.h_norm)
         return out
 
-    def normal_equations(self, theta, resp, scale):
-        r = self.residuals(theta)
+    def log_prior(self, theta) -> float:
+        return float(self.log_prior_many(np.asarray(theta, float)[None])[0])
+
+    def _mixture(self, r, weights, scale) -> tuple[np.ndarray, np.ndarray]:
+        """``(M, K + 1, N)`` log of weight times density (the outlier last) and ``(M, N)``
+        each segment's log-likelihood, for residuals ``r`` ``(M, K, N)``."""
+        sig = self.lines.sigma * scale
+        inl = -0.5 * (r / sig) ** 2 - np.log(sig * math.sqrt(2 * math.pi))
+        out = np.full((len(r), 1, self.lines.n), _LOG_UNIFORM)
+        comp = np.log(weights)[:, None] + np.concatenate([inl, out], axis=1)
+        top = comp.max(1)
+        return comp, top + np.log(np.exp(comp - top[:, None]).sum(1))
+
+    def log_likelihood_many(self, thetas, weights, scale=1.0) -> np.ndarray:
+        return LINE_WEIGHT * self._mixture(self.residuals_many(thetas), weights, scale)[1].sum(-1)
+
+    def log_likelihood(self, theta, weights, scale=1.0, r=None) -> tuple[float, np.ndarray]:
+        """The lines' log-likelihood and each segment's responsibilities ``(K + 1, N)``
+        (``r``: the residuals at ``theta``, where they are known)."""
+        r = self.residuals(theta) if r is None else r
+        comp, total = self._mixture(r[None], weights, scale)
+        return LINE_WEIGHT * float(total.sum()), np.exp(comp[0] - total[0])
+
+    def prior_derivatives(self, theta) -> tuple[np.ndarray, np.ndarray, float]:
+        """Gradient and (clipped, diagonal) curvature of the negative log prior (central
+        differences, every point in one pass), and the log prior itself."""
+        n, m = len(theta), self.n_cam
+        g, c = np.zeros(n), np.zeros(n)
+        steps = np.array([self.belief.roll.step, 2e-3, 4e-3])[self.free]
+        e = np.zeros((m, n))
+        e[np.arange(m), np.arange(m)] = steps
+        f = -self.log_prior_many(np.vstack([theta, theta + e, theta - e]))
+        f0, fp, fm = f[0], f[1 : 1 + m], f[1 + m :]
+        g[:m] = (fp - fm) / (2 * steps)
+        c[:m] = np.maximum((fp - 2 * f0 + fm) / steps**2, 0.0)
+        return g, c, -float(f0)
+
+    def jacobian(self, theta, r) -> np.ndarray:
+        """``(n, K, N)`` derivatives of the residuals (forward differences, in one pass)."""
+        eps = 1e-6
+        return (self.residuals_many(theta + eps * np.eye(len(theta))) - r) / eps
+
+    def normal_equations(self, theta, resp, scale, r):
+        """Gauss-Newton's ``(H, g)`` of the negative log posterior at ``theta`` (residuals
+        ``r`` there), and the log prior there."""
         jac = self.jacobian(theta, r)
         w = LINE_WEIGHT * resp[:-1] / (self.lines.sigma * scale) ** 2  # (K, N)
         jf = jac.reshape(len(theta), -1)
         wf, rf = w.ravel(), r.ravel()
         h = (jf * wf) @ jf.T
         g = jf @ (wf * rf)
-        gp, cp = self.prior_derivatives(theta)
-        return h + np.diag(cp), g + gp
+        gp, cp, log_prior = self.prior_derivatives(theta)
+        return h + np.diag(cp), g + gp, log_prior
 
-    def objective(self, theta, weights, scale) -> float:
-        return -(self.log_likelihood(theta, weights, scale)[0] + self.log_prior(theta))
+    def objective(self, theta, weights, scale) -> tuple[float, np.ndarray]:
+        """The negative log posterior at ``theta`` and the residuals there."""
+        r = self.residuals(theta)
+        return -(self.log_likelihood(theta, weights, scale, r)[0] + self.log_prior(theta)), r
 
     def fit(self, theta0) -> tuple[np.ndarray, np.ndarray, float]:
         """MAP ``theta``, the Hessian there, and the log evidence (Laplace)."""
@@ -383,33 +422,35 @@ class _Problem:
         k = self.s.n_points
         weights = np.r_[np.full(k, 0.5 / k), 0.5]
         ridge = np.r_[np.full(self.n_cam, 1.0), np.full(len(theta) - self.n_cam, 1e-2)]
+        r = self.residuals(theta)
         for it in range(ITERATIONS):
             scale = ANNEAL[it] if it < len(ANNEAL) else 1.0
-            _, resp = self.log_likelihood(theta, weights, scale)
+            _, resp = self.log_likelihood(theta, weights, scale, r)
             weights = np.maximum(resp.mean(1), 1e-3)
             weights /= weights.sum()
-            h, g = self.normal_equations(theta, resp, scale)
-            before = self.objective(theta, weights, scale)
+            h, g, log_prior = self.normal_equations(theta, resp, scale, r)
+            before = -(self.log_likelihood(theta, weights, scale, r)[0] + log_prior)
             lam = 1e-3
             for _ in range(6):  # damped Gauss-Newton step, halved until it helps
                 step = np.linalg.solve(h + np.diag(ridge * lam + 1e-9 * np.diag(h).max()), -g)
                 step *= min(1.0, MAX_STEP / max(np.max(np.abs(step)), 1e-12))
-                if self.objective(theta + step, weights, scale) < before:
-                    theta = theta + step
+                after, r_after = self.objective(theta + step, weights, scale)
+                if after < before:
+                    theta, r = theta + step, r_after
                     break
                 lam *= 10
             else:
                 step = np.zeros_like(theta)
             if scale == 1.0 and np.max(np.abs(step)) < 1e-6:
                 break
-        loglik, resp = self.log_likelihood(theta, weights)
-        h, _ = self.normal_equations(theta, resp, 1.0)
+        loglik, resp = self.log_likelihood(theta, weights, r=r)
+        h, _, log_prior = self.normal_equations(theta, resp, 1.0, r)
         h = h + np.diag(ridge)  # a proper, if wide, bound on what nothing constrains
         sign, logdet = np.linalg.slogdet(h)
         d = len(theta)
         evidence = (
             loglik
-            + self.log_prior(theta)
+            + log_prior
             + self.s.n_azimuths * _LOG_UNIFORM
             + 0.5 * d * math.log(2 * math.pi)
             - 0.5 * logdet
@@ -432,13 +473,10 @@ def _focal_marginal(prob: _Problem, theta: np.ndarray, cov: np.ndarray):
         np.r_[[logf_of(v) for v in np.linspace(lo, hi, 41)], theta[k] + sd * np.linspace(-3, 3, 13)]
     )
     along = cov[:, k] / cov[k, k]  # the other parameters' conditional optimum moves so
-    logpost = np.empty(len(grid))
-    cams = np.empty((len(grid), 3))
-    for i, g in enumerate(grid):
-        t = theta + along * (g - theta[k])
-        logpost[i] = prob.log_likelihood(t, prob.weights)[0] + prob.log_prior(t)
-        roll, pitch, logf, _ = prob.camera(t)
-        cams[i] = roll, pitch, _vfov_of(logf, prob.h_norm)
+    thetas = theta + np.outer(grid - theta[k], along)
+    logpost = prob.log_likelihood_many(thetas, prob.weights) + prob.log_prior_many(thetas)
+    cams = prob.cameras(thetas)
+    cams[:, 2] = focal_to_vfov(np.exp(cams[:, 2]), prob.h_norm)
     w = np.exp(logpost - logpost.max()) * np.gradient(grid)
     w /= w.sum()
     mean = w @ cams
