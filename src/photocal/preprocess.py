@@ -17,6 +17,7 @@ import numpy as np
 
 __all__ = [
     "Preprocess",
+    "effective_size",
     "to_effective_resolution",
     "letterbox",
     "letterbox_box",
@@ -40,13 +41,20 @@ class Preprocess:
         return to_tensor_layout(letterbox(small, self.input_size), self.mean, self.std)
 
 
+def effective_size(width: int, height: int, effective_height: int) -> tuple[int, int]:
+    """``(width, height)`` of a ``width x height`` photo at the effective resolution."""
+    if height <= effective_height:
+        return width, height
+    return max(1, int(round(width * effective_height / height))), effective_height
+
+
 def to_effective_resolution(image: np.ndarray, height: int) -> np.ndarray:
     """Area-downsample so the image is ``height`` pixels tall (never upsample)."""
     h, w = image.shape[:2]
-    if h <= height:
+    size = effective_size(w, h, height)
+    if size == (w, h):
         return image
-    width = max(1, int(round(w * height / h)))
-    return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
+    return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
 
 
 def letterbox_box(width: int, height: int, size: int) -> tuple[int, int, int, int]:

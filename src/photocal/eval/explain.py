@@ -3,10 +3,12 @@
 Guided backpropagation (Springenberg et al. 2015) passes a gradient back through a ReLU only
 where both the forward input and the gradient are positive; SmoothGrad (Smilkov et al. 2017)
 averages it over noisy copies of the input. For one head, the score is the logit of the bin the
-network predicts for the clean photo; the map is the per-pixel largest absolute channel of the
-averaged gradient, taken from the network's input back through the letterbox into the photo's
-own pixels (smoothed over one input pixel, against the checkerboard of strided convolutions)
-and scaled to [0, 1] (its 99th percentile is 1).
+network predicts for the clean photo. The averaged gradient with respect to the network's input
+is carried back through the preprocessing — the letterbox's bilinear scaling and the area
+downsampling to the effective resolution, both linear, so by their adjoints (transposes) — to a
+gradient with respect to the photo's own pixels (the uint8 rounding between them is taken as
+the identity); the map is its per-pixel largest absolute channel, scaled to [0, 1] (its 99th
+percentile is 1).
 """
 
 from __future__ import annotations
@@ -18,9 +20,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..preprocess import letterbox_box, to_effective_resolution
+from ..preprocess import effective_size, letterbox_box
 
-__all__ = ["HEAD_OF", "guided", "focus_map", "focus_overlay"]
+__all__ = ["HEAD_OF", "guided", "focus_map", "focus_overlay", "photo_gradient"]
 
 HEAD_OF = {"roll": "psi", "pitch": "rho", "vfov": "vfov"}
 
@@ -94,17 +96,43 @@ def focus_map(
         noisy = (x + sigma * torch.randn(x.shape, generator=rng)).requires_grad_(True)
         net(noisy)[head][0, target].backward()
         total += noisy.grad
-    grad = (total / samples)[0].abs().amax(0).numpy()  # (S, S)
-    # the stride-2 convolutions leave a checkerboard in input pixels: smooth over one
-    grad = cv2.GaussianBlur(grad, (0, 0), 1.0)
-    # back through the letterbox: the photo's region of the input, at the photo's size
-    small = to_effective_resolution(image, pre.effective_height)
-    x0, y0, nw, nh = letterbox_box(small.shape[1], small.shape[0], pre.input_size)
-    region = np.ascontiguousarray(grad[y0 : y0 + nh, x0 : x0 + nw])
-    h, w = image.shape[:2]
-    full = cv2.resize(region, (w, h), interpolation=cv2.INTER_LINEAR)
+    grad = photo_gradient((total / samples)[0].numpy(), image.shape[:2], pre)
+    full = np.abs(grad).max(0)
     top = float(np.percentile(full, 99))
     return np.clip(full / top, 0.0, 1.0).astype(np.float32) if top > 0 else full * 0.0
+
+
+def photo_gradient(grad: np.ndarray, shape: tuple[int, int], pre) -> np.ndarray:
+    """A gradient with respect to the network's input ``(C, S, S)`` carried back to the pixels
+    of the ``(H, W)`` photo it was preprocessed from (``pre``: its ``Preprocess``): through the
+    letterbox's bilinear scaling and the area downsampling, both linear, by their transposes.
+    Returns ``(C, H, W)`` float32."""
+    h, w = shape
+    sw, sh = effective_size(w, h, pre.effective_height)
+    x0, y0, nw, nh = letterbox_box(sw, sh, pre.input_size)
+    rows = _area_weights(h, sh) @ _linear_weights(sh, nh)  # (H, nh)
+    cols = _area_weights(w, sw) @ _linear_weights(sw, nw)  # (W, nw)
+    region = np.asarray(grad, np.float32)[:, y0 : y0 + nh, x0 : x0 + nw]
+    return np.stack([rows @ c @ cols.T for c in region])
+
+
+def _area_weights(n_in: int, n_out: int) -> np.ndarray:
+    """``(n_in, n_out)``: how much each of ``n_in`` pixels weighs in each of ``n_out`` after
+    ``cv2.INTER_AREA`` downsampling along one axis (the sources each output covers, by overlap;
+    the identity where nothing is downsampled)."""
+    if n_out >= n_in:
+        return np.eye(n_in, dtype=np.float32)
+    s = n_in / n_out
+    i, j = np.arange(n_in)[:, None], np.arange(n_out)[None]
+    overlap = np.minimum(i + 1, (j + 1) * s) - np.maximum(i, j * s)
+    return (np.clip(overlap, 0.0, None) / s).astype(np.float32)
+
+
+def _linear_weights(n_in: int, n_out: int) -> np.ndarray:
+    """``(n_in, n_out)`` weights of ``cv2.INTER_LINEAR`` resizing along one axis (each source's
+    unit impulse, resized)."""
+    eye = np.eye(n_in, dtype=np.float32)
+    return cv2.resize(eye, (n_out, n_in), interpolation=cv2.INTER_LINEAR).reshape(n_in, n_out)
 
 
 def focus_overlay(image: np.ndarray, focus: np.ndarray, strength: float = 0.6) -> np.ndarray:
