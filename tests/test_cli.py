@@ -334,6 +334,27 @@ def test_output_file_drops_a_partial_last_line_on_resume(tmp_path, capsys):
     assert sorted(r["path"].rsplit("/", 1)[1] for r in rows) == ["p0.jpg", "p1.jpg", "p2.jpg"]
 
 
+def test_output_file_keeps_a_whole_last_line_and_refuses_what_is_not_json_lines(tmp_path, capsys):
+    (tmp_path / "in").mkdir()
+    photo = _photo(tmp_path / "in" / "p0.jpg")
+    other = _photo(tmp_path / "in" / "p1.jpg", seed=1)
+    log = tmp_path / "cams.jsonl"
+    code, _, _ = _run(["calibrate", str(photo), "-o", str(log), "-q"], capsys)
+    assert code == 0
+    log.write_text(log.read_text().rstrip("\n"))  # whole, but its newline lost
+    code, _, err = _run(["calibrate", str(photo), str(other), "-o", str(log), "-q"], capsys)
+    assert code == 0 and "1 inputs already" in err and "dropped" not in err
+    assert len([json.loads(x) for x in log.read_text().splitlines()]) == 2
+    notes = tmp_path / "notes.txt"
+    notes.write_text("my notes line 1\nmy notes line 2")
+    for target, says in ((notes, "is not a JSON Lines file (line 1)"), (photo, "not a JSON"),
+                         (tmp_path / "in", "is a folder")):  # fmt: skip
+        before = target.read_bytes() if target.is_file() else None
+        code, out, err = _run(["calibrate", str(other), "-o", str(target)], capsys)
+        assert code == 2 and out == "" and says in err and len(err.strip().splitlines()) == 1
+        assert before is None or target.read_bytes() == before  # untouched
+
+
 @pytest.mark.parametrize(
     "args, says",
     [
@@ -343,11 +364,12 @@ def test_output_file_drops_a_partial_last_line_on_resume(tmp_path, capsys):
         (["--focal-px", "0"], "--focal-px 0 is impossible"),
         (["--roll-deg", "95"], "--roll-deg 95 is impossible"),
         (["--overlay", "/proc/nope/deeper"], "--overlay /proc/nope/deeper: cannot create"),
+        ([], "none.safetensors: no such file"),
     ],
 )
 def test_calibrate_usage_errors_come_before_any_work(tmp_path, capsys, args, says):
     photo = _photo(tmp_path / "a.jpg")
-    # A model that does not exist: loading it first would fail differently (exit 1).
+    # A model that does not exist is refused last: each of these must be found before it.
     code, out, err = _run(
         ["calibrate", str(photo), "--model", str(tmp_path / "none.safetensors"), *args], capsys
     )

@@ -6,6 +6,9 @@ interrupted run cut short repaired, one line appended at a time.
 >>> _ = p.write_text('{"a": 1}\\n{"a": 2}\\n{"a"')
 >>> repair_jsonl(p), read_jsonl(p), p.read_text()
 (True, [{'a': 1}, {'a': 2}], '{"a": 1}\\n{"a": 2}\\n')
+>>> _ = p.write_text('{"a": 1}\\n{"a": 2}')  # whole, only its newline missing: kept
+>>> repair_jsonl(p), p.read_text()
+(False, '{"a": 1}\\n{"a": 2}\\n')
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ import json
 import os
 from pathlib import Path
 
-__all__ = ["read_jsonl", "repair_jsonl", "append_jsonl"]
+__all__ = ["read_jsonl", "repair_jsonl", "append_jsonl", "check_jsonl"]
 
 
 def read_jsonl(path: str | Path) -> list:
@@ -31,18 +34,49 @@ def read_jsonl(path: str | Path) -> list:
     return rows
 
 
+def check_jsonl(path: str | Path) -> None:
+    """Raise ``ValueError`` unless ``path`` is missing, empty or JSON Lines (every whole line a
+    JSON value; the last may be cut short): an output file is appended to, so anything else —
+    a folder, a photo, notes — would be damaged."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{path} is a folder, not a JSON Lines file")
+    if not path.exists():
+        return
+    data = path.read_bytes()
+    lines = data.split(b"\n")
+    whole = lines[:-1] if not data.endswith(b"\n") else lines
+    for number, line in enumerate(whole, 1):
+        if not line.strip():
+            continue
+        try:
+            json.loads(line)
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            raise ValueError(
+                f"{path} is not a JSON Lines file (line {number}): refusing to append to it"
+            ) from None
+
+
 def repair_jsonl(path: str | Path) -> bool:
-    """Cut a partial last line from ``path``, so that lines appended next start on a line of
-    their own; True when there was one."""
+    """Make ``path`` end on a line break, so that lines appended next start on a line of their
+    own: a last line cut short by an interruption is cut off (True), a whole last line that
+    lacks only its newline gets one."""
     path = Path(path)
     if not path.exists():
         return False
     data = path.read_bytes()
     if not data or data.endswith(b"\n"):
         return False
-    with open(path, "r+b") as f:
-        f.truncate(data.rfind(b"\n") + 1)
-    return True
+    last = data[data.rfind(b"\n") + 1 :]
+    try:
+        json.loads(last)
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        with open(path, "r+b") as f:
+            f.truncate(data.rfind(b"\n") + 1)
+        return True
+    with open(path, "ab") as f:
+        f.write(b"\n")
+    return False
 
 
 def append_jsonl(path: str | Path, row, durable: bool = False) -> None:

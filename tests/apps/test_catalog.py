@@ -157,6 +157,17 @@ def test_border_points_and_bad_queries(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["search", "--db", "x", "--horizon", "0.5"])
     assert exc.value.code == 2
+    db = tmp_path / "cat.sqlite"
+    for bad in (["-k", "0"], ["--vfov-deg", "500"], ["--vfov-deg", "50", "--vfov-tol", "-1"]):
+        assert main(["search", "--db", str(db), "--horizon", "0.5,0.5", *bad]) == 2
+    (tmp_path / "empty").mkdir()
+    photo = tmp_path / "p.jpg"
+    write_image(photo, np.zeros((64, 64, 3), np.uint8))
+    for where, says in ((tmp_path / "empty", "no images found"), (tmp_path / "nope", "no such"),
+                        (photo, "is a file, not a folder")):  # fmt: skip
+        capsys.readouterr()
+        assert main(["index", str(where), "--db", str(db)]) in (1, 2)
+        assert says in capsys.readouterr().err and not db.exists()  # nothing left behind
 
 
 def test_another_model_reindexes_unless_kept(crops, tmp_path, capsys):

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 from manhattan import manhattan_image
+from PIL import Image
 from torch import nn
 
 from photocal import Calibrator
@@ -86,3 +87,10 @@ def test_cli_explain_writes_the_overlay_and_the_maps(calib, tmp_path):
     assert main(args + ["--param", "vfov", "--samples", "0"]) == 2
     onnx = ["--model", str(example_photo_path().parents[1] / "models" / "default.onnx")]
     assert main(args + onnx) == 2  # gradients need the PyTorch checkpoint
+    assert main(args[:-1] + [str(tmp_path / "focus.txt")]) == 2  # refused before any work
+    tiny = tmp_path / "tiny.png"
+    Image.fromarray(np.zeros((20, 40, 3), np.uint8)).save(tiny)
+    assert main(["explain", str(tiny), "-o", str(out)]) == 1  # too small, as for calibrate
+    deep = tmp_path / "new" / "folder" / "roll.npy"
+    assert main(args + ["--param", "roll", "--npy", str(deep)]) == 0
+    assert np.load(deep).shape == (600, 800)

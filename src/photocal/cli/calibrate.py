@@ -17,7 +17,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from ..export import FORMATS
-from .common import UsageError, check_camera_flags
+from .common import UsageError, check_camera_flags, set_threads
 
 __all__ = ["register", "expand_inputs", "overlay_paths"]
 
@@ -100,6 +100,10 @@ def _check_arguments(args) -> None:
         raise ValueError(f"--ray-workers {args.ray_workers} is impossible: give 1 or more")
     if args.export and not args.camera_height > 0:
         raise ValueError(f"--camera-height {args.camera_height:g} is impossible: give metres > 0")
+    if args.output:
+        from ..jsonl import check_jsonl
+
+        check_jsonl(args.output)
     for flag, folder in (("--overlay", args.overlay), ("--export-dir", args.export_dir)):
         if folder:
             try:
@@ -108,6 +112,8 @@ def _check_arguments(args) -> None:
                 raise ValueError(
                     f"{flag} {folder}: cannot create the folder ({exc.strerror})"
                 ) from None
+    if args.model and not Path(args.model).is_file():
+        raise ValueError(f"--model {args.model}: no such file")
 
 
 def overlay_paths(folder: Path, images: list[Path], example: Path | None = None) -> list[Path]:
@@ -127,16 +133,6 @@ def overlay_paths(folder: Path, images: list[Path], example: Path | None = None)
         name = rel.stem + ".jpg" if rel.suffix.lower() in (".jpg", ".jpeg") else rel.name + ".jpg"
         out.append(folder / rel.parent / name)
     return out
-
-
-def _set_threads(n: int) -> None:
-    """Torch's intra-op threads, where torch is there (ONNX Runtime takes its own default)."""
-    import importlib.util
-
-    if importlib.util.find_spec("torch") is not None:
-        import torch
-
-        torch.set_num_threads(n)
 
 
 def _cmd_calibrate(args) -> int:
@@ -161,7 +157,7 @@ def _cmd_calibrate(args) -> int:
     from tqdm import tqdm
 
     if args.threads:
-        _set_threads(args.threads)
+        set_threads(args.threads)
     files, errors = expand_inputs(paths, allow_uris=args.ray)
     overlays = (
         dict(zip(files, overlay_paths(Path(args.overlay), files, example))) if args.overlay else {}

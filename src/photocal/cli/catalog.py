@@ -31,6 +31,14 @@ def _pair(text: str) -> tuple[float, float]:
 def _cmd_index(args) -> int:
     from ..apps.catalog import Catalog
 
+    folder = Path(args.folder)
+    if not folder.is_dir():  # before the catalogue is made: a failed run leaves nothing behind
+        what = "is a file, not a folder" if folder.exists() else "no such folder"
+        raise UsageError(f"{args.folder}: {what}")
+    from ..imageio import find_images
+
+    if not find_images(folder):
+        raise ValueError(f"{args.folder}: no images found in this folder")
     with Catalog(args.db) as cat:
         r = cat.index(args.folder, model=args.model, keep_model=args.keep_model,
                       progress=not args.quiet)  # fmt: skip
@@ -48,6 +56,12 @@ def _cmd_search(args) -> int:
 
     if (args.vfov_tol is not None) and args.vfov_deg is None:
         raise UsageError("--vfov-tol needs --vfov-deg")
+    if args.k < 1:
+        raise UsageError(f"-k {args.k} is impossible: give 1 or more")
+    if args.vfov_deg is not None and not 0 < args.vfov_deg < 180:
+        raise UsageError(f"--vfov-deg {args.vfov_deg:g} is impossible: give 0-180 degrees")
+    if args.vfov_tol is not None and args.vfov_tol < 0:
+        raise UsageError(f"--vfov-tol {args.vfov_tol:g} is impossible: give 0 or more")
     if not Path(args.db).is_file():
         raise ValueError(f"{args.db}: no such catalogue (make one with 'photocal index')")
     query_path = None

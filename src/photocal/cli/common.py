@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import argparse
 
-__all__ = ["Parser", "UsageError", "size", "triple", "check_camera_flags"]
+__all__ = ["Parser", "UsageError", "size", "triple", "check_camera_flags", "set_threads"]
 
 
 class UsageError(Exception):
@@ -24,6 +24,16 @@ class Parser(argparse.ArgumentParser):
 
     def error(self, message):  # one line, exit status 2
         self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def set_threads(n: int) -> None:
+    """Torch's intra-op threads, where torch is there (ONNX Runtime takes its own default)."""
+    import importlib.util
+
+    if importlib.util.find_spec("torch") is not None:
+        import torch
+
+        torch.set_num_threads(n)
 
 
 def size(text: str) -> tuple[int, int]:
