@@ -66,6 +66,21 @@ def test_non_orthogonal_directions_are_atlanta_and_leave_the_focal_length_to_the
     assert math.degrees(r.vfov) == pytest.approx(50, abs=3)
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_lines_converging_above_a_camera_pitched_down_do_not_turn_it(seed):
+    # One horizontal direction seen from a camera pitched 35 deg down: its lines converge to a
+    # point above the frame, which the search first takes for the vertical one (a camera
+    # turned by some 45 deg and pitched up); the fit from the network's own camera, with that
+    # point as a horizontal direction, explains the same lines without turning it.
+    cam = Camera.from_vfov(640, 480, *rad([50, -35, 2]))
+    img = manhattan_image(cam, seed=seed, n=40, yaw_deg=60, directions=(0,))
+    belief, start = coarse(0, -32, 55)
+    r = refine_camera(img, belief, *start)
+    assert r.refined and r.inliers >= 30
+    assert math.degrees(r.roll) == pytest.approx(2, abs=2)
+    assert math.degrees(r.pitch) == pytest.approx(-35, abs=5)  # was +35.6, roll -43
+
+
 def _two_peaked_vfov(peaks_deg, width_deg=3.0):
     bins = default_bins()
     c = np.degrees(bins["vfov"].centers)

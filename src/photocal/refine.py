@@ -609,14 +609,16 @@ def refine_camera(
         return np.r_[full[free], az]
 
     hv = [v for v, _ in horizontals]
-    if vmask.any() or hv:
+    if vmask.any():
+        # Atlanta from the network's own camera, not from the proposed vertical point's: the
+        # fit is multimodal, and that point may be a horizontal one (lines converging above a
+        # camera pitched down look vertical), which the second start offers as a horizontal
+        # direction, so that the evidence, not the proposal, says which it is
+        candidates.append((_Structure(True, False, len(hv)), start((roll, pitch), base[2], hv)))
         candidates.append(
-            (
-                _Structure(bool(vmask.any()) or not hv, False, len(hv)),
-                start(cam_v if vmask.any() else start_h, base[2], hv),
-            )
+            (_Structure(True, False, len(hv) + 1), start((roll, pitch), base[2], [*hv, vz]))
         )
-    if hv and vmask.any():
+    if hv:
         candidates.append((_Structure(False, False, len(hv)), start(start_h, base[2], hv)))
     for i in range(len(hv)):
         for j in range(i + 1, len(hv)):
