@@ -226,7 +226,9 @@ def test_an_uncertain_field_of_view_is_said_in_words(tmp_path, capsys):
     path = tmp_path / "blank.png"
     write_image(path, np.full((480, 640, 3), 128, np.uint8))
     assert main(["calibrate", str(path)]) == 0
-    assert "(field of view uncertain: ±" in capsys.readouterr().out
+    said = capsys.readouterr()
+    assert "(field of view uncertain: ±" in said.out
+    assert "field of view uncertain" not in said.err  # said once, in the row
     # A line-rich photo whose lines measure the focal length says nothing of the kind.
     cam = Camera.from_vfov(640, 480, *rad([55, 6, -3]))
     sure = Calibrator.load().calibrate(manhattan_image(cam, seed=4, yaw_deg=30))

@@ -68,6 +68,9 @@ def expand_inputs(
     return files, errors
 
 
+IN_ROW = "field of view uncertain"  # the warning the table row itself carries
+
+
 def _table_row(d: dict) -> str:
     from ..metrics import number_or_dash
 
@@ -79,7 +82,7 @@ def _table_row(d: dict) -> str:
         f"±{_num(d['vfov_std_deg'])}°  pitch {_num(d['pitch_deg'])}"
         f"±{_num(d['pitch_std_deg'])}°  roll {_num(d['roll_deg'])}±{_num(d['roll_std_deg'])}°"
         f"  focal {_num(d['focal_px'], 0)} px  horizon {_num(d['horizon_offset'], 3)} h"
-        + "".join(f"  ({w})" for w in d["warnings"] if w.startswith("field of view uncertain"))
+        + "".join(f"  ({w})" for w in d["warnings"] if w.startswith(IN_ROW))
     )
 
 
@@ -225,7 +228,8 @@ def _cmd_calibrate(args) -> int:
             else:
                 print(_table_row(result), flush=True)
                 for w in result["warnings"]:
-                    bar.write(f"photocal: warning: {path}: {w}", file=sys.stderr)
+                    if not w.startswith(IN_ROW):  # said in the row already
+                        bar.write(f"photocal: warning: {path}: {w}", file=sys.stderr)
         if parquet is not None:
             parquet.close()
         bar.close()
