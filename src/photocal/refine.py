@@ -28,9 +28,10 @@ field-of-view belief lets the lines decide; a sharp one holds them.
 outlier: a mixture of a Gaussian in the angle between the segment and the ray from its midpoint
 to the vanishing point (sigma ``hypot(NOISE_DEG, NOISE_PX / length)``: long segments are
 precise) and a uniform angle (mixing weights fitted per image, EM). The maximum a posteriori
-camera is found by iteratively reweighted Gauss-Newton from proposals (RANSAC vanishing points,
-the closed-form focal length of an orthogonal pair), with the noise annealed from four times its
-size so that a prior a few degrees off still finds its lines.
+camera is found by iteratively reweighted Gauss-Newton from several starts (the network's own
+camera, RANSAC vanishing points, the closed-form focal length of an orthogonal pair: the
+posterior is multimodal), with the noise annealed from four times its size so that a prior a
+few degrees off still finds its lines.
 
 **Choice.** The Laplace approximation of each model's evidence ``p(lines | model)`` (likelihood
 and prior at the optimum, times the posterior volume; azimuths uniform; a BIC term for the
