@@ -51,6 +51,15 @@ MIN_SIDE = 32  # pixels: a smaller image holds no camera to speak of
 BACKENDS = ("torch", "onnx")
 
 
+def check_min_side(width: int, height: int, name: str, task: str = "calibrate") -> None:
+    """ValueError naming ``name`` when a ``width x height`` image is under ``MIN_SIDE``."""
+    if min(width, height) < MIN_SIDE:
+        raise ValueError(
+            f"{name}: {width}x{height} px is too small to {task} (the short side needs at "
+            f"least {MIN_SIDE} px)"
+        )
+
+
 def default_model_path(backend: str = "torch") -> Path:
     """The shipped model: its safetensors checkpoint, or the same network exported to ONNX."""
     suffix = {"torch": "safetensors", "onnx": "onnx"}[backend]
@@ -316,11 +325,7 @@ class Calibrator:
     def _load(self, image) -> LoadedImage:
         """A path, PIL image or uint8 RGB array -> :class:`LoadedImage` (too small: ValueError)."""
         loaded = self._read(image)
-        if min(loaded.width, loaded.height) < MIN_SIDE:
-            raise ValueError(
-                f"{loaded.path or 'image'}: {loaded.width}x{loaded.height} px is too small to "
-                f"calibrate (the short side needs at least {MIN_SIDE} px)"
-            )
+        check_min_side(loaded.width, loaded.height, loaded.path or "image")
         return loaded
 
     def _read(self, image) -> LoadedImage:

@@ -69,24 +69,16 @@ def rotation_matrix(pitch, roll):
     roll = np.asarray(roll, dtype=float)
     cp, sp = np.cos(pitch), np.sin(pitch)
     cr, sr = np.cos(roll), np.sin(roll)
-    zero, one = np.zeros_like(cp * cr), np.ones_like(cp * cr)
-    rx = np.stack(
+    zero = np.zeros_like(cp * cr)
+    # Rz(roll) @ Rx(pitch), entry by entry
+    return np.stack(
         [
-            np.stack([one, zero, zero], -1),
-            np.stack([zero, cp + zero, -sp + zero], -1),
+            np.stack([cr + zero, -sr * cp, sr * sp], -1),
+            np.stack([sr + zero, cr * cp, -cr * sp], -1),
             np.stack([zero, sp + zero, cp + zero], -1),
         ],
         -2,
     )
-    rz = np.stack(
-        [
-            np.stack([cr + zero, -sr + zero, zero], -1),
-            np.stack([sr + zero, cr + zero, zero], -1),
-            np.stack([zero, zero, one], -1),
-        ],
-        -2,
-    )
-    return rz @ rx
 
 
 def rotation_matrix_scalar(pitch: float, roll: float) -> np.ndarray:

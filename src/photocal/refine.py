@@ -51,7 +51,13 @@ import cv2
 import numpy as np
 
 from .bins import Bins
-from .camera import focal_to_vfov, pitch_to_rho, rotation_matrix_scalar, vfov_to_focal
+from .camera import (
+    focal_to_vfov,
+    pitch_to_rho,
+    rotation_matrix,
+    rotation_matrix_scalar,
+    vfov_to_focal,
+)
 from .lines import (
     detect_segments,
     homogeneous_lines,
@@ -274,13 +280,9 @@ class _Structure:
     def vanishing_points_many(self, roll, pitch, f, azimuths) -> np.ndarray:
         """``(M, K, 3)`` vanishing points of ``M`` cameras (arrays ``(M,)``; ``azimuths``
         ``(M, n_azimuths)``)."""
-        cp, sp, cr, sr = np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
-        # the columns of the world-to-camera rotation Rz(roll) Rx(pitch): the images of the
-        # world's x, up and z axes
-        x_axis = np.stack([cr, sr, np.zeros_like(cr)], -1)
-        up = np.stack([-sr * cp, cr * cp, sp], -1)
-        z_axis = np.stack([sr * sp, -cr * sp, cp], -1)
-        az = np.asarray(azimuths, float).reshape(len(cr), -1)
+        rot = rotation_matrix(pitch, roll)  # (M, 3, 3): its columns image the world's x, up, z
+        x_axis, up, z_axis = rot[..., 0], rot[..., 1], rot[..., 2]
+        az = np.asarray(azimuths, float).reshape(len(rot), -1)
         if self.pair:
             az = np.concatenate([az[:, :1], az[:, :1] + math.pi / 2, az[:, 1:]], 1)
         dirs = np.sin(az)[..., None] * x_axis[:, None] + np.cos(az)[..., None] * z_axis[:, None]

@@ -214,7 +214,8 @@ class Catalog:
 
         folder = Path(folder)
         if not folder.is_dir():
-            raise ValueError(f"{folder}: no such folder")
+            what = "is a file, not a folder" if folder.exists() else "no such folder"
+            raise ValueError(f"{folder}: {what}")
         model_path = Path(model) if model else default_model_path()
         digest = sha256_file(model_path)
         stored_model = self._meta("model_sha256")

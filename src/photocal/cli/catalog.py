@@ -31,18 +31,18 @@ def _pair(text: str) -> tuple[float, float]:
 def _cmd_index(args) -> int:
     from ..apps.catalog import Catalog
 
-    folder = Path(args.folder)
-    if not folder.is_dir():  # before the catalogue is made: a failed run leaves nothing behind
-        what = "is a file, not a folder" if folder.exists() else "no such folder"
-        raise UsageError(f"{args.folder}: {what}")
-    from ..imageio import find_images
-
-    if not find_images(folder):
-        raise ValueError(f"{args.folder}: no images found in this folder")
-    with Catalog(args.db) as cat:
-        r = cat.index(args.folder, model=args.model, keep_model=args.keep_model,
-                      progress=not args.quiet)  # fmt: skip
-        n = len(cat)
+    db = Path(args.db)
+    new = not db.exists()
+    try:
+        with Catalog(args.db) as cat:
+            r = cat.index(args.folder, model=args.model, keep_model=args.keep_model,
+                          progress=not args.quiet)  # fmt: skip
+            n = len(cat)
+    except ValueError:
+        if new:  # a failed first run (no such folder, no images) leaves no catalogue behind
+            for path in (db, db.with_name(db.name + "-wal"), db.with_name(db.name + "-shm")):
+                path.unlink(missing_ok=True)
+        raise
     print(
         f"photocal: {r.added} added, {r.updated} updated, {r.unchanged} unchanged, "
         f"{r.removed} removed, {len(r.failed)} failed; {n} photos in {args.db}",

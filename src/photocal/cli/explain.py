@@ -31,7 +31,7 @@ def _cmd_explain(args) -> int:
 
     import numpy as np
 
-    from ..calibrator import MIN_SIDE, Calibrator
+    from ..calibrator import Calibrator, check_min_side
     from ..eval.explain import HEAD_OF, focus_map, focus_overlay, guided
     from ..imageio import read_rgb, write_image
     from .common import set_threads
@@ -48,9 +48,7 @@ def _cmd_explain(args) -> int:
     if args.npy and Path(args.npy).suffix.lower() != ".npy":
         raise UsageError(f"--npy {args.npy}: give a .npy file")
     image = read_rgb(args.photo)
-    if min(image.shape[:2]) < MIN_SIDE:
-        raise ValueError(f"{args.photo}: {image.shape[1]}x{image.shape[0]} px is too small to "
-                         f"explain (the short side needs at least {MIN_SIDE} px)")  # fmt: skip
+    check_min_side(image.shape[1], image.shape[0], args.photo, "explain")
     if args.threads:
         set_threads(args.threads)
     calib = Calibrator.load(args.model, backend="torch")  # gradients: the PyTorch network
