@@ -69,26 +69,12 @@ def rotation_matrix(pitch, roll):
     roll = np.asarray(roll, dtype=float)
     cp, sp = np.cos(pitch), np.sin(pitch)
     cr, sr = np.cos(roll), np.sin(roll)
-    zero = np.zeros_like(cp * cr)
-    # Rz(roll) @ Rx(pitch), entry by entry
-    return np.stack(
-        [
-            np.stack([cr + zero, -sr * cp, sr * sp], -1),
-            np.stack([sr + zero, cr * cp, -cr * sp], -1),
-            np.stack([zero, sp + zero, cp + zero], -1),
-        ],
-        -2,
-    )
-
-
-def rotation_matrix_scalar(pitch: float, roll: float) -> np.ndarray:
-    """:func:`rotation_matrix` for one camera, built directly (fits call it thousands of times).
-
-    >>> bool(np.allclose(rotation_matrix_scalar(0.3, -0.2), rotation_matrix(0.3, -0.2)))
-    True
-    """
-    cp, sp, cr, sr = math.cos(pitch), math.sin(pitch), math.cos(roll), math.sin(roll)
-    return np.array([[cr, -sr * cp, sr * sp], [sr, cr * cp, -cr * sp], [0.0, sp, cp]])
+    # Rz(roll) @ Rx(pitch), entry by entry (fits build thousands of these a photo)
+    out = np.empty(np.broadcast_shapes(cp.shape, cr.shape) + (3, 3))
+    out[..., 0, 0], out[..., 0, 1], out[..., 0, 2] = cr, -sr * cp, sr * sp
+    out[..., 1, 0], out[..., 1, 1], out[..., 1, 2] = sr, cr * cp, -cr * sp
+    out[..., 2, 0], out[..., 2, 1], out[..., 2, 2] = 0.0, sp, cp
+    return out
 
 
 def horizon_offset(pitch, vfov):

@@ -55,7 +55,6 @@ from .camera import (
     focal_to_vfov,
     pitch_to_rho,
     rotation_matrix,
-    rotation_matrix_scalar,
     vfov_to_focal,
 )
 from .lines import (
@@ -127,28 +126,40 @@ class _Density:
         # the kernels within reach of x (8 widths) are a run of them: its bounds, made monotone
         reach_right = np.maximum.accumulate(centre + 8 * width)
         reach_left = np.minimum.accumulate((centre - 8 * width)[::-1])[::-1]
-        object.__setattr__(self, "_kernels", (centre, width, log_amp, reach_right, reach_left))
+        object.__setattr__(
+            self,
+            "_kernels",
+            (centre, 1.0 / width, log_amp, reach_right, reach_left, float(log_amp.max())),
+        )
 
     def __call__(self, x):
         """The log-density at ``x`` (a float, or an array of points evaluated at once)."""
         xs = np.asarray(x, float).reshape(-1)
-        lo_x, hi_x = xs.min(), xs.max()
+        lo_x, hi_x = (float(xs[0]),) * 2 if len(xs) == 1 else (xs.min(), xs.max())
         if not (math.isfinite(lo_x) and math.isfinite(hi_x)):  # nowhere: minus infinity
             out = np.full(xs.shape, -np.inf)
             ok = np.isfinite(xs)
             if ok.any():
                 out[ok] = self(xs[ok])
             return float(out[0]) if np.ndim(x) == 0 else out
-        centre, width, log_amp, reach_right, reach_left = self._kernels
+        centre, inv_width, log_amp, reach_right, reach_left, top = self._kernels
         # the kernels within reach of any of the points: a run of them
         a = int(reach_right.searchsorted(lo_x))
         b = max(int(reach_left.searchsorted(hi_x, side="right")), a + 1)
         a = min(a, len(centre) - 1)
-        z = (xs[:, None] - centre[a:b]) / width[a:b]
+        z = (xs[:, None] - centre[a:b]) * inv_width[a:b]
         terms = log_amp[a:b] - 0.5 * z * z
-        top = terms.max(1)
-        beyond = np.maximum(np.maximum(self.lo - xs, xs - self.hi), 0.0)
-        out = top + np.log(np.exp(terms - top[:, None]).sum(1)) - 0.5 * (beyond / self.tail) ** 2
+        # within reach a term is at most 32 below its kernel's amplitude, so the largest
+        # amplitude is a safe shift; beyond every kernel's reach, each point's own largest term
+        total = np.exp(terms - top).sum(1)
+        if total.min() > 1e-250:
+            out = top + np.log(total)
+        else:
+            row = terms.max(1)
+            out = row + np.log(np.exp(terms - row[:, None]).sum(1))
+        if lo_x < self.lo or hi_x > self.hi:
+            beyond = np.maximum(np.maximum(self.lo - xs, xs - self.hi), 0.0)
+            out = out - 0.5 * (beyond / self.tail) ** 2
         return float(out[0]) if np.ndim(x) == 0 else out
 
     def moments(self) -> tuple[float, float]:
@@ -288,15 +299,17 @@ class _Structure:
         dirs = np.sin(az)[..., None] * x_axis[:, None] + np.cos(az)[..., None] * z_axis[:, None]
         if self.vertical:
             dirs = np.concatenate([up[:, None], dirs], 1)
-        return dirs * np.stack([f, -f, np.ones_like(f)], -1)[:, None]
+        scale = np.ones((len(rot), 1, 3))
+        scale[:, 0, 0], scale[:, 0, 1] = f, -f
+        return dirs * scale
 
 
 def _signed_residuals(vps: np.ndarray, mid: np.ndarray, d: np.ndarray) -> np.ndarray:
     """``(K, N)`` signed sine of the angle between each segment (unit direction ``d``, midpoint
     ``mid``) and the ray from its midpoint to each vanishing point."""
-    to_vp = vps[:, None, :2] - vps[:, None, 2:3] * mid[None]
-    norm = np.maximum(np.linalg.norm(to_vp, axis=-1), 1e-12)
-    return (to_vp[..., 0] * d[None, :, 1] - to_vp[..., 1] * d[None, :, 0]) / norm
+    dx = vps[:, None, 0] - vps[:, None, 2] * mid[:, 0]
+    dy = vps[:, None, 1] - vps[:, None, 2] * mid[:, 1]
+    return (dx * d[:, 1] - dy * d[:, 0]) / np.maximum(np.hypot(dx, dy), 1e-12)
 
 
 class _Lines:
@@ -308,6 +321,7 @@ class _Lines:
         d = seg[:, 2:] - seg[:, :2]
         self.d = d / np.linalg.norm(d, axis=1, keepdims=True)
         self.sigma = np.hypot(math.radians(NOISE_DEG), NOISE_PX / np.maximum(length_px, 1.0))
+        self.log_norm = np.log(self.sigma * math.sqrt(2 * math.pi))  # at noise scale 1
         self.n = len(seg)
 
 
@@ -335,7 +349,8 @@ class _Problem:
 
     def cameras(self, thetas: np.ndarray) -> np.ndarray:
         """``(M, 3)`` (roll, pitch, log f) of ``(M, n)`` rows of parameters."""
-        cams = np.tile(self.base, (len(thetas), 1))
+        cams = np.empty((len(thetas), 3))
+        cams[:] = self.base
         cams[:, self.free] = thetas[:, : self.n_cam]
         return cams
 
@@ -366,12 +381,15 @@ class _Problem:
     def _mixture(self, r, weights, scale) -> tuple[np.ndarray, np.ndarray]:
         """``(M, K + 1, N)`` log of weight times density (the outlier last) and ``(M, N)``
         each segment's log-likelihood, for residuals ``r`` ``(M, K, N)``."""
-        sig = self.lines.sigma * scale
-        inl = -0.5 * (r / sig) ** 2 - np.log(sig * math.sqrt(2 * math.pi))
-        out = np.full((len(r), 1, self.lines.n), _LOG_UNIFORM)
-        comp = np.log(weights)[:, None] + np.concatenate([inl, out], axis=1)
-        top = comp.max(1)
-        return comp, top + np.log(np.exp(comp - top[:, None]).sum(1))
+        z = r / (self.lines.sigma * scale)
+        log_w = np.log(weights)
+        comp = np.empty((len(r), len(log_w), self.lines.n))
+        comp[:, :-1] = -0.5 * z * z - (self.lines.log_norm + math.log(scale)) + log_w[:-1, None]
+        out = _LOG_UNIFORM + log_w[-1]
+        comp[:, -1] = out
+        # the outlier's constant term is a safe shift: an inlier's is bounded above by its
+        # density's peak (a few nats), and one far below it only underflows to nothing
+        return comp, out + np.log1p(np.exp(comp[:, :-1] - out).sum(1))
 
     def log_likelihood_many(self, thetas, weights, scale=1.0) -> np.ndarray:
         return LINE_WEIGHT * self._mixture(self.residuals_many(thetas), weights, scale)[1].sum(-1)
@@ -488,7 +506,7 @@ def _focal_marginal(prob: _Problem, theta: np.ndarray, cov: np.ndarray):
 
 def _world_direction(vp: np.ndarray, roll: float, pitch: float, f: float) -> np.ndarray:
     """The world direction of a vanishing point seen by the camera (roll, pitch, f)."""
-    return rotation_matrix_scalar(pitch, roll).T @ vanishing_ray(vp, f)
+    return rotation_matrix(pitch, roll).T @ vanishing_ray(vp, f)
 
 
 def _azimuth(vp: np.ndarray, roll: float, pitch: float, f: float) -> float:
