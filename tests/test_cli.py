@@ -40,7 +40,10 @@ def _photo(path, w=320, h=240, seed=0, exif=None):
 
 
 def _run(args, capsys):
-    code = main(args)
+    try:
+        code = main(args)
+    except SystemExit as stop:  # argparse's own usage errors: the process's exit status
+        code = stop.code
     out, err = capsys.readouterr()
     return code, out, err
 
@@ -358,7 +361,7 @@ def test_output_file_keeps_a_whole_last_line_and_refuses_what_is_not_json_lines(
 @pytest.mark.parametrize(
     "args, says",
     [
-        (["--threads", "-1"], "--threads -1 is impossible"),
+        (["--threads", "-1"], "--threads: -1 is impossible"),
         (["--vfov-deg", "-5"], "strictly between 0 and 180 degrees"),
         (["--vfov-deg", "60", "--focal-px", "500"], "--vfov-deg and --focal-px conflict"),
         (["--focal-px", "0"], "--focal-px 0 is impossible"),

@@ -17,7 +17,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from ..export import FORMATS
-from .common import UsageError, check_camera_flags, set_threads
+from .common import UsageError, check_camera_flags, set_threads, threads
 
 __all__ = ["register", "expand_inputs", "overlay_paths"]
 
@@ -88,8 +88,6 @@ def _table_row(d: dict) -> str:
 
 def _check_arguments(args) -> None:
     """Usage errors (``ValueError``, exit status 2) before any work or model load."""
-    if args.threads < 0:
-        raise ValueError(f"--threads {args.threads} is impossible: give 0 (all) or more")
     check_camera_flags(args)
     if args.export_dir and not args.export:
         raise ValueError("--export-dir needs --export FORMAT")
@@ -469,6 +467,6 @@ def register(sub) -> None:
         metavar="DIR",
         help="also write the results as Parquet files in DIR; a rerun skips inputs done",
     )
-    c.add_argument("--threads", type=int, default=0, help="CPU threads (default: all)")
+    c.add_argument("--threads", type=threads, default=0, help="CPU threads (default: all)")
     c.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=_cmd_calibrate)

@@ -7,7 +7,15 @@ from __future__ import annotations
 
 import argparse
 
-__all__ = ["Parser", "UsageError", "size", "triple", "check_camera_flags", "set_threads"]
+__all__ = [
+    "Parser",
+    "UsageError",
+    "size",
+    "triple",
+    "threads",
+    "check_camera_flags",
+    "set_threads",
+]
 
 
 class UsageError(Exception):
@@ -34,6 +42,17 @@ def set_threads(n: int) -> None:
         import torch
 
         torch.set_num_threads(n)
+
+
+def threads(text: str) -> int:
+    """``--threads``: 0 for all, or a count."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"{n} is impossible: give 0 (all) or more")
+    return n
 
 
 def size(text: str) -> tuple[int, int]:

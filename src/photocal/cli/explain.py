@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 
 from ..extras import needs
-from .common import UsageError
+from .common import UsageError, threads
 
 __all__ = ["register"]
 
@@ -38,8 +38,6 @@ def _cmd_explain(args) -> int:
 
     if args.samples < 1:
         raise UsageError(f"--samples {args.samples} is impossible: give 1 or more")
-    if args.threads < 0:
-        raise UsageError(f"--threads {args.threads} is impossible: give 0 (all) or more")
     if args.model and not str(args.model).endswith(".safetensors"):
         raise UsageError(f"--model {args.model}: explain needs a .safetensors checkpoint "
                          "(the gradients come from the PyTorch network)")  # fmt: skip
@@ -88,6 +86,6 @@ def register(sub) -> None:
     e.add_argument("--npy", help="also save the map(s) as a NumPy array: (H, W) for one head, "
                    "(3, H, W) for all")  # fmt: skip
     e.add_argument("--model", help="a .safetensors checkpoint (default: the shipped model)")
-    e.add_argument("--threads", type=int, default=0, help="CPU threads (default: all)")
+    e.add_argument("--threads", type=threads, default=0, help="CPU threads (default: all)")
     e.set_defaults(func=_cmd_explain)
     needs(e, "torch")
