@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
         check_needs(args)
         return int(args.func(args) or 0)
     except UsageError as exc:
-        print(f"photocal: error: {exc}", file=sys.stderr)
+        print(f"{getattr(args, 'command_prog', 'photocal')}: error: {exc}", file=sys.stderr)
         return 2
     except (ValueError, RuntimeError, OSError) as exc:
         print(f"photocal: error: {exc}", file=sys.stderr)

@@ -1,6 +1,8 @@
 """What the command-line modules share: the one-line-error parser, usage errors, argument types.
 
-Exit status: 0 success, 1 some input failed, 2 usage error. Errors are one line on stderr.
+Exit status: 0 success, 1 some input failed, 2 usage error. Errors are one line on stderr: a
+usage error is prefixed with the command, as argparse does (``photocal search: error: ...``), an
+error met while working with ``photocal: error:``.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ class Parser(argparse.ArgumentParser):
     def __init__(self, *args, **kwargs):
         kwargs.setdefault("allow_abbrev", False)
         super().__init__(*args, **kwargs)
+        self.set_defaults(command_prog=self.prog)  # the deepest subcommand's wins
 
     def error(self, message):  # one line, exit status 2
         self.exit(2, f"{self.prog}: error: {message}\n")
