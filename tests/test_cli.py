@@ -242,12 +242,10 @@ def test_data_crop_cli(tmp_path, capsys):
     assert exc.value.code == 2
 
 
-def test_console_script_runs():
+@pytest.mark.parametrize("module", ["photocal", "photocal.cli"])
+def test_console_script_runs(module):
     out = subprocess.run(
-        [sys.executable, "-m", "photocal.cli", "--version"],
-        capture_output=True,
-        text=True,
-        check=True,
+        [sys.executable, "-m", module, "--version"], capture_output=True, text=True, check=True
     )
     assert out.stdout.startswith("photocal ")
 

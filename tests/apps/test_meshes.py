@@ -1,6 +1,6 @@
 import pytest
 
-from photocal.apps.meshes import FETCHED, fetch_meshes, load_mesh
+from photocal.apps.meshes import FETCHED, PRIMITIVES, available_meshes, fetch_meshes, load_mesh
 
 pytest.importorskip("trimesh")
 
@@ -10,6 +10,8 @@ def test_fetch_scanned_meshes_from_debian(tmp_path, monkeypatch, download_cache)
     cache = download_cache
     dest = fetch_meshes(tmp_path / "meshes", cache=cache, progress=False)
     monkeypatch.setenv("PHOTOCAL_MESHES", str(dest))
+    # what the service offers is what load_mesh can load: every fetched one
+    assert available_meshes() == [*PRIMITIVES, *FETCHED]
     for name in FETCHED:
         m = load_mesh(name, height=1.0)
         assert len(m.faces) > 500, name
@@ -25,6 +27,7 @@ def test_fetch_scanned_meshes_from_debian(tmp_path, monkeypatch, download_cache)
 
 def test_unfetched_named_mesh_says_how_to_get_it(tmp_path, monkeypatch):
     monkeypatch.setenv("PHOTOCAL_MESHES", str(tmp_path))
+    assert available_meshes() == list(PRIMITIVES)
     with pytest.raises(ValueError, match="photocal meshes fetch"):
         load_mesh("cow")
 

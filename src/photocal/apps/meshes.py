@@ -24,7 +24,15 @@ import numpy as np
 
 from ..extras import require
 
-__all__ = ["load_mesh", "mesh_names", "fetch_meshes", "mesh_dir", "PRIMITIVES", "FETCHED"]
+__all__ = [
+    "load_mesh",
+    "mesh_names",
+    "available_meshes",
+    "fetch_meshes",
+    "mesh_dir",
+    "PRIMITIVES",
+    "FETCHED",
+]
 
 # name -> default height in metres
 PRIMITIVES = {
@@ -55,6 +63,16 @@ def mesh_dir() -> Path:
     """Where fetched meshes live: ``$PHOTOCAL_MESHES`` or ``~/.cache/photocal/meshes``."""
     env = os.environ.get("PHOTOCAL_MESHES")
     return Path(env) if env else Path.home() / ".cache" / "photocal" / "meshes"
+
+
+def _fetched_path(name: str) -> Path:
+    """Where :func:`fetch_meshes` stores the named mesh (its own name, not the archive's)."""
+    return mesh_dir() / f"{name}.off"
+
+
+def available_meshes() -> list[str]:
+    """The names :func:`load_mesh` can load now: the primitives and the meshes fetched."""
+    return [*PRIMITIVES, *(n for n in FETCHED if _fetched_path(n).exists())]
 
 
 def _trimesh():
@@ -183,7 +201,7 @@ def load_mesh(name_or_path: str, up: str = "y", height: float | None = None):
     if name_or_path in PRIMITIVES:
         mesh, default_height = _primitive(name_or_path), PRIMITIVES[name_or_path]
     elif name_or_path in FETCHED:
-        path = mesh_dir() / f"{name_or_path}.off"
+        path = _fetched_path(name_or_path)
         if not path.exists():
             raise ValueError(
                 f"mesh {name_or_path!r} is not fetched yet: run 'photocal meshes fetch' first"

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from importlib.resources import files
 from pathlib import Path, PurePosixPath
 
+from ..apps.meshes import available_meshes
 from ..extras import require
 from ..jsonl import append_jsonl, read_jsonl, repair_jsonl
 from ..web import (
@@ -489,7 +490,7 @@ def create_app(config: ServiceConfig):
     @app.get("/v1/meshes")
     async def meshes():
         """The objects ``/v1/insert`` can place (the built-in ones, and fetched meshes)."""
-        return {"meshes": _available_meshes()}
+        return {"meshes": available_meshes()}
 
     @app.post("/v1/insert", status_code=202)
     async def insert(request: Request):
@@ -507,9 +508,9 @@ def create_app(config: ServiceConfig):
         if x is None or y is None:
             raise ApiError(422, "give the pixel x and y where the object stands")
         mesh = str(form.get("mesh") or "cone")
-        if mesh not in _available_meshes():
+        if mesh not in available_meshes():
             raise ApiError(
-                422, f"unknown mesh {mesh!r}: choose from {', '.join(_available_meshes())}"
+                422, f"unknown mesh {mesh!r}: choose from {', '.join(available_meshes())}"
             )
         height = _float(form, "camera_height", 0, 1000) or 1.6
         spp = int(_float(form, "spp", 0, 4097) or config.insert_spp)
@@ -641,13 +642,6 @@ def _version() -> str:
     from .. import __version__
 
     return __version__
-
-
-def _available_meshes() -> list[str]:
-    from ..apps.meshes import FETCHED, PRIMITIVES, mesh_dir
-
-    fetched = [n for n, (f, _) in FETCHED.items() if (mesh_dir() / f).exists()]
-    return [*PRIMITIVES, *fetched]
 
 
 def _check_ground(camera: dict, x: float, y: float, height: float) -> None:
