@@ -305,19 +305,20 @@ def test_json_has_warnings_and_no_stray_warning_key(tmp_path, capsys):
     assert code == 0 and row["warnings"] and "warning" not in row
 
 
-def test_overlays_of_same_named_inputs_in_two_folders_are_both_kept(tmp_path, capsys):
+def test_overlays_of_same_named_inputs_are_all_kept(tmp_path, capsys):
     for sub in ("day", "night"):
         (tmp_path / sub).mkdir()
         _photo(tmp_path / sub / "x.jpg", seed=len(sub))
     _photo(tmp_path / "night" / "x.png", seed=7)
+    _photo(tmp_path / "day" / "x.jpeg", seed=8)  # would be day/x.jpg too
     ov = tmp_path / "ov"
     code, _, err = _run(
         ["calibrate", str(tmp_path / "day"), str(tmp_path / "night"), "-q", "--overlay", str(ov)],
         capsys,
     )
-    assert code == 0 and "3 calibrated, 0 failed" in err
+    assert code == 0 and "4 calibrated, 0 failed" in err
     made = sorted(p.relative_to(ov).as_posix() for p in ov.rglob("*.jpg"))
-    assert made == ["day/x.jpg", "night/x.jpg", "night/x.png.jpg"]
+    assert made == ["day/x.jpeg.jpg", "day/x.jpg.jpg", "night/x.jpg", "night/x.png.jpg"]
 
 
 def test_output_file_drops_a_partial_last_line_on_resume(tmp_path, capsys):

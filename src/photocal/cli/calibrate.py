@@ -120,19 +120,31 @@ def _check_arguments(args) -> None:
 def overlay_paths(folder: Path, images: list[Path], example: Path | None = None) -> list[Path]:
     """Where each input's overlay goes: its path relative to the inputs' common folder, under
     ``folder``, so that two inputs of the same name in different folders keep both overlays
-    (the bundled example goes to the top). ``.jpg`` replaces a JPEG suffix and follows any other.
+    (the bundled example goes to the top). ``.jpg`` replaces a JPEG suffix and follows any other;
+    where that would give two inputs one overlay (``x.jpg`` and ``x.jpeg``), it follows the whole
+    name.
 
     >>> [p.as_posix() for p in overlay_paths(Path("out"), [Path("/d/a/x.jpg"), Path("/d/b/x.png")])]
     ['out/a/x.jpg', 'out/b/x.png.jpg']
+    >>> [p.name for p in overlay_paths(Path("out"), [Path("/d/x.jpg"), Path("/d/x.jpeg")])]
+    ['x.jpg.jpg', 'x.jpeg.jpg']
     """
     resolved = [p.resolve() for p in images]
     others = [r.parent for p, r in zip(images, resolved) if p != example]
     base = Path(os.path.commonpath(others)) if others else None
+    rels = [
+        Path(p.name) if p == example or base is None else r.relative_to(base)
+        for p, r in zip(images, resolved)
+    ]
+    short = [
+        rel.parent / (rel.stem if rel.suffix.lower() in (".jpg", ".jpeg") else rel.name)
+        for rel in rels
+    ]
     out = []
-    for p, r in zip(images, resolved):
-        rel = Path(p.name) if p == example or base is None else r.relative_to(base)
-        name = rel.stem + ".jpg" if rel.suffix.lower() in (".jpg", ".jpeg") else rel.name + ".jpg"
-        out.append(folder / rel.parent / name)
+    for rel, name in zip(rels, short):
+        if short.count(name) > 1 and rels.count(rel) == 1:
+            name = rel
+        out.append(folder / name.parent / (name.name + ".jpg"))
     return out
 
 
