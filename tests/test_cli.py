@@ -379,6 +379,27 @@ def test_calibrate_usage_errors_come_before_any_work(tmp_path, capsys, args, say
     assert code == 2 and out == "" and len(lines) == 1 and says in lines[0], err
 
 
+def test_a_model_that_does_not_load_is_a_usage_error(tmp_path, capsys):
+    from photocal.calibrator import default_model_path
+
+    photo = _photo(tmp_path / "a.jpg")
+    cut = tmp_path / "cut.safetensors"
+    cut.write_bytes(default_model_path("torch").read_bytes()[:3000])
+    (tmp_path / "notes.onnx").write_text("not a model")
+    for model, backend, says in (
+        (cut, "torch", "not a photocal checkpoint"),
+        (tmp_path / "notes.onnx", "onnx", "not an ONNX model"),
+        (photo, "onnx", "the onnx backend runs .onnx models"),
+    ):
+        code, out, err = _run(
+            ["calibrate", str(photo), str(photo), "--model", str(model), "--backend", backend],
+            capsys,
+        )
+        lines = err.strip().splitlines()  # no progress bar: nothing was started
+        assert code == 2 and out == "" and len(lines) == 1, err
+        assert f"--model {model}: " in lines[0] and says in lines[0], err
+
+
 def test_export_writes_every_camera_of_a_resumed_batch(tmp_path, capsys):
     for sub in ("day", "night"):
         (tmp_path / sub).mkdir()

@@ -154,6 +154,18 @@ def _cmd_calibrate(args) -> int:
     except (ValueError, UsageError) as exc:
         print(f"photocal calibrate: error: {exc}", file=sys.stderr)
         return 2
+    calib = None
+    if not args.ray:  # a model that cannot be loaded is a bad flag, said before any work
+        from ..calibrator import Calibrator
+
+        try:
+            calib = Calibrator.load(args.model, refine=not args.no_refine, backend=args.backend)
+        except Exception as exc:  # noqa: BLE001 - each runtime's own errors: one line
+            said = str(exc)
+            if not (args.model and said.startswith(str(args.model))):
+                said = f"{args.model or 'the shipped model'}: {said}"
+            print(f"photocal calibrate: error: --model {said}", file=sys.stderr)
+            return 2
     paths = list(args.paths)
     example = None
     if args.example:
@@ -213,7 +225,7 @@ def _cmd_calibrate(args) -> int:
             file=sys.stderr,
             disable=args.quiet or len(files) < 2,
         )
-        results = _on_ray(args, files) if args.ray else _in_threads(args, files, overlays)
+        results = _on_ray(args, files) if args.ray else _in_threads(args, files, overlays, calib)
         parquet = _ParquetSink(Path(args.parquet)) if args.parquet else None
         for path, result, error in results:
             bar.update(1)
@@ -258,13 +270,11 @@ def _cmd_calibrate(args) -> int:
     return 1 if failed else 0
 
 
-def _in_threads(args, files, overlays):
+def _in_threads(args, files, overlays, calib):
     """(path, JSON object or None, error or None) of each input, in order: the model here,
     decoding in threads (PIL releases the GIL), the network one image at a time."""
-    from ..calibrator import Calibrator
     from ..overlay import write_overlay
 
-    calib = Calibrator.load(args.model, refine=not args.no_refine, backend=args.backend)
     vfov = math.radians(args.vfov_deg) if args.vfov_deg else None
     roll = math.radians(args.roll_deg) if args.roll_deg is not None else None
     pitch = math.radians(args.pitch_deg) if args.pitch_deg is not None else None
