@@ -1,5 +1,6 @@
 import json
 import math
+import os
 
 import numpy as np
 import pytest
@@ -80,6 +81,15 @@ def test_report_plots_cache_and_methods_side_by_side(folder, tmp_path):
         == 0
     )
     assert cache.read_text() == before
+    # A photo changed since (its time stamp moved, as a copy over it would) is predicted
+    # again, and only it.
+    first = json.loads(before.splitlines()[0])["file"]
+    st = (folder / first).stat()
+    os.utime(folder / first, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    assert main(["evaluate", str(folder), "--methods", "vp", "--out", str(out), "-q",
+                 "--no-plots"]) == 0  # fmt: skip
+    again = [json.loads(x)["file"] for x in cache.read_text().splitlines()]
+    assert len(again) == len(before.splitlines()) + 1 and again[-1] == first
     # A changed method (another constant camera) is predicted again.
     main(
         [

@@ -2,8 +2,9 @@
 
 REPORT_DIR/
     predictions/NAME.jsonl      one line per image: file, vfov_deg, pitch_deg, roll_deg[, error],
-                                seconds (cached: a rerun only predicts the images still missing,
-                                and redoes a method whose fingerprint - e.g. its model - changed)
+                                seconds, stamp (cached: a rerun only predicts the images still
+                                missing or changed since - their size and time stamp - and redoes
+                                a method whose fingerprint - e.g. its model - changed)
     predictions/NAME.meta.json  the method's fingerprint
     summary.json                {"n", "methods": {NAME: {"n", "failures", "roll"|"pitch"|"vfov":
                                 {"n", "failures", "mean", "median", "auc": [1, 5, 10 deg, %]},
@@ -52,7 +53,17 @@ def run_method(
     if meta.exists() and json.loads(meta.read_text()).get("fingerprint") != fp:
         cache.unlink(missing_ok=True)  # the method changed: its old answers do not count
     meta.write_text(json.dumps({"method": method.name, "fingerprint": fp}) + "\n")
-    done = {d["file"]: d for d in read_jsonl(cache) if "file" in d}
+
+    def stamp(name: str) -> list[int] | None:  # a file changed since it was predicted
+        try:
+            st = (folder / name).stat()
+        except OSError:
+            return None
+        return [st.st_size, st.st_mtime_ns]
+
+    # an answer (or a method's "no answer") counts while its file is the one it was made from
+    rows = [d for d in read_jsonl(cache) if "file" in d]
+    done = {d["file"]: d for d in rows if d.get("stamp") == stamp(d["file"])}
     todo = [r for r in records if r["file"] not in done]
     with (
         open(cache, "a") as f,
@@ -72,6 +83,7 @@ def run_method(
             for r, p in zip(batch, preds, strict=True):
                 line = {
                     "file": r["file"],
+                    "stamp": stamp(r["file"]),
                     **{k: p.get(k) for k in ("vfov_deg", "pitch_deg", "roll_deg")},
                     **({"error": p["error"]} if p.get("error") else {}),
                     "seconds": round(dt, 5),
