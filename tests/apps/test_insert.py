@@ -183,6 +183,9 @@ def test_cli_insert_and_its_errors(tmp_path, capsys):
         (["--at", "100,120", "--vfov-deg", "50"], "all three", 2),  # a usage error
         (["--at", "100,120", "--vfov-deg", "-50"], "strictly between 0 and 180", 2),
         (["--at", "100,120", "--spp", "0"], "1 or more samples per pixel", 2),
+        (["--at", "100,120", "--object-height", "0"], "--object-height 0 is impossible", 2),
+        (["--at", "100,120", "--camera-height", "-1"], "--camera-height -1 is impossible", 2),
+        (["--at", "100,120", "--light", str(src)], "twice as wide as it is tall", 1),
     ]
     for extra, message, code in cases:
         args = [

@@ -35,6 +35,20 @@ def _cmd_insert(args) -> int:
             "give all three of --vfov-deg, --pitch-deg and --roll-deg, or none "
             "(then the calibrator estimates them)"
         )
+    for flag, value in (("--camera-height", args.camera_height),
+                        ("--object-height", args.object_height)):  # fmt: skip
+        if value is not None and not value > 0:
+            raise UsageError(f"{flag} {value:g} is impossible: give metres > 0")
+    light = args.envmap or args.light
+    pano = None
+    if light not in ("photo", "sky"):  # read first: a bad panorama is found before any work
+        from ..panorama import load_panorama
+
+        try:
+            pano = load_panorama(light)
+        except ValueError as exc:  # named by its flag: the photo is a file too
+            said = str(exc).removeprefix(f"{light}: ")
+            raise ValueError(f"--light {light}: {said}") from None
     mesh = load_mesh(args.mesh, up=args.up, height=args.object_height)
     image = read_rgb(args.image)
     h, w = image.shape[:2]
@@ -59,7 +73,6 @@ def _cmd_insert(args) -> int:
 
     ground_point(cam, float(args.at[0]), float(args.at[1]), args.camera_height)  # fails first
     envmap, envmap_yaw, match = None, math.radians(args.envmap_yaw_deg), True
-    light = args.envmap or args.light
     if light == "photo":
         from ..apps.lighting import environment_from_photo
 
@@ -73,14 +86,10 @@ def _cmd_insert(args) -> int:
                 else "no light in view (soft light from the photo)"
             )
             print(f"lighting from the photo: {where}", file=sys.stderr)
-    elif light != "sky":
-        from ..panorama import read_image_file
+    elif pano is not None:
+        from ..colour import display_decode
 
-        envmap, hdr = read_image_file(light)
-        if not hdr:
-            from ..colour import display_decode
-
-            envmap = display_decode(envmap)
+        envmap = pano.image[..., :3] if pano.hdr else display_decode(pano.image[..., :3])
     res = insert_object(
         image,
         cam,
