@@ -379,6 +379,22 @@ def test_calibrate_usage_errors_come_before_any_work(tmp_path, capsys, args, say
     assert code == 2 and out == "" and len(lines) == 1 and says in lines[0], err
 
 
+def test_a_resumed_output_refuses_other_settings(tmp_path, capsys):
+    (tmp_path / "in").mkdir()
+    for i in range(2):
+        _photo(tmp_path / "in" / f"p{i}.jpg", seed=i)
+    log = tmp_path / "cams.jsonl"
+    base = ["calibrate", str(tmp_path / "in"), "-o", str(log), "-q"]
+    assert _run([*base, "--no-refine"], capsys)[0] == 0
+    rows = log.read_text()
+    code, out, err = _run([*base, "--vfov-deg", "60"], capsys)
+    assert code == 2 and out == "" and len(err.strip().splitlines()) == 1
+    assert "other settings" in err and "vfov_deg None then, 60.0 now" in err
+    assert "refine False then, True now" in err and log.read_text() == rows  # untouched
+    code, _, err = _run([*base, "--no-refine"], capsys)  # the same settings: resumed
+    assert code == 0 and "2 inputs already" in err and log.read_text() == rows
+
+
 def test_a_model_that_does_not_load_is_a_usage_error(tmp_path, capsys):
     from photocal.calibrator import default_model_path
 

@@ -105,6 +105,7 @@ def _check_arguments(args) -> None:
         from ..jsonl import check_jsonl
 
         check_jsonl(args.output)
+        _check_settings(args)
     for flag, folder in (("--overlay", args.overlay), ("--export-dir", args.export_dir)):
         if folder:
             try:
@@ -214,6 +215,7 @@ def _cmd_calibrate(args) -> int:
                 file=sys.stderr,
             )
         Path(args.output).parent.mkdir(parents=True, exist_ok=True)
+        _settings_file(args.output).write_text(json.dumps(_settings(args), indent=1) + "\n")
         record = open(args.output, "a")  # noqa: SIM115 - closed below
     calibrated = 0
     exported = _earlier_results(Path(args.output)) if args.export and args.output else []
@@ -389,6 +391,47 @@ def _write_exports(results: list[dict], args) -> int:
             file=sys.stderr,
         )
     return failed
+
+
+def _settings(args) -> dict:
+    """What the answers of a run depend on besides the photos: the model (its file's size and
+    time stamp) and the flags that change an answer."""
+    from .. import __version__
+
+    model = Path(args.model).resolve() if args.model else None
+    return {
+        "photocal": __version__,
+        "model": str(model) if model else "shipped",
+        "model_file": [model.stat().st_size, model.stat().st_mtime_ns] if model else None,
+        "backend": args.backend or "default",
+        "refine": not args.no_refine,
+        "exif": not args.no_exif,
+        **{k: getattr(args, k) for k in ("vfov_deg", "focal_px", "roll_deg", "pitch_deg")},
+    }
+
+
+def _settings_file(output: str | Path) -> Path:
+    return Path(f"{output}.settings.json")
+
+
+def _check_settings(args) -> None:
+    """A resumed ``-o`` file must hold answers made as this run makes them: its settings are
+    kept beside it, and a run with others is refused (their answers would be mixed)."""
+    kept = _settings_file(args.output)
+    if not (kept.is_file() and Path(args.output).is_file() and Path(args.output).stat().st_size):
+        return
+    try:
+        before = json.loads(kept.read_text())
+    except (OSError, ValueError):
+        return  # unreadable: nothing to compare with
+    now = _settings(args)
+    changed = [k for k in now if before.get(k) != now[k]]
+    if changed:
+        said = ", ".join(f"{k} {before.get(k)!r} then, {now[k]!r} now" for k in changed)
+        raise ValueError(
+            f"-o {args.output} holds answers made with other settings ({said}): give another "
+            "-o file, or the same settings"
+        )
 
 
 def _earlier_results(path: Path) -> list[dict]:
