@@ -463,3 +463,32 @@ def test_the_page_in_headless_chromium(server, chromium):
         assert "Inserted a" in browser.find_element(By.ID, "status").text
         assert browser.find_element(By.ID, "download-composite").is_displayed()
         assert not browser.find_element(By.ID, "error").is_displayed()
+
+
+def test_a_port_in_use_is_refused_before_the_service_says_it_is_there(tmp_path):
+    import socket
+
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        r = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "photocal",
+                "serve",
+                "--port",
+                str(port),
+                "--workers",
+                "1",
+                "--data-dir",
+                str(tmp_path / "data"),
+            ],  # fmt: skip
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+    assert r.returncode == 1 and "http://" not in r.stderr
+    assert r.stderr.strip() == f"photocal: error: 127.0.0.1:{port}: cannot listen there " \
+        "(Address already in use)"  # fmt: skip

@@ -47,6 +47,7 @@ def _cmd_serve(args) -> int:
         batch_max_files=args.batch_max_files,
         zip_max_total_mb=args.zip_max_mb,
     )
+    _check_port(args.host, args.port)
     print(
         f"photocal serve: http://{args.host}:{args.port}/ ({config.workers} worker"
         f"{'s' * (config.workers != 1)}"
@@ -55,6 +56,24 @@ def _cmd_serve(args) -> int:
     )
     run(config, args.host, args.port)
     return 0
+
+
+def _check_port(host: str, port: int) -> None:
+    """Refuse a port another program holds before saying that the service is there (the
+    server binds it again itself, with address reuse, as this probe does)."""
+    import socket
+
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except socket.gaierror as exc:
+        raise UsageError(f"--host {host}: {exc.strerror}") from None
+    family, kind, proto, _, address = infos[0]
+    with socket.socket(family, kind, proto) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind(address)
+        except OSError as exc:
+            raise OSError(f"{host}:{port}: cannot listen there ({exc.strerror})") from None
 
 
 def register(sub) -> None:
