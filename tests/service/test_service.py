@@ -472,23 +472,9 @@ def test_a_port_in_use_is_refused_before_the_service_says_it_is_there(tmp_path):
         held.bind(("127.0.0.1", 0))
         held.listen()
         port = held.getsockname()[1]
+        serve = ["serve", "--port", str(port), "--workers", "1", "--data-dir", str(tmp_path)]
         r = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "photocal",
-                "serve",
-                "--port",
-                str(port),
-                "--workers",
-                "1",
-                "--data-dir",
-                str(tmp_path / "data"),
-            ],  # fmt: skip
-            capture_output=True,
-            text=True,
-            timeout=120,
+            [sys.executable, "-m", "photocal", *serve], capture_output=True, text=True, timeout=120
         )
-    assert r.returncode == 1 and "http://" not in r.stderr
-    assert r.stderr.strip() == f"photocal: error: 127.0.0.1:{port}: cannot listen there " \
-        "(Address already in use)"  # fmt: skip
+    said = f"photocal: error: 127.0.0.1:{port}: cannot listen there (Address already in use)"
+    assert r.returncode == 1 and r.stderr.strip() == said  # and no address announced
