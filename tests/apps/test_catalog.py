@@ -145,6 +145,10 @@ def test_retrieval_finds_photos_with_a_like_true_horizon(crops, tmp_path, capsys
     montage = tmp_path / "m.jpg"
     assert main(["search", "--db", str(db), "--horizon", "0.5,0.5", "--montage", str(montage)]) == 0
     assert montage.stat().st_size > 5000
+    capsys.readouterr()  # a search nothing matches says so, and is not an error
+    assert main(["search", "--db", str(db), "--horizon", "0.5,0.5", "--vfov-deg", "170"]) == 0
+    out, err = capsys.readouterr()
+    assert out == "" and "no catalogued photo matches" in err
 
 
 def test_border_points_and_bad_queries(tmp_path, capsys):
@@ -154,6 +158,14 @@ def test_border_points_and_bad_queries(tmp_path, capsys):
     assert border_points(up) is None and border_points(est.replace(pitch=None)) is None
     assert main(["search", "--db", str(tmp_path / "none.sqlite"), "--horizon", "0.5,0.5"]) == 1
     assert "no such catalogue" in capsys.readouterr().err
+    assert main(["search", "--db", str(tmp_path), "--horizon", "0.5,0.5"]) == 1
+    assert "is a folder, not a catalogue" in capsys.readouterr().err
+    montage = ["--montage", str(tmp_path / "m.xyz")]  # refused before any search
+    assert (
+        main(["search", "--db", str(tmp_path / "none.sqlite"), "--horizon", "0.5,0.5", *montage])
+        == 2
+    )
+    assert "the montage is an image" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:
         main(["search", "--db", "x", "--horizon", "0.5"])
     assert exc.value.code == 2

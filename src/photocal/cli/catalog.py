@@ -7,7 +7,7 @@ import math
 import sys
 from pathlib import Path
 
-from .common import UsageError
+from .common import IMAGE_OUTPUTS, UsageError
 
 __all__ = ["register", "write_montage"]
 
@@ -62,6 +62,10 @@ def _cmd_search(args) -> int:
         raise UsageError(f"--vfov-deg {args.vfov_deg:g} is impossible: give 0-180 degrees")
     if args.vfov_tol is not None and args.vfov_tol < 0:
         raise UsageError(f"--vfov-tol {args.vfov_tol:g} is impossible: give 0 or more")
+    if args.montage and Path(args.montage).suffix.lower() not in IMAGE_OUTPUTS:
+        raise UsageError(f"--montage {args.montage}: the montage is an image: give .jpg or .png")
+    if Path(args.db).is_dir():
+        raise ValueError(f"{args.db} is a folder, not a catalogue (make one with 'photocal index')")
     if not Path(args.db).is_file():
         raise ValueError(f"{args.db}: no such catalogue (make one with 'photocal index')")
     query_path = None
@@ -93,6 +97,9 @@ def _cmd_search(args) -> int:
                 f"{m.distance:8.4f}  {m.path}  horizon {m.horizon_left:.3f} / "
                 f"{m.horizon_right:.3f} h  vfov {m.vfov_deg:.1f}°"
             )
+    if not matches:
+        filters = " within the field-of-view range given" if args.vfov_deg is not None else ""
+        print(f"photocal: no catalogued photo matches{filters}", file=sys.stderr)
     if args.montage:
         write_montage(args.montage, query_path, points, matches)
         print(f"montage: {args.montage}", file=sys.stderr)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 
 __all__ = [
+    "IMAGE_OUTPUTS",
     "Parser",
     "UsageError",
     "size",
@@ -18,6 +19,10 @@ __all__ = [
     "check_camera_flags",
     "set_threads",
 ]
+
+
+# What an image written by a command may be named (PIL's writers; .npy and the like are not).
+IMAGE_OUTPUTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
 
 
 class UsageError(Exception):

@@ -5,12 +5,9 @@ from __future__ import annotations
 import sys
 
 from ..extras import needs
-from .common import UsageError, threads
+from .common import IMAGE_OUTPUTS, UsageError, threads
 
 __all__ = ["register"]
-
-
-OVERLAY_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
 
 
 def _labelled(panel, text: str):
@@ -41,7 +38,7 @@ def _cmd_explain(args) -> int:
     if args.model and not str(args.model).endswith(".safetensors"):
         raise UsageError(f"--model {args.model}: explain needs a .safetensors checkpoint "
                          "(the gradients come from the PyTorch network)")  # fmt: skip
-    if Path(args.output).suffix.lower() not in OVERLAY_SUFFIXES:
+    if Path(args.output).suffix.lower() not in IMAGE_OUTPUTS:
         raise UsageError(f"-o {args.output}: the overlay is an image: give .png or .jpg")
     if args.npy and Path(args.npy).suffix.lower() != ".npy":
         raise UsageError(f"--npy {args.npy}: give a .npy file")
