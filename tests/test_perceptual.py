@@ -67,5 +67,7 @@ def test_cli_prints_json(capsys):
     assert main(["perceptual", "--truth", "60,0,0", "--estimate", "60,0,12"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["sensitivity"] > 80 and "reconstructed" in out["measure"]
-    assert main(["perceptual", "--truth", "200,0,0", "--estimate", "60,0,0"]) == 1
-    assert "not a valid" in capsys.readouterr().err
+    assert main(["perceptual", "--truth", "200,0,0", "--estimate", "60,0,0"]) == 2  # a bad flag
+    err = capsys.readouterr().err
+    assert err.startswith("photocal perceptual: error: --truth 200,0,0:")
+    assert "strictly between 0 and 180" in err and len(err.splitlines()) == 1

@@ -200,7 +200,10 @@ def perceptual_sensitivity(
     for name, cam in (("ground truth", ground_truth), ("estimate", estimate)):
         v = np.asarray(cam[0], float)
         if np.any(~np.isfinite(np.asarray(cam, float))) or np.any((v <= 0) | (v >= 180)):
-            raise ValueError(f"{name} camera {cam!r} is not a valid (vfov, pitch, roll)")
+            raise ValueError(
+                f"{name} camera {cam!r} is not a valid (vfov, pitch, roll): the vertical field "
+                "of view must lie strictly between 0 and 180 degrees, and every angle be finite"
+            )
         if np.any(np.abs(np.asarray(cam[1], float)) >= 90):
             raise ValueError(f"{name} pitch must lie strictly between -90 and 90 degrees")
     s = (measure or default_measure()).sensitivity(features(ground_truth, estimate))

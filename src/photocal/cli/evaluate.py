@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 
@@ -88,6 +89,12 @@ def _cmd_perceptual(args) -> int:
 
     from ..perceptual import default_measure, load_measure, perceptual_sensitivity
 
+    for flag, cam in (("--truth", args.truth), ("--estimate", args.estimate)):
+        if not 0 < cam[0] < 180 or not all(map(math.isfinite, cam)):
+            raise UsageError(
+                f"{flag} {','.join(f'{v:g}' for v in cam)}: the vertical field of view must "
+                "lie strictly between 0 and 180 degrees (VFOV,PITCH,ROLL)"
+            )
     measure = load_measure(args.measure) if args.measure else default_measure()
     s = perceptual_sensitivity(args.truth, args.estimate, measure)
     print(
