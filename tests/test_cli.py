@@ -361,6 +361,7 @@ def test_output_file_keeps_a_whole_last_line_and_refuses_what_is_not_json_lines(
     "args, says",
     [
         (["--threads", "-1"], "--threads: -1 is impossible"),
+        (["--bogus"], "photocal calibrate: error: unrecognized arguments: --bogus"),
         (["--vfov-deg", "-5"], "strictly between 0 and 180 degrees"),
         (["--vfov-deg", "60", "--focal-px", "500"], "--vfov-deg and --focal-px conflict"),
         (["--focal-px", "0"], "--focal-px 0 is impossible"),

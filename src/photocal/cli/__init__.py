@@ -38,7 +38,9 @@ def _version() -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:  # said by the subcommand, as its own usage errors are
+        parser.exit(2, f"{args.command_prog}: error: unrecognized arguments: {' '.join(unknown)}\n")
     args.argv = list(sys.argv[1:] if argv is None else argv)
     try:
         check_needs(args)
