@@ -93,3 +93,7 @@ def test_cli_transfer_pastes_and_refuses_a_mismatched_target(tmp_path, capsys):
     assert "would notice" in err and "photocal search" in err
     assert main(args + ["--force"]) == 0
     assert main(args + ["--camera-height", "1.5", "--source-camera-height", "2"]) == 2
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as stop:  # corners swapped: refused before any work
+        main(["transfer", str(photo), "--box", "320,328,212,438", "--to", str(photo)])
+    assert stop.value.code == 2 and "is empty: give X0 < X1" in capsys.readouterr().err

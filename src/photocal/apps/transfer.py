@@ -39,7 +39,9 @@ def mask_from_box(image: np.ndarray, box: tuple[int, int, int, int], iterations:
     """An object mask from a box ``(x0, y0, x1, y1)`` around it, refined by OpenCV's GrabCut."""
     x0, y0, x1, y1 = (int(round(v)) for v in box)
     h, w = image.shape[:2]
-    if not (0 <= x0 < x1 <= w and 0 <= y0 < y1 <= h):
+    if not (x0 < x1 and y0 < y1):
+        raise ValueError(f"box {box} is empty: give X0,Y0,X1,Y1 with X0 < X1 and Y0 < Y1")
+    if not (0 <= x0 and x1 <= w and 0 <= y0 and y1 <= h):
         raise ValueError(f"box {box} does not lie inside the {w}x{h} image")
     mask = np.zeros((h, w), np.uint8)
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
@@ -52,7 +54,10 @@ def _contact_and_top(mask: np.ndarray) -> tuple[tuple[float, float], tuple[float
     """The mask's contact point (middle of its lowest row) and top (middle of its highest)."""
     rows = np.flatnonzero((mask > 0.5).any(1))
     if len(rows) == 0:
-        raise ValueError("the object mask is empty")
+        raise ValueError(
+            "the object mask is empty (from a box: draw it tighter around the object, or give "
+            "a mask)"
+        )
     bottom, top = int(rows[-1]), int(rows[0])
     xb = np.flatnonzero(mask[bottom] > 0.5).mean()
     xt = np.flatnonzero(mask[top] > 0.5).mean()

@@ -118,6 +118,8 @@ def _box(text: str) -> tuple[int, int, int, int]:
         x0, y0, x1, y1 = (int(round(float(v))) for v in text.split(","))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected X0,Y0,X1,Y1 in pixels, got {text!r}") from None
+    if not (x0 < x1 and y0 < y1):
+        raise argparse.ArgumentTypeError(f"{text} is empty: give X0 < X1 and Y0 < Y1")
     return x0, y0, x1, y1
 
 
