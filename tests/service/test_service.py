@@ -478,3 +478,15 @@ def test_a_port_in_use_is_refused_before_the_service_says_it_is_there(tmp_path):
         )
     said = f"photocal: error: 127.0.0.1:{port}: cannot listen there (Address already in use)"
     assert r.returncode == 1 and r.stderr.strip() == said  # and no address announced
+
+
+@pytest.mark.parametrize(
+    "flags", [["--max-upload-mb", "0"], ["--insert-spp", "0"], ["--max-queue", "-1"]]
+)
+def test_impossible_limits_are_usage_errors(flags, capsys, tmp_path):
+    from photocal.cli import main
+
+    assert main(["serve", "--data-dir", str(tmp_path), *flags]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"photocal serve: error: {flags[0]} {flags[1]} is impossible")
+    assert len(err.splitlines()) == 1

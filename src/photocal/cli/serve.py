@@ -20,6 +20,21 @@ def _cmd_serve(args) -> int:
         raise UsageError(f"--workers {args.workers} is impossible: give 1 or more")
     if not 0 < args.port < 65536:
         raise UsageError(f"--port {args.port} is not a TCP port")
+    for flag, value, least in (
+        ("--max-upload-mb", args.max_upload_mb, 0),
+        ("--max-megapixels", args.max_megapixels, 0),
+        ("--keep-results-s", args.keep_results_s, 0),
+        ("--zip-max-mb", args.zip_max_mb, 0),
+    ):
+        if not value > least:
+            raise UsageError(f"{flag} {value:g} is impossible: give more than {least}")
+    for flag, value, least in (
+        ("--max-queue", args.max_queue, 0),
+        ("--insert-spp", args.insert_spp, 1),
+        ("--batch-max-files", args.batch_max_files, 1),
+    ):
+        if value is not None and value < least:
+            raise UsageError(f"{flag} {value} is impossible: give {least} or more")
     if args.model and not Path(args.model).exists():
         raise UsageError(f"--model {args.model}: no such file")
     try:

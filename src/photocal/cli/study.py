@@ -24,6 +24,8 @@ def _read_manifest(pairs: str) -> list[dict]:
 def _cmd_pairs(args) -> int:
     from ..study.pairs import PairConfig, make_pairs
 
+    if args.n < 1:
+        raise UsageError(f"--n {args.n} is impossible: give 1 or more pairs")
     cfg = PairConfig(
         n=args.n,
         seed=args.seed,
