@@ -212,7 +212,14 @@ def _cmd_meshes_list(args) -> int:
 
 
 def register(sub) -> None:
-    i = sub.add_parser("insert", help="insert a 3D object into a photo (physically based)")
+    i = sub.add_parser(
+        "insert",
+        help="insert a 3D object into a photo (physically based)",
+        description="Render a 3D object standing on the ground at pixel --at of IMAGE, seen by "
+        "the photo's camera (estimated, or given with --vfov-deg, --pitch-deg and --roll-deg) "
+        "and lit by the photo itself (--light photo), the built-in sky or a panorama; its "
+        "shadow falls on the ground plane.",
+    )
     i.add_argument("image")
     i.add_argument(
         "--at",

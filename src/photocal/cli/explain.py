@@ -61,8 +61,12 @@ def _cmd_explain(args) -> int:
     if args.npy:
         Path(args.npy).parent.mkdir(parents=True, exist_ok=True)
         np.save(args.npy, np.stack(maps) if len(maps) > 1 else maps[0])
-    print(f"{args.output}: focus of the {', '.join(params)} head(s), left to right",
-          file=sys.stderr)  # fmt: skip
+    which = (
+        f"the {params[0]} head"
+        if len(params) == 1
+        else f"the {', '.join(params)} heads, left to right"
+    )
+    print(f"{args.output}: focus of {which}", file=sys.stderr)
     return 0
 
 
