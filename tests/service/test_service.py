@@ -251,7 +251,11 @@ def test_a_batch_of_images_and_a_zip_gives_the_cli_json_lines(server, library, t
     with zipfile.ZipFile(archive, "w") as z:
         for name, data in photos.items():
             z.writestr(f"trip/{name}", data)
+        # as in a folder given to the CLI: what is not a photo by its name is skipped
         z.writestr("trip/readme.txt", "not a photo")
+        z.writestr("__MACOSX/trip/._p0.jpg", b"\0\5\26\7 a resource fork")
+        z.writestr("trip/.hidden.jpg", _photo_bytes(seed=9))
+        z.writestr("trip/empty.jpg", b"")  # a photo by its name: counted, and failed
     files = [("image", (n, d, "image/jpeg")) for n, d in photos.items()]
     files.append(("image", ("all.zip", archive.getvalue(), "application/zip")))
     r = _post(server, "/v1/batch", files=files)
@@ -260,8 +264,8 @@ def test_a_batch_of_images_and_a_zip_gives_the_cli_json_lines(server, library, t
     assert (job["state"], job["done"], job["failed"]) == ("done", 6, 1)
     rows = [json.loads(x) for x in httpx.get(server.url(job["result_url"])).text.splitlines()]
     by_path = {row["path"]: row for row in rows}
-    assert sorted(by_path) == sorted([*photos, *(f"trip/{n}" for n in photos), "trip/readme.txt"])
-    assert "not an image" in by_path["trip/readme.txt"]["error"]
+    assert sorted(by_path) == sorted([*photos, *(f"trip/{n}" for n in photos), "trip/empty.jpg"])
+    assert by_path["trip/empty.jpg"]["error"] == "empty file"
     for name, data in photos.items():
         truth = library.calibrate(data).to_json()
         for path in (name, f"trip/{name}"):

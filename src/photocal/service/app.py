@@ -21,6 +21,7 @@ from pathlib import Path, PurePosixPath
 
 from ..apps.meshes import available_meshes
 from ..extras import require
+from ..imageio import IMAGE_SUFFIXES
 from ..jsonl import append_jsonl, read_jsonl, repair_jsonl
 from ..web import (
     AccessLog,
@@ -673,13 +674,21 @@ def _draw_overlay(photo: Path, result: dict, target: Path) -> None:
 
 
 def _zip_entries(data: bytes, config: ServiceConfig) -> list[tuple[str, bytes]]:
-    """The files of a zip upload as (name, bytes): entry count and total uncompressed size
-    limited before anything is inflated, every name inside the archive."""
+    """The photos of a zip upload as (name, bytes): as in a folder given to the CLI, only files
+    with an image suffix count, hidden ones (and macOS's ``__MACOSX`` forks) not; entry count
+    and total uncompressed size limited before anything is inflated, every name inside the
+    archive."""
     try:
         archive = zipfile.ZipFile(io.BytesIO(data))
     except zipfile.BadZipFile:
         raise ApiError(400, "not a readable zip archive") from None
-    infos = [i for i in archive.infolist() if not i.is_dir()]
+
+    def photo(info: zipfile.ZipInfo) -> bool:
+        name = PurePosixPath(info.filename.replace("\\", "/"))
+        hidden = any(p[:1] == "." and p != ".." or p == "__MACOSX" for p in name.parts)
+        return not info.is_dir() and not hidden and name.suffix.lower() in IMAGE_SUFFIXES
+
+    infos = [i for i in archive.infolist() if photo(i)]
     if len(infos) > config.batch_max_files:
         raise ApiError(413, f"zip has {len(infos)} files (limit {config.batch_max_files})")
     limit = config.zip_max_total_mb * 1e6
@@ -712,6 +721,8 @@ def _save_items(folder: Path, entries, check) -> list[dict]:
             unique = f"{name}-{n}"
         names.add(unique)
         try:
+            if not data:
+                raise ApiError(400, "empty file")
             kind = check(data)
         except ApiError as exc:
             items.append({"name": unique, "file": None, "error": str(exc)})
