@@ -594,7 +594,7 @@ class Calibrator:
             warnings.append(
                 f"low confidence in pitch (±{math.degrees(stds['pitch_std']):.0f}°): the "
                 "camera may point far up or down, beyond what the horizon model can "
-                "express"
+                "express, or the photo be turned on its side or upside down"
             )
         return CameraEstimate(
             width=w,
