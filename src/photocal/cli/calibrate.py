@@ -155,18 +155,6 @@ def _cmd_calibrate(args) -> int:
     except (ValueError, UsageError) as exc:
         print(f"photocal calibrate: error: {exc}", file=sys.stderr)
         return 2
-    calib = None
-    if not args.ray:  # a model that cannot be loaded is a bad flag, said before any work
-        from ..calibrator import Calibrator
-
-        try:
-            calib = Calibrator.load(args.model, refine=not args.no_refine, backend=args.backend)
-        except Exception as exc:  # noqa: BLE001 - each runtime's own errors: one line
-            said = str(exc)
-            if not (args.model and said.startswith(str(args.model))):
-                said = f"{args.model or 'the shipped model'}: {said}"
-            print(f"photocal calibrate: error: --model {said}", file=sys.stderr)
-            return 2
     paths = list(args.paths)
     example = None
     if args.example:
@@ -184,6 +172,20 @@ def _cmd_calibrate(args) -> int:
 
     if args.threads:
         set_threads(args.threads)
+    calib = None
+    if not args.ray:  # a model that cannot be loaded is a bad flag, said before any work
+        from ..calibrator import Calibrator
+
+        try:
+            calib = Calibrator.load(
+                args.model, refine=not args.no_refine, backend=args.backend, threads=args.threads
+            )
+        except Exception as exc:  # noqa: BLE001 - each runtime's own errors: one line
+            said = str(exc)
+            if not (args.model and said.startswith(str(args.model))):
+                said = f"{args.model or 'the shipped model'}: {said}"
+            print(f"photocal calibrate: error: --model {said}", file=sys.stderr)
+            return 2
     files, errors = expand_inputs(paths, allow_uris=args.ray)
     overlays = (
         dict(zip(files, overlay_paths(Path(args.overlay), files, example))) if args.overlay else {}
