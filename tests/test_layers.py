@@ -3,8 +3,8 @@
 Layers, each importing only itself and those before it: core (geometry, image I/O, the model,
 the line refinement, the calibrator, shared backends) <- data and training <- evaluation <- apps
 <- web (the study and the calibration service) <- the command line (the ``photocal.cli``
-package). The package itself (``photocal/__init__.py``) is the facade of the public names and
-may name any layer.
+package, and ``photocal/__main__.py``, its ``python -m photocal``). The package itself
+(``photocal/__init__.py``) is the facade of the public names and may name any layer.
 """
 
 import ast
@@ -18,7 +18,7 @@ LAYERS = ("core", "data", "eval", "apps", "web", "cli")
 
 def layer(module: str) -> str:
     parts = module.split(".")[1:] or [""]
-    if parts[0] == "cli":
+    if parts[0] in ("cli", "__main__"):
         return "cli"
     if parts[0] in ("data", "training"):
         return "data"
@@ -41,6 +41,7 @@ def _imports():
 def test_the_layer_rule_itself():
     assert layer("photocal.camera") == "core" and layer("photocal.training.train") == "data"
     assert layer("photocal.apps.insert") == "apps" and layer("photocal.cli.apps") == "cli"
+    assert layer("photocal.__main__") == "cli"
     assert len(list(_imports())) > 50
 
 

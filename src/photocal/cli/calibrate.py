@@ -175,11 +175,14 @@ def _cmd_calibrate(args) -> int:
     calib = None
     if not args.ray:  # a model that cannot be loaded is a bad flag, said before any work
         from ..calibrator import Calibrator
+        from ..extras import MissingExtra
 
         try:
             calib = Calibrator.load(
                 args.model, refine=not args.no_refine, backend=args.backend, threads=args.threads
             )
+        except MissingExtra:  # not a bad flag: an install to complete (exit 1, its own line)
+            raise
         except Exception as exc:  # noqa: BLE001 - each runtime's own errors: one line
             said = str(exc)
             if not (args.model and said.startswith(str(args.model))):
