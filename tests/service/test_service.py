@@ -277,6 +277,8 @@ def test_a_batch_of_images_and_a_zip_gives_the_cli_json_lines(server, library, t
     "entries, status, says",
     [
         ({"../escape.jpg": b"x"}, 400, "outside the archive"),
+        ({"ok.jpg": b"x", "../run.sh": b"x"}, 400, "outside the archive"),  # not a photo: still
+        ({"..\\..\\evil.exe": b"x"}, 400, "outside the archive"),
         ({"/etc/cron.d/x.jpg": b"x"}, 400, "outside the archive"),
         ({"zeros.jpg": b"\x00" * 3_000_000}, 413, "inflates beyond 2 MB"),
         ({f"f{i}.jpg": b"x" for i in range(31)}, 413, "31 files (limit 30)"),

@@ -673,22 +673,33 @@ def _draw_overlay(photo: Path, result: dict, target: Path) -> None:
     write_atomic(target, buf.getvalue())
 
 
+# Suffixes of the formats the service reads (its format is sniffed from the bytes; the name
+# only decides which entries of a zip are photos at all).
+ZIP_PHOTO_SUFFIXES = frozenset(IMAGE_SUFFIXES | {".gif", ".avif"})
+
+
 def _zip_entries(data: bytes, config: ServiceConfig) -> list[tuple[str, bytes]]:
-    """The photos of a zip upload as (name, bytes): as in a folder given to the CLI, only files
-    with an image suffix count, hidden ones (and macOS's ``__MACOSX`` forks) not; entry count
-    and total uncompressed size limited before anything is inflated, every name inside the
-    archive."""
+    """The photos of a zip upload as (name, bytes). Any entry whose name is absolute or climbs
+    out fails the whole archive; then, as in a folder given to the CLI, hidden entries (and
+    macOS's ``__MACOSX`` forks) and those with a suffix no photo has (a README, a PDF) are
+    skipped, a name without a suffix is kept; entry count and total uncompressed size limited
+    before anything is inflated."""
     try:
         archive = zipfile.ZipFile(io.BytesIO(data))
     except zipfile.BadZipFile:
         raise ApiError(400, "not a readable zip archive") from None
+    files = [i for i in archive.infolist() if not i.is_dir()]
+    for info in files:
+        name = PurePosixPath(info.filename.replace("\\", "/"))
+        if name.is_absolute() or ".." in name.parts or ":" in info.filename:
+            raise ApiError(400, f"zip entry {info.filename[:80]!r} points outside the archive")
 
     def photo(info: zipfile.ZipInfo) -> bool:
         name = PurePosixPath(info.filename.replace("\\", "/"))
-        hidden = any(p[:1] == "." and p != ".." or p == "__MACOSX" for p in name.parts)
-        return not info.is_dir() and not hidden and name.suffix.lower() in IMAGE_SUFFIXES
+        hidden = any(p[:1] == "." or p == "__MACOSX" for p in name.parts)
+        return not hidden and (not name.suffix or name.suffix.lower() in ZIP_PHOTO_SUFFIXES)
 
-    infos = [i for i in archive.infolist() if photo(i)]
+    infos = [i for i in files if photo(i)]
     if len(infos) > config.batch_max_files:
         raise ApiError(413, f"zip has {len(infos)} files (limit {config.batch_max_files})")
     limit = config.zip_max_total_mb * 1e6
@@ -697,8 +708,6 @@ def _zip_entries(data: bytes, config: ServiceConfig) -> list[tuple[str, bytes]]:
     out, total = [], 0
     for info in infos:
         name = PurePosixPath(info.filename.replace("\\", "/"))
-        if name.is_absolute() or ".." in name.parts or ":" in info.filename:
-            raise ApiError(400, f"zip entry {info.filename[:80]!r} points outside the archive")
         with archive.open(info) as f:
             body = f.read(int(min(limit - total, info.file_size)) + 1)
         total += len(body)
