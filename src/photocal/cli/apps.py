@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from pathlib import Path
 
 from ..extras import needs
 from .common import Parser, UsageError, check_camera_flags
@@ -47,7 +48,7 @@ def _cmd_insert(args) -> int:
         try:
             pano = load_panorama(light)
         except ValueError as exc:  # named by its flag: the photo is a file too
-            said = str(exc).removeprefix(f"{light}: ")
+            said = str(exc).removeprefix(f"{light}: ").removeprefix(f"{Path(light)}: ")
             raise ValueError(f"--light {light}: {said}") from None
     mesh = load_mesh(args.mesh, up=args.up, height=args.object_height)
     image = read_rgb(args.image)

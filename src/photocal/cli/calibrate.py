@@ -105,7 +105,6 @@ def _check_arguments(args) -> None:
         from ..jsonl import check_jsonl
 
         check_jsonl(args.output)
-        _check_settings(args)
     for flag, folder in (("--overlay", args.overlay), ("--export-dir", args.export_dir)):
         if folder:
             try:
@@ -116,6 +115,8 @@ def _check_arguments(args) -> None:
                 ) from None
     if args.model and not Path(args.model).is_file():
         raise ValueError(f"--model {args.model}: no such file")
+    if args.output:
+        _check_settings(args)
 
 
 def overlay_paths(folder: Path, images: list[Path], example: Path | None = None) -> list[Path]:
@@ -129,6 +130,9 @@ def overlay_paths(folder: Path, images: list[Path], example: Path | None = None)
     ['out/a/x.jpg', 'out/b/x.png.jpg']
     >>> [p.name for p in overlay_paths(Path("out"), [Path("/d/x.jpg"), Path("/d/x.jpeg")])]
     ['x.jpg.jpg', 'x.jpeg.jpg']
+    >>> three = [Path(f"/d/{n}") for n in ("x.jpg", "x.jpeg", "x.jpg.jpg")]
+    >>> [p.name for p in overlay_paths(Path("out"), three)]
+    ['x.jpg.jpg', 'x.jpeg.jpg', 'x.jpg-2.jpg']
     """
     resolved = [p.resolve() for p in images]
     others = [r.parent for p, r in zip(images, resolved) if p != example]
@@ -141,11 +145,16 @@ def overlay_paths(folder: Path, images: list[Path], example: Path | None = None)
         rel.parent / (rel.stem if rel.suffix.lower() in (".jpg", ".jpeg") else rel.name)
         for rel in rels
     ]
-    out = []
+    out, used = [], {}
     for rel, name in zip(rels, short):
         if short.count(name) > 1 and rels.count(rel) == 1:
             name = rel
-        out.append(folder / name.parent / (name.name + ".jpg"))
+        target, k = folder / name.parent / (name.name + ".jpg"), 1
+        while used.get(target, rel) != rel:  # taken by another input: a number follows
+            k += 1
+            target = folder / name.parent / f"{name.name}-{k}.jpg"
+        used[target] = rel
+        out.append(target)
     return out
 
 
@@ -185,7 +194,7 @@ def _cmd_calibrate(args) -> int:
             raise
         except Exception as exc:  # noqa: BLE001 - each runtime's own errors: one line
             said = str(exc)
-            if not (args.model and said.startswith(str(args.model))):
+            if not (args.model and said.startswith((str(args.model), str(Path(args.model))))):
                 said = f"{args.model or 'the shipped model'}: {said}"
             print(f"photocal calibrate: error: --model {said}", file=sys.stderr)
             return 2
@@ -402,13 +411,14 @@ def _settings(args) -> dict:
     """What the answers of a run depend on besides the photos: the model (its file's size and
     time stamp) and the flags that change an answer."""
     from .. import __version__
+    from ..calibrator import default_backend
 
     model = Path(args.model).resolve() if args.model else None
     return {
         "photocal": __version__,
         "model": str(model) if model else "shipped",
         "model_file": [model.stat().st_size, model.stat().st_mtime_ns] if model else None,
-        "backend": args.backend or "default",
+        "backend": args.backend or default_backend(args.model),
         "refine": not args.no_refine,
         "exif": not args.no_exif,
         **{k: getattr(args, k) for k in ("vfov_deg", "focal_px", "roll_deg", "pitch_deg")},
