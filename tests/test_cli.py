@@ -380,6 +380,14 @@ def test_calibrate_usage_errors_come_before_any_work(tmp_path, capsys, args, say
     assert code == 2 and out == "" and len(lines) == 1 and says in lines[0], err
 
 
+def test_an_unknown_flag_is_said_by_the_command_it_was_given_to(capsys):
+    for argv, prog in ((["--bogus", "calibrate", "x.jpg"], "photocal"),
+                       (["calibrate", "x.jpg", "--bogus"], "photocal calibrate")):  # fmt: skip
+        code, out, err = _run(argv, capsys)
+        assert code == 2 and out == ""
+        assert err.strip() == f"{prog}: error: unrecognized arguments: --bogus"
+
+
 def test_a_resumed_output_refuses_other_settings(tmp_path, capsys):
     (tmp_path / "in").mkdir()
     for i in range(2):

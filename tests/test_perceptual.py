@@ -69,5 +69,7 @@ def test_cli_prints_json(capsys):
     assert out["sensitivity"] > 80 and "reconstructed" in out["measure"]
     assert main(["perceptual", "--truth", "200,0,0", "--estimate", "60,0,0"]) == 2  # a bad flag
     err = capsys.readouterr().err
-    assert err.startswith("photocal perceptual: error: --truth 200,0,0:")
+    assert err.startswith("photocal perceptual: error: --truth 200,0,0 (VFOV,PITCH,ROLL):")
     assert "strictly between 0 and 180" in err and len(err.splitlines()) == 1
+    assert main(["perceptual", "--truth", "60,0,0", "--estimate", "60,95,0"]) == 2
+    assert "--estimate 60,95,0 (VFOV,PITCH,ROLL): the pitch must" in capsys.readouterr().err
