@@ -38,14 +38,14 @@ def _version() -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args, unknown = parser.parse_known_args(argv)
+    given = list(sys.argv[1:] if argv is None else argv)
+    args, unknown = parser.parse_known_args(given)
     if unknown:  # said by the subcommand they were given to, as its own usage errors are
-        given = list(sys.argv[1:] if argv is None else argv)
         first = min(given.index(u) for u in unknown if u in given) if given else 0
         before = args.command not in given or first < given.index(args.command)
         prog = "photocal" if before else args.command_prog
         parser.exit(2, f"{prog}: error: unrecognized arguments: {' '.join(unknown)}\n")
-    args.argv = list(sys.argv[1:] if argv is None else argv)
+    args.argv = given
     try:
         check_needs(args)
         return int(args.func(args) or 0)

@@ -5,10 +5,9 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from pathlib import Path
 
 from ..extras import needs
-from .common import Parser, UsageError, check_camera_flags
+from .common import Parser, UsageError, check_camera_flags, flag_error
 
 __all__ = ["register"]
 
@@ -48,8 +47,7 @@ def _cmd_insert(args) -> int:
         try:
             pano = load_panorama(light)
         except ValueError as exc:  # named by its flag: the photo is a file too
-            said = str(exc).removeprefix(f"{light}: ").removeprefix(f"{Path(light)}: ")
-            raise ValueError(f"--light {light}: {said}") from None
+            raise ValueError(flag_error("--light", light, exc)) from None
     mesh = load_mesh(args.mesh, up=args.up, height=args.object_height)
     image = read_rgb(args.image)
     h, w = image.shape[:2]

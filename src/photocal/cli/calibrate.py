@@ -17,7 +17,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from ..export import FORMATS
-from .common import UsageError, check_camera_flags, set_threads, threads
+from .common import UsageError, check_camera_flags, flag_error, set_threads, threads
 
 __all__ = ["register", "expand_inputs", "overlay_paths"]
 
@@ -161,9 +161,8 @@ def overlay_paths(folder: Path, images: list[Path], example: Path | None = None)
 def _cmd_calibrate(args) -> int:
     try:
         _check_arguments(args)
-    except (ValueError, UsageError) as exc:
-        print(f"photocal calibrate: error: {exc}", file=sys.stderr)
-        return 2
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
     paths = list(args.paths)
     example = None
     if args.example:
@@ -172,11 +171,7 @@ def _cmd_calibrate(args) -> int:
         example = example_photo_path()
         paths.insert(0, str(example))
     if not paths:
-        print(
-            "photocal calibrate: error: give images, folders or globs (or --example)",
-            file=sys.stderr,
-        )
-        return 2
+        raise UsageError("give images, folders or globs (or --example)")
     from tqdm import tqdm
 
     if args.threads:
@@ -193,11 +188,9 @@ def _cmd_calibrate(args) -> int:
         except MissingExtra:  # not a bad flag: an install to complete (exit 1, its own line)
             raise
         except Exception as exc:  # noqa: BLE001 - each runtime's own errors: one line
-            said = str(exc)
-            if not (args.model and said.startswith((str(args.model), str(Path(args.model))))):
-                said = f"{args.model or 'the shipped model'}: {said}"
-            print(f"photocal calibrate: error: --model {said}", file=sys.stderr)
-            return 2
+            raise UsageError(
+                flag_error("--model", args.model or "the shipped model", exc)
+            ) from None
     files, errors = expand_inputs(paths, allow_uris=args.ray)
     overlays = (
         dict(zip(files, overlay_paths(Path(args.overlay), files, example))) if args.overlay else {}
@@ -414,10 +407,11 @@ def _settings(args) -> dict:
     from ..calibrator import default_backend
 
     model = Path(args.model).resolve() if args.model else None
+    st = model.stat() if model else None
     return {
         "photocal": __version__,
         "model": str(model) if model else "shipped",
-        "model_file": [model.stat().st_size, model.stat().st_mtime_ns] if model else None,
+        "model_file": [st.st_size, st.st_mtime_ns] if st else None,
         "backend": args.backend or default_backend(args.model),
         "refine": not args.no_refine,
         "exif": not args.no_exif,

@@ -13,6 +13,7 @@ __all__ = [
     "IMAGE_OUTPUTS",
     "Parser",
     "UsageError",
+    "flag_error",
     "size",
     "triple",
     "threads",
@@ -50,6 +51,21 @@ def set_threads(n: int) -> None:
         import torch
 
         torch.set_num_threads(n)
+
+
+def flag_error(flag: str, value, exc: Exception) -> str:
+    """``exc``'s message for the file given to ``flag``, the flag and the path said once (the
+    readers start their messages with the path, spelt as given or normalised).
+
+    >>> flag_error("--light", "./a.jpg", ValueError("a.jpg: no such file"))
+    '--light ./a.jpg: no such file'
+    """
+    from pathlib import Path
+
+    said = str(exc)
+    for prefix in (f"{value}: ", f"{Path(value)}: "):
+        said = said.removeprefix(prefix)
+    return f"{flag} {value}: {said}"
 
 
 def threads(text: str) -> int:

@@ -688,26 +688,24 @@ def _zip_entries(data: bytes, config: ServiceConfig) -> list[tuple[str, bytes]]:
         archive = zipfile.ZipFile(io.BytesIO(data))
     except zipfile.BadZipFile:
         raise ApiError(400, "not a readable zip archive") from None
-    files = [i for i in archive.infolist() if not i.is_dir()]
-    for info in files:
-        name = PurePosixPath(info.filename.replace("\\", "/"))
+    infos = [i for i in archive.infolist() if not i.is_dir()]
+    files = [(i, PurePosixPath(i.filename.replace("\\", "/"))) for i in infos]
+    for info, name in files:
         if name.is_absolute() or ".." in name.parts or ":" in info.filename:
             raise ApiError(400, f"zip entry {info.filename[:80]!r} points outside the archive")
 
-    def photo(info: zipfile.ZipInfo) -> bool:
-        name = PurePosixPath(info.filename.replace("\\", "/"))
+    def photo(name: PurePosixPath) -> bool:
         hidden = any(p[:1] == "." or p == "__MACOSX" for p in name.parts)
         return not hidden and (not name.suffix or name.suffix.lower() in ZIP_PHOTO_SUFFIXES)
 
-    infos = [i for i in files if photo(i)]
-    if len(infos) > config.batch_max_files:
-        raise ApiError(413, f"zip has {len(infos)} files (limit {config.batch_max_files})")
+    entries = [(info, name) for info, name in files if photo(name)]
+    if len(entries) > config.batch_max_files:
+        raise ApiError(413, f"zip has {len(entries)} files (limit {config.batch_max_files})")
     limit = config.zip_max_total_mb * 1e6
-    if sum(i.file_size for i in infos) > limit:
+    if sum(info.file_size for info, _ in entries) > limit:
         raise ApiError(413, f"zip inflates beyond {config.zip_max_total_mb:g} MB")
     out, total = [], 0
-    for info in infos:
-        name = PurePosixPath(info.filename.replace("\\", "/"))
+    for info, name in entries:
         with archive.open(info) as f:
             body = f.read(int(min(limit - total, info.file_size)) + 1)
         total += len(body)
