@@ -2,6 +2,7 @@ import json
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -278,6 +279,20 @@ def test_batch_output_file_resumes(tmp_path, capsys):
     assert code == 0
 
 
+def test_a_resumed_output_knows_a_photo_however_its_path_is_spelt(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for i in range(2):
+        _photo(tmp_path / f"p{i}.jpg", seed=i)
+    code, _, _ = _run(["calibrate", "p0.jpg", "-o", "cams.jsonl", "-q"], capsys)
+    assert code == 0
+    code, _, err = _run(
+        ["calibrate", str(tmp_path / "p0.jpg"), "./p1.jpg", "-o", "cams.jsonl", "-q"], capsys
+    )
+    assert code == 0 and "1 inputs already in cams.jsonl" in err
+    rows = [json.loads(x)["path"] for x in (tmp_path / "cams.jsonl").read_text().splitlines()]
+    assert rows == ["p0.jpg", "p1.jpg"]
+
+
 def test_data_fetch_names_an_unknown_source(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["data", "fetch", str(tmp_path), "--sources", "blender,sun360"])
@@ -460,3 +475,41 @@ def test_export_flags_are_checked_before_any_work(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["calibrate", photo, "--export", "fbx", "--export-dir", "o"])
     assert exc.value.code == 2 and "invalid choice: 'fbx'" in capsys.readouterr().err
+
+
+def test_outputs_that_cannot_be_written_are_refused_before_any_work(tmp_path, capsys):
+    photo = _photo(tmp_path / "a.jpg")
+    (tmp_path / "afile").write_text("a file, not a folder")
+    bad = str(tmp_path / "afile" / "out.png")
+    for argv, flag in (
+        (["insert", str(photo), "--mesh", "cone", "--at", "160,200", "--vfov-deg", "50",
+          "--pitch-deg", "0", "--roll-deg", "0", "-o", bad], "-o"),
+        (["transfer", str(photo), "--box", "100,100,200,200", "--to", str(photo), "-o", bad],
+         "-o"),
+        (["explain", str(photo), "-o", bad], "-o"),
+        (["explain", str(photo), "-o", str(tmp_path / "ok.png"), "--npy",
+          str(tmp_path / "afile" / "f.npy")], "--npy"),
+        (["search", "--db", str(tmp_path / "none.sqlite"), "--horizon", "0.4,0.5", "--montage",
+          bad], "--montage"),
+    ):  # fmt: skip
+        code, out, err = _run(argv, capsys)
+        lines = err.strip().splitlines()
+        assert code == 2 and len(lines) == 1 and "cannot write there" in lines[0], (argv, err)
+        assert f"{flag} {tmp_path / 'afile'}" in lines[0], err
+    code, _, err = _run(["insert", str(photo), "--mesh", "cone", "--at", "160,200", "--light",
+                         "sky", "--envmap", str(photo), "-o", str(tmp_path / "i.png")],
+                        capsys)  # fmt: skip
+    assert code == 2 and "--light sky and --envmap" in err and "conflict" in err
+
+
+def test_a_folder_walk_takes_gif_and_avif_and_reports_a_broken_link(tmp_path, capsys):
+    src = _photo(tmp_path / "src.png")
+    (tmp_path / "in").mkdir()
+    for fmt in ("gif", "avif"):
+        Image.open(src).save(tmp_path / "in" / f"x.{fmt}")
+    (tmp_path / "in" / "gone.jpg").symlink_to(tmp_path / "nothere.jpg")
+    code, out, err = _run(["calibrate", str(tmp_path / "in"), "--json"], capsys)
+    rows = {Path(r["path"]).name: r for r in map(json.loads, out.splitlines())}
+    assert code == 1 and set(rows) == {"x.gif", "x.avif", "gone.jpg"}
+    assert "vfov_deg" in rows["x.gif"] and "vfov_deg" in rows["x.avif"]
+    assert "a link to nothing" in rows["gone.jpg"]["error"]

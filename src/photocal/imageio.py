@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import os
 import warnings
 from pathlib import Path
 
@@ -34,6 +35,8 @@ IMAGE_SUFFIXES = {
     ".webp",
     ".heic",
     ".heif",
+    ".gif",
+    ".avif",
 }
 
 _heif_registered = False
@@ -52,17 +55,22 @@ def register_heif() -> None:
 
 
 def find_images(folder: str | Path) -> list[Path]:
-    """The image files under ``folder``, recursively (by suffix; hidden files left out), sorted."""
+    """The image files under ``folder``, recursively (by suffix; hidden files left out), sorted.
+    A link to nothing is listed too, so that reading it says so rather than it going unseen."""
     return sorted(
         q
         for q in Path(folder).rglob("*")
-        if q.is_file() and q.suffix.lower() in IMAGE_SUFFIXES and not q.name.startswith(".")
+        if (q.is_file() or (q.is_symlink() and not q.exists()))
+        and q.suffix.lower() in IMAGE_SUFFIXES
+        and not q.name.startswith(".")
     )
 
 
 def check_image_file(path: Path) -> None:
     """Raise a one-line ``ValueError`` when ``path`` is missing, a folder or empty."""
     if not path.exists():
+        if path.is_symlink():
+            raise ValueError(f"{path}: a link to nothing ({os.readlink(path)} does not exist)")
         raise ValueError(f"{path}: no such file")
     if path.is_dir():
         raise ValueError(f"{path}: is a folder, not an image")

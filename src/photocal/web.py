@@ -98,13 +98,13 @@ async def _send_json(send, status: int, message: str, headers: dict | None = Non
     await send({"type": "http.response.body", "body": body})
 
 
-class _TooLarge(Exception):
-    pass
-
-
 class BodyLimit:
     """Refuse request bodies over ``max_bytes`` (413, JSON) before they are read: by their
-    ``Content-Length``, and by counting what arrives when there is none (chunked uploads)."""
+    ``Content-Length``, and by counting what arrives when there is none (chunked uploads). Past
+    the limit the 413 is sent at once and the application is told the client has gone (an
+    ``http.disconnect``), so it stops reading; whatever it then sends or raises is dropped.
+    Nothing is raised through the application: its middleware would wrap it (a task group's
+    exception group, a form parser's error) into a 500 or a misleading 400."""
 
     def __init__(self, app, max_bytes: int, html: bool = False):
         self.app, self.max_bytes, self.html = app, max_bytes, html
@@ -117,27 +117,34 @@ class BodyLimit:
         if length is not None and (not length.isdigit() or int(length) > self.max_bytes):
             return await _send_json(send, 413, message)
         seen = 0
-        started = False
+        started = refused = False
 
         async def counted():
-            nonlocal seen
+            nonlocal seen, refused
+            if refused:
+                return {"type": "http.disconnect"}
             event = await receive()
             if event["type"] == "http.request":
                 seen += len(event.get("body", b""))
                 if seen > self.max_bytes:
-                    raise _TooLarge
+                    refused = True
+                    if not started:
+                        await _send_json(send, 413, message)
+                    return {"type": "http.disconnect"}
             return event
 
         async def tracked(event):
             nonlocal started
+            if refused:
+                return
             started = started or event["type"] == "http.response.start"
             await send(event)
 
         try:
             await self.app(scope, counted, tracked)
-        except _TooLarge:
-            if not started:
-                await _send_json(send, 413, message)
+        except Exception:
+            if not refused:
+                raise
 
 
 class AccessLog:

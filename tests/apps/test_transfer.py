@@ -97,3 +97,22 @@ def test_cli_transfer_pastes_and_refuses_a_mismatched_target(tmp_path, capsys):
     with pytest.raises(SystemExit) as stop:  # corners swapped: refused before any work
         main(["transfer", str(photo), "--box", "320,328,212,438", "--to", str(photo)])
     assert stop.value.code == 2 and "is empty: give X0 < X1" in capsys.readouterr().err
+
+
+def test_cli_transfer_names_a_box_or_mask_it_cannot_cut_from(tmp_path, capsys):
+    from PIL import Image
+
+    from photocal.cli import main
+
+    photo = Path(__file__).parents[1] / "fixtures" / "canon-6d.jpg"
+    w, h = Image.open(photo).size
+    out = str(tmp_path / "out.png")
+    whole = ["transfer", str(photo), "--box", f"0,0,{w},{h}", "--to", str(photo), "-o", out]
+    assert main(whole) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "covers the whole" in err[0] and "Traceback" not in err[0]
+    grey = tmp_path / "grey.png"
+    Image.new("L", (w, h), 100).save(grey)
+    assert main(["transfer", str(photo), "--mask", str(grey), "--to", str(photo), "-o", out]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no pixel of the mask is white" in err[0]

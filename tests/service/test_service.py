@@ -170,6 +170,37 @@ def test_the_bad_input_corpus_gets_one_line_json_errors(server, name, data, stat
     assert says in r.json()["error"] and "\n" not in r.json()["error"]
 
 
+def test_chunked_uploads_over_the_limit_get_413(server):
+    """No Content-Length to refuse by: the limit is counted as the body arrives, on a raw
+    image body and on a multipart form alike, for every upload route."""
+
+    def raw():
+        yield b"\xff\xd8\xff"
+        for _ in range(60):
+            yield b"\x00" * 100_000
+
+    def form():
+        yield (
+            b'--b0undary\r\nContent-Disposition: form-data; name="image"; filename="a.jpg"'
+            b"\r\nContent-Type: image/jpeg\r\n\r\n"
+        )
+        yield from raw()
+        yield b"\r\n--b0undary--\r\n"
+
+    for route, body, ctype in (
+        ("/v1/calibrate", raw, "image/jpeg"),
+        ("/v1/calibrate", form, "multipart/form-data; boundary=b0undary"),
+        ("/v1/batch", form, "multipart/form-data; boundary=b0undary"),
+        ("/v1/insert", form, "multipart/form-data; boundary=b0undary"),
+    ):
+        r = _post(server, route, content=body(), headers={"content-type": ctype})
+        assert _is_error(r, 413), (route, ctype, r.status_code, r.text)
+        assert "request body too large (limit 5 MB)" in r.json()["error"]
+    assert _post(
+        server, "/v1/calibrate", files={"image": ("e.jpg", EXAMPLE.read_bytes())}
+    ).is_success
+
+
 def test_bad_fields_and_requests_are_json_errors(server):
     files = {"image": ("e.jpg", EXAMPLE.read_bytes(), "image/jpeg")}
     for data, says in (

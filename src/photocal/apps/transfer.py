@@ -43,6 +43,11 @@ def mask_from_box(image: np.ndarray, box: tuple[int, int, int, int], iterations:
         raise ValueError(f"box {box} is empty: give X0,Y0,X1,Y1 with X0 < X1 and Y0 < Y1")
     if not (0 <= x0 and x1 <= w and 0 <= y0 and y1 <= h):
         raise ValueError(f"box {box} does not lie inside the {w}x{h} image")
+    if (x1 - x0) * (y1 - y0) == w * h:
+        raise ValueError(
+            f"box {box} covers the whole {w}x{h} image: GrabCut learns the background from "
+            "outside the box; draw it tighter around the object, or give a mask"
+        )
     mask = np.zeros((h, w), np.uint8)
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
     cv2.grabCut(image[..., ::-1].copy(), mask, (x0, y0, x1 - x0, y1 - y0), bgd, fgd,

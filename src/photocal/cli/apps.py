@@ -7,7 +7,7 @@ import math
 import sys
 
 from ..extras import needs
-from .common import Parser, UsageError, check_camera_flags, flag_error
+from .common import Parser, UsageError, check_camera_flags, flag_error, output_file
 
 __all__ = ["register"]
 
@@ -39,7 +39,10 @@ def _cmd_insert(args) -> int:
                         ("--object-height", args.object_height)):  # fmt: skip
         if value is not None and not value > 0:
             raise UsageError(f"{flag} {value:g} is impossible: give metres > 0")
-    light = args.envmap or args.light
+    if args.envmap and args.light not in (None, args.envmap):
+        raise UsageError(f"--light {args.light} and --envmap {args.envmap} conflict: give one")
+    light = args.envmap or args.light or "photo"
+    output_file("-o", args.output)
     pano = None
     if light not in ("photo", "sky"):  # read first: a bad panorama is found before any work
         from ..panorama import load_panorama
@@ -150,6 +153,7 @@ def _cmd_transfer(args) -> int:
         v = getattr(args, name)
         if v is not None and not v > 0:
             raise UsageError(f"--{name.replace('_', '-')} must be positive, got {v:g}")
+    output_file("-o", args.output)
     source, target = read_rgb(args.source), read_rgb(args.to)
     if args.mask:
         mask = read_rgb(args.mask)[..., 0].astype(np.float32) / 255.0
@@ -157,6 +161,11 @@ def _cmd_transfer(args) -> int:
             raise ValueError(
                 f"{args.mask}: the mask is {mask.shape[1]}x{mask.shape[0]}, the source "
                 f"{source.shape[1]}x{source.shape[0]}"
+            )
+        if not (mask > 0.5).any():
+            raise ValueError(
+                f"{args.mask}: no pixel of the mask is white (over half brightness): the object "
+                "must be white on black"
             )
     else:
         mask = mask_from_box(source, args.box)
@@ -242,7 +251,7 @@ def register(sub) -> None:
     i.add_argument("--roll-deg", type=float)
     i.add_argument(
         "--light",
-        default="photo",
+        default=None,
         metavar="photo|sky|PANO",
         help="photo: an environment from the photo itself (its light where it shows one; "
         "the default); sky: a built-in clear sky; or an equirectangular panorama file",

@@ -204,18 +204,18 @@ def _cmd_calibrate(args) -> int:
             print(f"photocal: error: {msg}", file=sys.stderr)
     record = None
     if args.parquet:
-        done = _ParquetSink.finished(Path(args.parquet))
+        done = _same_files(_ParquetSink.finished(Path(args.parquet)))
         if done:
             before = len(files)
-            files = [f for f in files if str(f) not in done]
+            files = [f for f in files if os.path.abspath(f) not in done]
             done_before = before - len(files)
             print(f"photocal: {done_before} inputs already in {args.parquet}, skipped",
                   file=sys.stderr)  # fmt: skip
     if args.output:
-        done = _finished_paths(Path(args.output))
+        done = _same_files(_finished_paths(Path(args.output)))
         if done:
             before = len(files)
-            files = [f for f in files if str(f) not in done]
+            files = [f for f in files if os.path.abspath(f) not in done]
             done_before = before - len(files)
             print(
                 f"photocal: {done_before} inputs already in {args.output}, skipped",
@@ -453,6 +453,12 @@ def _earlier_results(path: Path) -> list[dict]:
         for row in read_jsonl(path)
         if isinstance(row, dict) and "error" not in row and "path" in row
     ]
+
+
+def _same_files(paths) -> set[str]:
+    """``paths`` as absolute paths from the current folder: an input given as ``./a.jpg`` or
+    ``/abs/a.jpg`` is the ``a.jpg`` an earlier run wrote (run from the same folder)."""
+    return {os.path.abspath(p) for p in paths}
 
 
 def _finished_paths(path: Path) -> set[str]:

@@ -7,7 +7,7 @@ import math
 import sys
 from pathlib import Path
 
-from .common import IMAGE_OUTPUTS, UsageError
+from .common import IMAGE_OUTPUTS, UsageError, output_file
 
 __all__ = ["register", "write_montage"]
 
@@ -64,6 +64,8 @@ def _cmd_search(args) -> int:
         raise UsageError(f"--vfov-tol {args.vfov_tol:g} is impossible: give 0 or more")
     if args.montage and Path(args.montage).suffix.lower() not in IMAGE_OUTPUTS:
         raise UsageError(f"--montage {args.montage}: the montage is an image: give .jpg or .png")
+    if args.montage:
+        output_file("--montage", args.montage)
     if Path(args.db).is_dir():
         raise ValueError(f"{args.db} is a folder, not a catalogue (make one with 'photocal index')")
     if not Path(args.db).is_file():

@@ -14,6 +14,7 @@ __all__ = [
     "Parser",
     "UsageError",
     "flag_error",
+    "output_file",
     "size",
     "triple",
     "threads",
@@ -66,6 +67,24 @@ def flag_error(flag: str, value, exc: Exception) -> str:
     for prefix in (f"{value}: ", f"{Path(value)}: "):
         said = said.removeprefix(prefix)
     return f"{flag} {value}: {said}"
+
+
+def output_file(flag: str, path) -> None:
+    """Refuse, before any work, an output ``path`` (given to ``flag``) that cannot be written:
+    its folder is made, as the writers would, and a scratch file tried in it (permission bits
+    do not say: root passes them, and /proc or a read-only mount still refuse)."""
+    import tempfile
+    from pathlib import Path
+
+    path = Path(path)
+    if path.is_dir():
+        raise UsageError(f"{flag} {path}: is a folder: give a file name")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path.parent):
+            pass
+    except OSError as exc:
+        raise UsageError(f"{flag} {path}: cannot write there ({exc.strerror})") from None
 
 
 def threads(text: str) -> int:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 
 from ..extras import needs
-from .common import IMAGE_OUTPUTS, UsageError, threads
+from .common import IMAGE_OUTPUTS, UsageError, output_file, threads
 
 __all__ = ["register"]
 
@@ -42,6 +42,9 @@ def _cmd_explain(args) -> int:
         raise UsageError(f"-o {args.output}: the overlay is an image: give .png or .jpg")
     if args.npy and Path(args.npy).suffix.lower() != ".npy":
         raise UsageError(f"--npy {args.npy}: give a .npy file")
+    output_file("-o", args.output)
+    if args.npy:
+        output_file("--npy", args.npy)
     image = read_rgb(args.photo)
     check_min_side(image.shape[1], image.shape[0], args.photo, "explain")
     if args.threads:

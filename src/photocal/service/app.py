@@ -152,6 +152,7 @@ def create_app(config: ServiceConfig):
         generate_latest,
     )
     from starlette.exceptions import HTTPException
+    from starlette.requests import ClientDisconnect
 
     from ..calibrator import default_backend, default_model_path
     from ..registry import sha256_file
@@ -445,6 +446,8 @@ def create_app(config: ServiceConfig):
 
     @app.exception_handler(Exception)
     async def internal_error(request, exc: Exception):
+        if isinstance(exc, ClientDisconnect):  # gone, or cut off past the body limit
+            return JSONResponse({"error": "the client went away"}, 400)
         LOG.exception("internal error")
         return JSONResponse({"error": "internal error"}, 500)
 
@@ -673,11 +676,6 @@ def _draw_overlay(photo: Path, result: dict, target: Path) -> None:
     write_atomic(target, buf.getvalue())
 
 
-# Suffixes of the formats the service reads (its format is sniffed from the bytes; the name
-# only decides which entries of a zip are photos at all).
-ZIP_PHOTO_SUFFIXES = frozenset(IMAGE_SUFFIXES | {".gif", ".avif"})
-
-
 def _zip_entries(data: bytes, config: ServiceConfig) -> list[tuple[str, bytes]]:
     """The photos of a zip upload as (name, bytes). Any entry whose name is absolute or climbs
     out fails the whole archive; then, as in a folder given to the CLI, hidden entries (and
@@ -696,7 +694,7 @@ def _zip_entries(data: bytes, config: ServiceConfig) -> list[tuple[str, bytes]]:
 
     def photo(name: PurePosixPath) -> bool:
         hidden = any(p[:1] == "." or p == "__MACOSX" for p in name.parts)
-        return not hidden and (not name.suffix or name.suffix.lower() in ZIP_PHOTO_SUFFIXES)
+        return not hidden and (not name.suffix or name.suffix.lower() in IMAGE_SUFFIXES)
 
     entries = [(info, name) for info, name in files if photo(name)]
     if len(entries) > config.batch_max_files:
