@@ -19,14 +19,16 @@ W, H = 120, 90
 
 
 def _pair_config(**kw):
-    """22 pairs (2 sentinels) at 120x90: objects at least 8 px tall, sentinels' 12."""
+    """22 pairs (4 sentinels: 2 for the practice) at 120x90: objects at least 8 px tall,
+    sentinels' 12."""
     return PairConfig(**{"n": 22, "size": (W, H), "spp": 2, "objects": ("sphere", "cone", "barrel"),
-                         "min_object_px": 8, "min_sentinel_object_px": 12, **kw})  # fmt: skip
+                         "min_object_px": 8, "min_sentinel_object_px": 12, "sentinel_every": 5,
+                         **kw})  # fmt: skip
 
 
 @pytest.fixture(scope="module")
 def pairs_dir(tmp_path_factory):
-    """22 real pairs (2 sentinels) rendered small from a labelled folder of synthetic photos."""
+    """22 real pairs (4 sentinels) rendered small from a labelled folder of synthetic photos."""
     from manhattan import manhattan_image
 
     from photocal.camera import Camera
@@ -49,7 +51,7 @@ def pairs_dir(tmp_path_factory):
 
 def test_pairs_keep_location_and_size(pairs_dir):
     pairs = [json.loads(x) for x in (pairs_dir / "manifest.jsonl").read_text().splitlines()]
-    assert sum(p["sentinel"] for p in pairs) == 2
+    assert sum(p["sentinel"] for p in pairs) == 4
     checked = 0
     for p in pairs:
         t, d = p["truth"], p["distorted"]
@@ -253,18 +255,24 @@ def test_a_participant_never_judges_a_pair_twice_and_the_study_completes(pairs_d
     app = create_app(pairs_dir, tmp_path / "s.sqlite", TOKEN, seed=3,
                      config=_config(votes_per_pair=1))  # fmt: skip
     store, c = app.state.store, _client(app)
-    seen = []
+    seen, graded = [], set()
     batch = _enter(c)
     pid = _me(c, store)
     while True:
         items = json.loads(store.batch(batch, pid)["items"])
         seen += [i["pair_id"] for i in items if not store.pairs[i["pair_id"]]["sentinel"]]
+        graded |= {i["pair_id"] for i in items if store.pairs[i["pair_id"]]["sentinel"]}
         c.post(f"/batch/{batch}", data=_answers(store, batch, pid))
         r = c.post("/start", follow_redirects=False)
         if r.status_code != 303:
             break
         batch = r.headers["location"].rsplit("/", 1)[1]
     assert len(seen) == len(set(seen)) == len(store.regular)  # every pair once, none twice
+    # the practice's pairs, whose answers it shows, are never graded
+    assert len(store.practice) == 2 and graded and not graded & set(store.practice)
+    practised = c.get("/practice").text
+    assert all(f"/practice-image/{p}/" in practised for p in store.practice)
+    assert all(c.get(f"/practice-image/{p}/truth").status_code == 404 for p in graded)
     assert "the study is complete" in r.text and "id='code'" in r.text
     assert store.stats()["pairs_complete"] == len(store.regular)
     other = _client(app)

@@ -228,7 +228,7 @@ def create_app(
         if participant(request) is None:
             return RedirectResponse("/", status_code=303)
         demo = []
-        for k, pid in enumerate(store.sentinels[:2]):
+        for k, pid in enumerate(store.practice):
             truth = "A" if k % 2 == 0 else "B"
             a, b = ("truth", "distorted") if truth == "A" else ("distorted", "truth")
             demo.append(
@@ -251,7 +251,7 @@ def create_app(
     @app.get("/practice-image/{pid}/{which}")
     def practice_image(pid: int, which: str):
         p = store.pairs.get(pid)
-        if p is None or not p.get("sentinel") or pid not in store.sentinels[:2]:
+        if p is None or pid not in store.practice:
             return PlainTextResponse("no such image", status_code=404)
         if which not in ("truth", "distorted"):
             return PlainTextResponse("no such image", status_code=404)

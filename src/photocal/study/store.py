@@ -79,6 +79,9 @@ class StudyConfig:
             raise ValueError(f"votes per pair must be at least 1, got {self.votes_per_pair}")
 
 
+PRACTICE_PAIRS = 2  # sentinel pairs shown, with their answers, in the practice
+
+
 @lru_cache(maxsize=4096)
 def block_threshold(sentinels: int, lapse: float = 0.05, tail: float = 0.005) -> int:
     """The fewest failures out of ``sentinels`` that block: the smallest ``k`` with
@@ -109,12 +112,16 @@ class StudyStore:
         self.config = config or StudyConfig()
         self.pairs = {p["pair_id"]: p for p in pairs}
         self.regular = [p["pair_id"] for p in pairs if not p.get("sentinel")]
-        self.sentinels = [p["pair_id"] for p in pairs if p.get("sentinel")]
+        sentinels = [p["pair_id"] for p in pairs if p.get("sentinel")]
+        # The practice shows its pairs' answers: they are never graded in a batch.
+        self.practice, self.sentinels = sentinels[:PRACTICE_PAIRS], sentinels[PRACTICE_PAIRS:]
         need = self.config.batch_size - self.config.sentinels_per_batch
         if len(self.sentinels) < self.config.sentinels_per_batch or len(self.regular) < need:
             raise ValueError(
-                f"a study needs at least {need} pairs and {self.config.sentinels_per_batch} "
-                f"sentinels, got {len(self.regular)} and {len(self.sentinels)}"
+                f"a study needs at least {need} pairs and "
+                f"{self.config.sentinels_per_batch + PRACTICE_PAIRS} sentinels "
+                f"({PRACTICE_PAIRS} of them for the practice), got {len(self.regular)} and "
+                f"{len(sentinels)}"
             )
         self._rng = secrets.SystemRandom() if seed is None else random.Random(seed)
         with self._c() as c:
