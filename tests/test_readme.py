@@ -36,7 +36,8 @@ TINY = [
     (r"(photocal data render .*)--n \d+", r"\1--n 1 --width 512 --spp 1"),
     (
         r"(photocal study pairs .*)--n \d+",
-        r"\1--n 20 --size 160x120 --spp 2 --min-object-px 8 --min-sentinel-object-px 12",
+        r"\1--n 20 --size 160x120 --spp 2 --min-object-px 8 --min-sentinel-object-px 12 "
+        "--sentinel-every 5",
     ),
     (r"^(photocal study (serve|invite) .*)$", r"\1 --batch-size 8 --sentinels 2"),  # 20 pairs
     (r"max_steps=\d+", "max_steps=2"),

@@ -35,6 +35,7 @@ __all__ = [
     "LoadedImage",
     "default_model_path",
     "example_photo_path",
+    "model_file",
 ]
 
 # The network's (calibrated) pitch sigma above which the pitch is flagged, for a checkpoint
@@ -64,6 +65,13 @@ def default_model_path(backend: str = "torch") -> Path:
     """The shipped model: its safetensors checkpoint, or the same network exported to ONNX."""
     suffix = {"torch": "safetensors", "onnx": "onnx"}[backend]
     return Path(__file__).parent / "models" / f"default.{suffix}"
+
+
+def model_file(path: str | Path | None = None) -> Path:
+    """The file a model runs from: ``path`` itself, or the shipped model's file on the backend
+    it runs on by default (ONNX Runtime), so that what is named in a record (a catalogue's or
+    an evaluation's digest) is what calibrated."""
+    return Path(path) if path is not None else default_model_path(default_backend(None))
 
 
 def default_backend(path: str | Path | None = None) -> str:

@@ -327,7 +327,10 @@ def test_zip_limits(server, entries, status, says):
 def test_insert_renders_a_job_with_progress(server):
     pytest.importorskip("mitsuba")
     row = _post(server, "/v1/calibrate", files={"image": ("e.jpg", EXAMPLE.read_bytes())}).json()
-    bad = _post(server, "/v1/insert", data={"result_id": row["id"], "x": 400, "y": 50})
+    bad = _post(server, "/v1/insert", data={"result_id": row["id"], "x": 400, "y": 550})
+    assert _is_error(bad, 422) and "give the mesh to insert: " in bad.json()["error"]
+    bad = _post(server, "/v1/insert", data={"result_id": row["id"], "x": 400, "y": 50,
+                                             "mesh": "cone"})  # fmt: skip
     assert _is_error(bad, 422) and "horizon" in bad.json()["error"]
     bad = _post(server, "/v1/insert", data={"result_id": row["id"], "x": 400, "y": 550,
                                              "mesh": "teapot"})  # fmt: skip
@@ -353,7 +356,10 @@ def test_a_token_guards_the_api_and_overload_gives_503_not_timeouts(tmp_path, fr
                "--rate-per-minute", "0", env={"PHOTOCAL_TOKEN": token}).start()  # fmt: skip
     try:
         files = {"image": ("e.jpg", EXAMPLE.read_bytes(), "image/jpeg")}
-        assert _is_error(_post(s, "/v1/calibrate", files=files), 401)
+        r = _post(s, "/v1/calibrate", files=files)
+        assert _is_error(r, 401) and "a bearer token is required" in r.json()["error"]
+        r = _post(s, "/v1/calibrate", files=files, headers={"authorization": "Bearer typo"})
+        assert _is_error(r, 401) and "not this service's" in r.json()["error"]
         for bad in (b"Bearer \xc3\xa9\xff", b"Bearer", b"Basic abc", b"Bearer " + b"x" * 5000):
             r = _post(s, "/v1/calibrate", files=files, headers=[(b"authorization", bad)])
             assert _is_error(r, 401), (bad[:20], r.status_code)

@@ -209,14 +209,14 @@ class Catalog:
         result and left out; the rest goes on."""
         from tqdm import tqdm
 
-        from ..calibrator import Calibrator, default_model_path
+        from ..calibrator import Calibrator, model_file
         from ..imageio import find_images
 
         folder = Path(folder)
         if not folder.is_dir():
             what = "is a file, not a folder" if folder.exists() else "no such folder"
             raise ValueError(f"{folder}: {what}")
-        model_path = Path(model) if model else default_model_path()
+        model_path = model_file(model)
         digest = sha256_file(model_path)
         stored_model = self._meta("model_sha256")
         reindex = stored_model is not None and stored_model != digest and not keep_model

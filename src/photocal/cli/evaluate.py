@@ -19,10 +19,10 @@ def _provenance(model: str | None, argv: list[str]) -> dict:
     import shlex
 
     from .. import __version__
-    from ..calibrator import default_model_path
+    from ..calibrator import model_file
     from ..registry import sha256_file
 
-    path = Path(model) if model else default_model_path()
+    path = model_file(model)
     digest = sha256_file(path) if path.is_file() else "missing"
     return {
         "photocal": __version__,

@@ -137,7 +137,8 @@ def register(sub) -> None:
         "--rate-per-minute",
         type=float,
         default=600.0,
-        help="requests per minute per client address, 0 for no limit (600)",
+        help="requests per minute per client address, in bursts of at most a sixth of it "
+        "(10 seconds' worth); 0 for no limit (600)",
     )
     s.add_argument(
         "--cors-origin",

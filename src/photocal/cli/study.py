@@ -26,6 +26,8 @@ def _cmd_pairs(args) -> int:
 
     if args.n < 1:
         raise UsageError(f"--n {args.n} is impossible: give 1 or more pairs")
+    if args.sentinel_every < 2:
+        raise UsageError(f"--sentinel-every {args.sentinel_every} is impossible: give 2 or more")
     cfg = PairConfig(
         n=args.n,
         seed=args.seed,
@@ -35,6 +37,7 @@ def _cmd_pairs(args) -> int:
         objects_per_image=args.objects_per_image,
         min_object_px=args.min_object_px,
         min_sentinel_object_px=args.min_sentinel_object_px,
+        sentinel_every=args.sentinel_every,
     )
     if args.objects:
         cfg.objects = tuple(o.strip() for o in args.objects.split(",") if o.strip())
@@ -171,6 +174,12 @@ def register(sub) -> None:
     )
     p.add_argument(
         "--min-sentinel-object-px", type=int, default=40, help="the same for sentinels (40)"
+    )
+    p.add_argument(
+        "--sentinel-every",
+        type=int,
+        default=10,
+        help="every Nth pair is a sentinel (10); a study needs --sentinels + 2 of them",
     )
     p.add_argument(
         "--objects",

@@ -64,9 +64,9 @@ class PhotocalMethod(Method):
     refine = True
 
     def __init__(self, model: str | None = None, **_):
-        from ..calibrator import Calibrator, default_model_path
+        from ..calibrator import Calibrator, model_file
 
-        self.model_path = Path(model) if model else default_model_path()
+        self.model_path = model_file(model)
         self.calib = Calibrator.load(self.model_path, refine=self.refine)
 
     def fingerprint(self) -> str:
@@ -112,10 +112,10 @@ class ConstantMethod(Method):
 
     def __init__(self, model: str | None = None, constant: Sequence[float] | None = None, **_):
         if constant is None:
-            from ..calibrator import default_model_path
+            from ..calibrator import model_file
             from ..runtime import read_checkpoint_info
 
-            info = read_checkpoint_info(Path(model) if model else default_model_path())
+            info = read_checkpoint_info(model_file(model))
             cam = info.get("train_mean_camera")
             if not cam:
                 raise ValueError(

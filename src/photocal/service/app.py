@@ -454,11 +454,19 @@ def create_app(config: ServiceConfig):
     @app.middleware("http")
     async def authorise(request: Request, call_next):
         if config.token and request.url.path.startswith("/v1/"):
-            if not secret_matches(bearer_token(request.headers), config.token):
+            given = bearer_token(request.headers)
+            if not secret_matches(given, config.token):
+                said = (
+                    "a bearer token is required (Authorization: Bearer ...)"
+                    if given is None
+                    else "the bearer token is not this service's"
+                )
                 return JSONResponse(
-                    {"error": "a bearer token is required (Authorization: Bearer ...)"},
+                    {"error": said},
                     401,
-                    headers={"WWW-Authenticate": "Bearer"},
+                    headers={"WWW-Authenticate": 'Bearer error="invalid_token"'}
+                    if given is not None
+                    else {"WWW-Authenticate": "Bearer"},
                 )
         return await call_next(request)
 
@@ -511,7 +519,9 @@ def create_app(config: ServiceConfig):
         x, y = _float(form, "x"), _float(form, "y")
         if x is None or y is None:
             raise ApiError(422, "give the pixel x and y where the object stands")
-        mesh = str(form.get("mesh") or "cone")
+        mesh = form.get("mesh")
+        if not mesh:  # as the CLI's --mesh: no object is chosen for the user
+            raise ApiError(422, f"give the mesh to insert: {', '.join(available_meshes())}")
         if mesh not in available_meshes():
             raise ApiError(
                 422, f"unknown mesh {mesh!r}: choose from {', '.join(available_meshes())}"
