@@ -117,19 +117,8 @@ def open_photo(path: str | Path | bytes, draft_height: int | None = None, with_e
             img.load()
     except ValueError:
         raise
-    except (Image.DecompressionBombError, Image.DecompressionBombWarning):
-        raise ValueError(
-            f"{path}: image too large (over {MAX_PIXELS // 1_000_000} megapixels)"
-        ) from None
-    except OSError as exc:
-        msg = str(exc)
-        if msg.startswith("cannot identify image file"):
-            msg = "not an image format photocal reads"
-        if "truncated" in msg.lower():
-            raise ValueError(f"{path}: truncated image file") from None
-        raise ValueError(f"{path}: not a readable image ({msg})") from None
     except Exception as exc:  # PIL raises assorted errors on garbage input
-        raise ValueError(f"{path}: not a readable image ({type(exc).__name__}: {exc})") from None
+        raise _unreadable(path, exc) from None
     orientation = img.getexif().get(0x0112, 1)
     img = ImageOps.exif_transpose(img)
     if img.mode != "RGB":
@@ -139,6 +128,20 @@ def open_photo(path: str | Path | bytes, draft_height: int | None = None, with_e
     if orientation in (5, 6, 7, 8):
         size = (size[1], size[0])
     return img, size, exif
+
+
+def _unreadable(path, exc: Exception) -> ValueError:
+    """The one-line error of a file Pillow could not open or decode."""
+    if isinstance(exc, (Image.DecompressionBombError, Image.DecompressionBombWarning)):
+        return ValueError(f"{path}: image too large (over {MAX_PIXELS // 1_000_000} megapixels)")
+    if isinstance(exc, OSError):
+        msg = str(exc)
+        if msg.startswith("cannot identify image file"):
+            msg = "not an image format photocal reads"
+        if "truncated" in msg.lower():
+            return ValueError(f"{path}: truncated image file")
+        return ValueError(f"{path}: not a readable image ({msg})")
+    return ValueError(f"{path}: not a readable image ({type(exc).__name__}: {exc})")
 
 
 def image_size(path: str | Path) -> tuple[int, int]:
@@ -151,7 +154,7 @@ def image_size(path: str | Path) -> tuple[int, int]:
             w, h = img.size
             orientation = img.getexif().get(0x0112, 1)
     except Exception as exc:
-        raise ValueError(f"{path}: not a readable image ({type(exc).__name__}: {exc})") from None
+        raise _unreadable(path, exc) from None
     return (h, w) if orientation in (5, 6, 7, 8) else (w, h)
 
 
