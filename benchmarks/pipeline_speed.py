@@ -8,7 +8,9 @@ temporary folder; then, one photo at a time in one process on one thread: ``phot
 pipeline (decode, network with and without mirror averaging, on PyTorch and on ONNX Runtime,
 fusion with the lines, the JSON object serialised), the fusion alone (on the decoded pixels,
 network excluded), and lu-vp-detect's ``find_vps`` with the true focal length given (it decodes
-the file itself). Prints median and mean milliseconds per photo and the ratio.
+the file itself; under OpenCV 5 its LSD's segments are given the layout of OpenCV 4, which it
+indexes — without that it raises on every photo, after detecting the segments). Prints median and
+mean milliseconds per photo, the ratio, and on how many photos lu-vp-detect raised.
 """
 
 from __future__ import annotations
@@ -29,6 +31,30 @@ from photocal.eval.labels import load_labels
 from photocal.imageio import read_rgb, write_image
 
 
+class _LSDWithOpenCV4Layout:
+    """OpenCV's LSD giving its segments as ``(N, 1, 4)``, the layout of OpenCV 4 that
+    lu-vp-detect 1.0.4 indexes: OpenCV 5 gives ``(N, 4)``, on which it raises on every photo."""
+
+    def __init__(self, lsd):
+        self.lsd = lsd
+
+    def detect(self, image):
+        lines, *rest = self.lsd.detect(image)
+        lines = np.zeros((0, 4), np.float32) if lines is None else lines
+        return (lines.reshape(-1, 1, 4), *rest)
+
+
+class _OpenCV4:
+    """``cv2`` as lu-vp-detect expects it (only its LSD's output layout differs)."""
+
+    def __getattr__(self, name):
+        return getattr(cv2, name)
+
+    @staticmethod
+    def createLineSegmentDetector(*args, **kwargs):  # noqa: N802 - OpenCV's name
+        return _LSDWithOpenCV4Layout(cv2.createLineSegmentDetector(*args, **kwargs))
+
+
 def timed(fn, items) -> np.ndarray:
     fn(items[0])  # warm
     out = []
@@ -46,7 +72,11 @@ def main() -> None:
     ap.add_argument("--height", type=int, default=384)
     ap.add_argument("--model")
     args = ap.parse_args()
+    import lu_vp_detect.vp_detection
     from lu_vp_detect import VPDetection
+
+    if int(cv2.__version__.split(".")[0]) >= 5:
+        lu_vp_detect.vp_detection.cv2 = _OpenCV4()
 
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
@@ -83,6 +113,8 @@ def main() -> None:
             prepared,
         )
 
+        failed = []
+
         def lu(it):
             path, focal, width = it
             try:
@@ -92,10 +124,11 @@ def main() -> None:
                     focal_length=focal,
                     seed=0,
                 ).find_vps(str(path))
-            except (IndexError, ValueError):  # it crashes on a photo without enough lines
-                pass
+            except (IndexError, ValueError):  # it raises on a photo without enough lines
+                failed.append(path)
 
         rows["lu-vp-detect (focal given)"] = timed(lu, items)
+        print(f"lu-vp-detect raised on {len(set(failed))} of {len(items)} photos")
     ref = np.median(rows["lu-vp-detect (focal given)"])
     print(f"{len(items)} photos, {args.height} px tall, one thread")
     print("| method | median ms | mean ms | median / lu-vp-detect |")
