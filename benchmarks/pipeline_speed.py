@@ -4,7 +4,8 @@
     python benchmarks/pipeline_speed.py --folder testset/ [--n 200] [--height 384] [--model M]
 
 The labelled folder's crops are first written as JPEGs ``--height`` pixels tall (aspect kept) to a
-temporary folder; then, one photo at a time in one process on one thread: ``photocal``'s default
+temporary folder; then, one photo at a time in one process on one thread, the methods taking
+turns on each photo (the machine's drift falls on all alike): ``photocal``'s default
 pipeline (decode, network with and without mirror averaging, on PyTorch and on ONNX Runtime,
 fusion with the lines, the JSON object serialised), the fusion alone (on the decoded pixels,
 network excluded), and lu-vp-detect's ``find_vps`` with the true focal length given (it decodes
@@ -55,14 +56,19 @@ class _OpenCV4:
         return _LSDWithOpenCV4Layout(cv2.createLineSegmentDetector(*args, **kwargs))
 
 
-def timed(fn, items) -> np.ndarray:
-    fn(items[0])  # warm
-    out = []
-    for it in items:
-        t = time.perf_counter()
-        fn(it)
-        out.append(time.perf_counter() - t)
-    return np.array(out) * 1000
+def interleaved(methods: dict, n: int) -> dict:
+    """Milliseconds of each of ``methods`` (name -> function of a photo's index) on photos 0..n-1,
+    the methods taking turns on each photo, so that the machine's drift (a third within
+    minutes on a shared machine) falls on all of them alike."""
+    for fn in methods.values():
+        fn(0)  # warm
+    out = {name: [] for name in methods}
+    for i in range(n):
+        for name, fn in methods.items():
+            t = time.perf_counter()
+            fn(i)
+            out[name].append(time.perf_counter() - t)
+    return {name: np.array(t) * 1000 for name, t in out.items()}
 
 
 def main() -> None:
@@ -92,13 +98,13 @@ def main() -> None:
             write_image(path, img)
             focal = args.height / (2 * math.tan(math.radians(lab["vfov_deg"]) / 2))
             items.append((path, focal, width))
-        rows = {}
+        methods = {}
         for backend in ("torch", "onnx"):
             for tta in (True, False):
                 model = args.model if backend == "torch" else None  # the shipped ONNX model
                 calib = Calibrator.load(model, flip_tta=tta, backend=backend)
-                rows[f"photocal ({backend}), mirror averaging {'on' if tta else 'off'}"] = timed(
-                    lambda it, c=calib: json.dumps(c.calibrate(it[0]).to_json()), items
+                methods[f"photocal ({backend}), mirror averaging {'on' if tta else 'off'}"] = (
+                    lambda i, c=calib: json.dumps(c.calibrate(items[i][0]).to_json())
                 )
         calib = Calibrator.load(args.model)
         from photocal.refine import Belief, refine_camera
@@ -108,15 +114,16 @@ def main() -> None:
             img = read_rgb(path)
             est = calib.calibrate(img, refine=False)
             prepared.append((img, Belief.from_distributions(est.distributions, calib.bins), est))
-        rows["photocal fusion alone"] = timed(
-            lambda it: refine_camera(it[0], it[1], it[2].roll, it[2].pitch or 0.0, it[2].vfov),
-            prepared,
-        )
 
-        failed = []
+        def fusion(i):
+            img, belief, est = prepared[i]
+            refine_camera(img, belief, est.roll, est.pitch or 0.0, est.vfov)
 
-        def lu(it):
-            path, focal, width = it
+        methods["photocal fusion alone"] = fusion
+        failed = set()
+
+        def lu(i):
+            path, focal, width = items[i]
             try:
                 VPDetection(
                     length_thresh=30,
@@ -125,10 +132,11 @@ def main() -> None:
                     seed=0,
                 ).find_vps(str(path))
             except (IndexError, ValueError):  # it raises on a photo without enough lines
-                failed.append(path)
+                failed.add(i)
 
-        rows["lu-vp-detect (focal given)"] = timed(lu, items)
-        print(f"lu-vp-detect raised on {len(set(failed))} of {len(items)} photos")
+        methods["lu-vp-detect (focal given)"] = lu
+        rows = interleaved(methods, len(items))
+        print(f"lu-vp-detect raised on {len(failed)} of {len(items)} photos")
     ref = np.median(rows["lu-vp-detect (focal given)"])
     print(f"{len(items)} photos, {args.height} px tall, one thread")
     print("| method | median ms | mean ms | median / lu-vp-detect |")
