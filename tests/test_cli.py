@@ -447,7 +447,7 @@ def test_export_writes_every_camera_of_a_resumed_batch(tmp_path, capsys):
     log, out = tmp_path / "cams.jsonl", tmp_path / "colmap"
     args = ["--export", "colmap", "--export-dir", str(out), "-o", str(log), "-q"]
     code, _, err = _run(["calibrate", str(tmp_path / "day" / "x.jpg"), *args], capsys)
-    assert code == 0 and "1 camera exported as colmap: 2 files" in err
+    assert code == 0 and "1 camera exported as colmap: 4 files" in err
     # The rerun calibrates only the new photo, and the batch file holds both cameras.
     both = [str(tmp_path / "day"), str(tmp_path / "night")]
     code, _, err = _run(["calibrate", *both, *args], capsys)
@@ -513,3 +513,31 @@ def test_a_folder_walk_takes_gif_and_avif_and_reports_a_broken_link(tmp_path, ca
     assert code == 1 and set(rows) == {"x.gif", "x.avif", "gone.jpg"}
     assert "vfov_deg" in rows["x.gif"] and "vfov_deg" in rows["x.avif"]
     assert "a link to nothing" in rows["gone.jpg"]["error"]
+
+
+@pytest.mark.parametrize(
+    "args, says",
+    [
+        (["--crops-per-panorama", "0"], "train crops per panorama must be 1 or more, got 0"),
+        (["--eval-crops-per-panorama", "-3"], "val crops per panorama must be 1 or more"),
+        (["--shard-size", "0"], "the shard size must be 1 or more crops, got 0"),
+        (["--effective-heights", "56", "24"], "0 < MIN <= MAX, got 56 24"),
+        (["--extreme-pitch-share", "1.5"], "within 0-1, got 1.5"),
+    ],
+)
+def test_data_build_refuses_values_it_cannot_use_before_any_work(tmp_path, capsys, args, says):
+    out = tmp_path / "ds"
+    code, _, err = _run(["data", "build", "--panoramas", str(tmp_path / "none"), "--out",
+                         str(out), *args], capsys)  # fmt: skip
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and says in lines[0], err
+    assert not out.exists()
+
+
+def test_data_export_refuses_a_long_side_it_cannot_render(tmp_path, capsys):
+    code, _, err = _run(["data", "export", "--panoramas", str(tmp_path), "--dataset",
+                         str(tmp_path), "--out", str(tmp_path / "e"), "--long-side", "0"],
+                        capsys)  # fmt: skip
+    assert code == 2 and err.strip() == (
+        "photocal data export: error: --long-side 0 is impossible: give 8 pixels or more"
+    )

@@ -5,7 +5,6 @@ camera as through photocal's."""
 import json
 import math
 import os
-import shutil
 import subprocess
 import sys
 
@@ -102,15 +101,11 @@ def test_opencv_yaml_reads_back_in_cv2_and_projects_like_photocal(tmp_path):
 def test_colmap_cameras_read_back_in_pycolmap_with_gravity_on_the_horizon(tmp_path):
     pycolmap = pytest.importorskip("pycolmap")
     files = export(_rows(), "colmap", tmp_path / "sparse", camera_height=HEIGHT)
-    assert [f.name for f in files] == ["cameras.txt", "gravity.json"]
-    model = tmp_path / "model"
-    model.mkdir()
-    shutil.copy(files[0], model)
-    (model / "images.txt").write_text("")
-    (model / "points3D.txt").write_text("")
+    assert [f.name for f in files] == ["cameras.txt", "images.txt", "points3D.txt", "gravity.json"]
     rec = pycolmap.Reconstruction()
-    rec.read_text(str(model))
-    gravity = json.loads(files[1].read_text())["images"]
+    rec.read_text(str(tmp_path / "sparse"))  # a model of cameras alone, read as it is
+    assert rec.num_images() == 0 and rec.num_points3D() == 0
+    gravity = json.loads(files[3].read_text())["images"]
     assert list(gravity) == ["shot0.jpg", "shot1.jpg"]
     for i, c in enumerate(CAMERAS, start=1):
         cam = rec.cameras[i]

@@ -1,5 +1,7 @@
 import json
 import math
+import os
+import signal
 
 import pytest
 
@@ -41,8 +43,10 @@ def test_train_writes_a_run_and_resumes(tiny_dataset, tmp_path):
     assert json.loads((run / "config.json").read_text())["batch_size"] == 4
     assert (run / "best.safetensors").stat().st_mode & 0o044 == 0o044  # others can read it
 
-    # Resume for a second epoch: the step count goes on from where it stopped.
-    cfg2 = resolve_config(overrides + ["epochs=2"], data=str(tiny_dataset), out=str(run))
+    # Resume for a second epoch: the step count goes on from where it stopped (the dataset's
+    # folder spelt another way is the same data).
+    data = os.path.relpath(tiny_dataset)
+    cfg2 = resolve_config(overrides + ["epochs=2"], data=data, out=str(run))
     train(cfg2, progress=False)
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert [m["step"] for m in lines] == [3, 6, 9, 12]
@@ -324,3 +328,32 @@ def test_loader_workers_share_an_epoch_without_overlap(tiny_dataset, workers):
         )
 
     assert keys(workers) == keys(0) and len(keys(0)) == 24
+
+
+def test_ctrl_c_saves_the_run_at_the_end_of_its_step(tiny_dataset, tmp_path, monkeypatch):
+    import importlib
+
+    import torch
+
+    T = importlib.import_module("photocal.training.train")  # the module, not its function
+    step_loss, calls = T._step_loss, []
+
+    def interrupted_at_the_third(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            signal.raise_signal(signal.SIGINT)  # as Ctrl-C: mid-step
+        return step_loss(*args, **kwargs)
+
+    monkeypatch.setattr(T, "_step_loss", interrupted_at_the_third)
+    run = tmp_path / "run"
+    overrides = ["pretrained=false", "input_size=64", "batch_size=4", "val_every=100",
+                 "checkpoint_every=100", "workers=0", "epochs=2"]  # fmt: skip
+    cfg = resolve_config(overrides, data=str(tiny_dataset), out=str(run))
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, progress=False)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # given back
+    state = torch.load(run / "last.pt", weights_only=False)
+    assert state["state"]["step"] == 3  # the step under way when it came was finished, saved
+    monkeypatch.setattr(T, "_step_loss", step_loss)
+    train(cfg, progress=False)  # resumes there and ends
+    assert torch.load(run / "last.pt", weights_only=False)["state"]["step"] == 12

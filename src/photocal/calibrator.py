@@ -307,6 +307,10 @@ class Calibrator:
         """
         if backend is not None and backend not in BACKENDS:
             raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+        if path is not None and Path(path).suffix == ".pt":
+            raise ValueError(
+                f"{path}: a training run's state, not a model: give the run's best.safetensors"
+            )
         if path is not None and Path(path).suffix == ".onnx":
             if backend == "torch":
                 raise ValueError(f"{path}: an ONNX model runs on the onnx backend")

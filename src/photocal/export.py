@@ -39,7 +39,10 @@ __all__ = [
 ]
 
 PER_PHOTO = {"blender": ".blender.py", "opencv": ".yaml", "json": ".camera.json"}
-BATCH_FORMATS = {"colmap": ("cameras.txt", "gravity.json"), "nerfstudio": ("transforms.json",)}
+BATCH_FORMATS = {
+    "colmap": ("cameras.txt", "images.txt", "points3D.txt", "gravity.json"),
+    "nerfstudio": ("transforms.json",),
+}
 FORMATS = (*PER_PHOTO, *BATCH_FORMATS)
 
 # photocal's camera and world frames (x right, y up, z forward) to OpenCV's (x right, y down,
@@ -322,6 +325,20 @@ def _write_colmap(shots: list[Shot], folder: Path, camera_height: float) -> list
         }
     cameras = folder / "cameras.txt"
     cameras.write_text("\n".join(lines) + "\n")
+    # A model of cameras alone, as COLMAP reads a folder: one photo gives no pose, so no images
+    # (and no points) are listed.
+    images, points = folder / "images.txt", folder / "points3D.txt"
+    images.write_text(
+        "# Image list with two lines of data per image: none, the cameras have no poses yet\n"
+        "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n"
+        "#   POINTS2D[] as (X, Y, POINT3D_ID)\n"
+        "# Number of images: 0\n"
+    )
+    points.write_text(
+        "# 3D point list with one line of data per point: none\n"
+        "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n"
+        "# Number of points: 0\n"
+    )
     grav = folder / "gravity.json"
     grav.write_text(
         json.dumps(
@@ -336,7 +353,7 @@ def _write_colmap(shots: list[Shot], folder: Path, camera_height: float) -> list
         )
         + "\n"
     )
-    return [cameras, grav]
+    return [cameras, images, points, grav]
 
 
 def _write_nerfstudio(shots: list[Shot], folder: Path, camera_height: float) -> list[Path]:

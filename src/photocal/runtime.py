@@ -11,7 +11,10 @@ pitch), so it computes what the checkpoint does to about 1e-5 deg.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -136,6 +139,20 @@ def _store_half(proto) -> None:
     proto.graph.node.extend(nodes)
 
 
+@contextlib.contextmanager
+def _quiet_loggers(*names):
+    """The named loggers silenced below errors for the block."""
+    loggers = [logging.getLogger(n) for n in names]
+    levels = [lg.level for lg in loggers]
+    for lg in loggers:
+        lg.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        for lg, level in zip(loggers, levels):
+            lg.setLevel(level)
+
+
 def export_onnx(checkpoint: str | Path, out: str | Path) -> Path:
     """Export a safetensors checkpoint to one self-contained ONNX file (dynamic batch, opset
     ``OPSET``; bins, preprocessing and metadata in its metadata)."""
@@ -167,9 +184,13 @@ def export_onnx(checkpoint: str | Path, out: str | Path) -> Path:
     # Batch norm unfolded, so that the checkpoint's half-precision weights stay exact in half
     # precision: exported unoptimised, stored half, then optimised (a weight behind a Cast is
     # not folded into its convolution; ONNX Runtime folds both when it loads the file).
-    torch.onnx.export(Heads(model.eval()), (example,), str(tmp), input_names=["image"],
-                      output_names=list(HEADS), dynamic_shapes={"image": {0: batch}},
-                      opset_version=OPSET, dynamo=True, verbose=False, optimize=False)  # fmt: skip
+    with warnings.catch_warnings(), _quiet_loggers("torch.onnx", "torch._dynamo", "torch.export"):
+        # the exporter's own chatter (deprecations, torchvision's absent ops): not the user's
+        warnings.simplefilter("ignore")
+        torch.onnx.export(Heads(model.eval()).eval(), (example,), str(tmp),
+                          input_names=["image"], output_names=list(HEADS),
+                          dynamic_shapes={"image": {0: batch}}, opset_version=OPSET, dynamo=True,
+                          verbose=False, optimize=False)  # fmt: skip
     proto = onnx.load(str(tmp))  # weights and all, from the exporter's side file
     for f in tmp.parent.glob(tmp.name + "*"):
         f.unlink()

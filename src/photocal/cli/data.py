@@ -71,20 +71,23 @@ def _cmd_data_build(args) -> int:
     from ..data.build import BuildConfig, build_dataset
     from ..data.sampling import camera_preset
 
-    cfg = BuildConfig(
-        seed=args.seed,
-        val_scenes=args.val_scenes,
-        test_scenes=args.test_scenes,
-        shard_size=args.shard_size,
-        crops_per_panorama={
-            "train": args.crops_per_panorama,
-            "val": args.eval_crops_per_panorama,
-            "test": args.eval_crops_per_panorama,
-        },
-        effective_heights=tuple(args.effective_heights),
-        extra_crops_per_panorama=_one_or_list(args.extra_crops_per_panorama),
-        sampler=camera_preset(args.cameras, extreme_pitch_prob=args.extreme_pitch_share),
-    )
+    try:  # a flag's value the build cannot use is refused before any work
+        cfg = BuildConfig(
+            seed=args.seed,
+            val_scenes=args.val_scenes,
+            test_scenes=args.test_scenes,
+            shard_size=args.shard_size,
+            crops_per_panorama={
+                "train": args.crops_per_panorama,
+                "val": args.eval_crops_per_panorama,
+                "test": args.eval_crops_per_panorama,
+            },
+            effective_heights=tuple(args.effective_heights),
+            extra_crops_per_panorama=_one_or_list(args.extra_crops_per_panorama),
+            sampler=camera_preset(args.cameras, extreme_pitch_prob=args.extreme_pitch_share),
+        )
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
     summary = build_dataset(
         args.panoramas, args.out, cfg, progress=not args.quiet, extra=args.extra or []
     )
@@ -134,6 +137,9 @@ def _cmd_data_render(args) -> int:
 
 def _cmd_data_export(args) -> int:
     from ..data.build import export_labelled_folder
+
+    if args.long_side < 8:
+        raise UsageError(f"--long-side {args.long_side} is impossible: give 8 pixels or more")
 
     n = export_labelled_folder(
         args.panoramas,

@@ -68,6 +68,29 @@ class BuildConfig:
     extra_crops_per_panorama: int | list[int] = 0
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
 
+    def __post_init__(self):
+        for split, n in self.crops_per_panorama.items():
+            if n < 1:
+                raise ValueError(f"{split} crops per panorama must be 1 or more, got {n}")
+        if self.shard_size < 1:
+            raise ValueError(f"the shard size must be 1 or more crops, got {self.shard_size}")
+        lo, hi = self.effective_heights
+        if not 0 < lo <= hi:
+            raise ValueError(
+                f"effective heights MIN MAX must satisfy 0 < MIN <= MAX, got {lo} {hi}"
+            )
+        share = self.sampler.extreme_pitch_prob
+        if not 0 <= share <= 1:
+            raise ValueError(f"the share of extreme pitches must be within 0-1, got {share:g}")
+        extra = self.extra_crops_per_panorama
+        if any(k < 0 for k in (extra if isinstance(extra, list) else [extra])):
+            raise ValueError(f"extra crops per panorama must be 0 or more, got {extra}")
+        if self.val_scenes < 0 or self.test_scenes < 0:
+            raise ValueError(
+                f"val and test scenes must be 0 or more, got {self.val_scenes} and "
+                f"{self.test_scenes}"
+            )
+
     def to_json(self) -> dict:
         d = asdict(self)
         d["effective_heights"] = list(self.effective_heights)
@@ -438,6 +461,8 @@ def export_labelled_folder(
 
     from ..imageio import write_image
 
+    if long_side < 8:
+        raise ValueError(f"the long side must be 8 pixels or more, got {long_side}")
     panoramas, dataset, out = Path(panoramas), Path(dataset), Path(out)
     out.mkdir(parents=True, exist_ok=True)
     panos = _PanoramaCache(panoramas)

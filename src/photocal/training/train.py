@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import json
 import math
+import signal
 import sys
+import threading
 import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -277,16 +279,18 @@ def _run_folders(cfg: TrainConfig, write: bool = True) -> tuple[Path, Path]:
     cfg_path = out / "config.json"
     if cfg_path.exists():
         saved = json.loads(cfg_path.read_text())
-        changed = {
-            k for k in ("backbone", "head", "input_size", "data") if saved.get(k) != getattr(cfg, k)
-        }
+        changed = {k for k in ("backbone", "head", "input_size") if saved.get(k) != getattr(cfg, k)}
+        # the same folder however it is spelt (kept absolute since; relative: from here)
+        if not saved.get("data") or Path(saved["data"]).resolve() != data.resolve():
+            changed.add("data")
         if changed:
             raise ValueError(
                 f"{out}: holds a run with other {', '.join(sorted(changed))}; "
                 "choose a new --out folder"
             )
     if write:
-        cfg_path.write_text(json.dumps(asdict(cfg), indent=1) + "\n")
+        kept = {**asdict(cfg), "data": str(data.resolve())}
+        cfg_path.write_text(json.dumps(kept, indent=1) + "\n")
     return data, out
 
 
@@ -564,86 +568,112 @@ def _train(cfg: TrainConfig, procs: Processes, progress: bool) -> dict:
             _train_mode(model, prefixes)
         return procs.main_says(state["bad_validations"] >= cfg.patience)
 
-    t_start = time.perf_counter()
-    seconds_at_start = state["seconds"]
-    stop = False
-    while state["epoch"] < cfg.epochs and not stop:
-        if cfg.max_steps and state["step"] >= cfg.max_steps:
-            break
-        if procs.main_says(state["bad_validations"] >= cfg.patience):
-            if procs.main:
-                print(
-                    f"early stop: {cfg.patience} validations without improvement",
-                    file=sys.stderr,
-                )
-            break
-        train_ds.epoch, train_ds.skip = state["epoch"], state["seen_in_epoch"]
-        loader = DataLoader(
-            train_ds,
-            batch_size=cfg.batch_size // procs.world,
-            collate_fn=collate,
-            num_workers=cfg.workers,
-            persistent_workers=False,
-            pin_memory=device.type == "cuda",
-        )
-        stepper.train()
-        _train_mode(model, prefixes)
-        bar = tqdm(
-            total=steps_per_epoch,
-            initial=state["seen_in_epoch"] // cfg.batch_size,
-            desc=f"epoch {state['epoch'] + 1}/{cfg.epochs}",
-            unit="step",
-            disable=not (progress and procs.main),
-            file=sys.stderr,
-        )
-        batches = iter(loader)
-        while True:
-            batch = next(batches, None)
-            if procs.any(batch is None):  # the epoch ends when any process's share does
-                break
-            images, labels = batch
-            images = images.to(device, non_blocking=True)
-            with torch.autocast(device.type, dtype=amp_dtype, enabled=cfg.amp):
-                loss = _step_loss(stepper, teacher, images, labels, bins, cfg, state)
-            opt.zero_grad(set_to_none=True)
-            scaler.scale(loss).backward()
-            scaler.step(opt)
-            scaler.update()
-            sched.step()
-            if ema is not None:
-                ema.update_parameters(model)
-            state["step"] += 1
-            state["seen_in_epoch"] += len(labels) * procs.world
-            state["seconds"] = seconds_at_start + time.perf_counter() - t_start
-            bar.update(1)
-            bar.set_postfix(
-                loss=f"{loss.item():.3f}",
-                **({"field": f"{state['field_loss']:.3f}"} if "field_loss" in state else {}),
-            )
-            if state["step"] % val_every == 0 and validate():
-                stop = True
+    # Ctrl-C ends the run at the end of its step, saved (a second one stops at once).
+    interrupted = []
+
+    def on_interrupt(signum, frame):
+        if interrupted:
+            raise KeyboardInterrupt
+        interrupted.append(True)
+
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, on_interrupt) if main_thread else None
+    try:
+        t_start = time.perf_counter()
+        seconds_at_start = state["seconds"]
+        stop = False
+        while state["epoch"] < cfg.epochs and not stop:
             if cfg.max_steps and state["step"] >= cfg.max_steps:
-                stop = True
-            if state["step"] % cfg.checkpoint_every == 0 or stop:
-                save_last()
-            if cfg.max_minutes and procs.main_says(
-                (time.perf_counter() - t_start) / 60 > cfg.max_minutes
-            ):
+                break
+            if procs.main_says(state["bad_validations"] >= cfg.patience):
                 if procs.main:
                     print(
-                        f"time budget of {cfg.max_minutes} min reached; rerun to resume",
+                        f"early stop: {cfg.patience} validations without improvement",
                         file=sys.stderr,
                     )
-                save_last()
-                bar.close()
-                return state["best_metrics"] or {}
-            if stop:
                 break
-        bar.close()
-        if not stop:
-            if state["step"] % val_every != 0:
-                validate()  # its stop decision is taken at the top of the loop
-            state["epoch"] += 1
-            state["seen_in_epoch"] = 0
-            save_last()
-    return (state["best_metrics"] or {}) if procs.main else {}
+            train_ds.epoch, train_ds.skip = state["epoch"], state["seen_in_epoch"]
+            loader = DataLoader(
+                train_ds,
+                batch_size=cfg.batch_size // procs.world,
+                collate_fn=collate,
+                num_workers=cfg.workers,
+                persistent_workers=False,
+                pin_memory=device.type == "cuda",
+            )
+            stepper.train()
+            _train_mode(model, prefixes)
+            bar = tqdm(
+                total=steps_per_epoch,
+                initial=state["seen_in_epoch"] // cfg.batch_size,
+                desc=f"epoch {state['epoch'] + 1}/{cfg.epochs}",
+                unit="step",
+                disable=not (progress and procs.main),
+                file=sys.stderr,
+            )
+            batches = iter(loader)
+            while True:
+                try:
+                    batch = next(batches, None)
+                except Exception:  # a loader worker that Ctrl-C reached first
+                    if not interrupted:
+                        raise
+                    batch = None
+                if procs.any(bool(interrupted)):
+                    save_last()
+                    bar.close()
+                    if procs.main:
+                        print(f"interrupted at step {state['step']}, saved: rerun to resume",
+                              file=sys.stderr)  # fmt: skip
+                    raise KeyboardInterrupt
+                if procs.any(batch is None):  # the epoch ends when any process's share does
+                    break
+                images, labels = batch
+                images = images.to(device, non_blocking=True)
+                with torch.autocast(device.type, dtype=amp_dtype, enabled=cfg.amp):
+                    loss = _step_loss(stepper, teacher, images, labels, bins, cfg, state)
+                opt.zero_grad(set_to_none=True)
+                scaler.scale(loss).backward()
+                scaler.step(opt)
+                scaler.update()
+                sched.step()
+                if ema is not None:
+                    ema.update_parameters(model)
+                state["step"] += 1
+                state["seen_in_epoch"] += len(labels) * procs.world
+                state["seconds"] = seconds_at_start + time.perf_counter() - t_start
+                bar.update(1)
+                bar.set_postfix(
+                    loss=f"{loss.item():.3f}",
+                    **({"field": f"{state['field_loss']:.3f}"} if "field_loss" in state else {}),
+                )
+                if state["step"] % val_every == 0 and validate():
+                    stop = True
+                if cfg.max_steps and state["step"] >= cfg.max_steps:
+                    stop = True
+                if state["step"] % cfg.checkpoint_every == 0 or stop:
+                    save_last()
+                if cfg.max_minutes and procs.main_says(
+                    (time.perf_counter() - t_start) / 60 > cfg.max_minutes
+                ):
+                    if procs.main:
+                        print(
+                            f"time budget of {cfg.max_minutes} min reached; rerun to resume",
+                            file=sys.stderr,
+                        )
+                    save_last()
+                    bar.close()
+                    return state["best_metrics"] or {}
+                if stop:
+                    break
+            bar.close()
+            if not stop:
+                if state["step"] % val_every != 0:
+                    validate()  # its stop decision is taken at the top of the loop
+                state["epoch"] += 1
+                state["seen_in_epoch"] = 0
+                save_last()
+        return (state["best_metrics"] or {}) if procs.main else {}
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
