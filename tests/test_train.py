@@ -330,7 +330,7 @@ def test_loader_workers_share_an_epoch_without_overlap(tiny_dataset, workers):
     assert keys(workers) == keys(0) and len(keys(0)) == 24
 
 
-def test_ctrl_c_saves_the_run_at_the_end_of_its_step(tiny_dataset, tmp_path, monkeypatch):
+def test_ctrl_c_saves_the_run_at_the_end_of_its_step(tiny_dataset, tmp_path, monkeypatch, request):
     import importlib
 
     import torch
@@ -345,6 +345,9 @@ def test_ctrl_c_saves_the_run_at_the_end_of_its_step(tiny_dataset, tmp_path, mon
         return step_loss(*args, **kwargs)
 
     monkeypatch.setattr(T, "_step_loss", interrupted_at_the_third)
+    # as in a terminal (a background job, as under CI, ignores Ctrl-C, and so does training)
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    request.addfinalizer(lambda: signal.signal(signal.SIGINT, before))
     run = tmp_path / "run"
     overrides = ["pretrained=false", "input_size=64", "batch_size=4", "val_every=100",
                  "checkpoint_every=100", "workers=0", "epochs=2"]  # fmt: skip

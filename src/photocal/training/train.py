@@ -576,8 +576,10 @@ def _train(cfg: TrainConfig, procs: Processes, progress: bool) -> dict:
             raise KeyboardInterrupt
         interrupted.append(True)
 
+    # (not where Ctrl-C is ignored, as in a background job, nor off the main thread)
     main_thread = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGINT, on_interrupt) if main_thread else None
+    ignored = main_thread and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    previous = signal.signal(signal.SIGINT, on_interrupt) if main_thread and not ignored else None
     try:
         t_start = time.perf_counter()
         seconds_at_start = state["seconds"]
