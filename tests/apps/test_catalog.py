@@ -88,10 +88,13 @@ def test_index_resumes_and_redoes_only_what_changed(crops, tmp_path, capsys):
     changed = folder / "sub" / "c01.jpg"
     changed.write_bytes((folder / "sub" / "c02.jpg").read_bytes())  # new content
     (folder / "bad.jpg").write_bytes(b"\xff\xd8 not a photo")
-    assert main(args) == 1  # a bad file: reported, skipped, exit status 1
+    (folder / "gone.jpg").symlink_to(folder / "nothere.jpg")
+    assert main(args) == 1  # bad files: reported, skipped, exit status 1
     err = capsys.readouterr().err
-    assert "bad.jpg" in err and "0 added, 1 updated, 39 unchanged, 0 removed, 1 failed" in err
+    assert "bad.jpg" in err and "0 added, 1 updated, 39 unchanged, 0 removed, 2 failed" in err
+    assert "gone.jpg: a link to nothing" in err
     (folder / "bad.jpg").unlink()
+    (folder / "gone.jpg").unlink()
     gone = folder / "sub" / "c04.jpg"
     keep = gone.read_bytes()
     gone.unlink()

@@ -210,7 +210,7 @@ class Catalog:
         from tqdm import tqdm
 
         from ..calibrator import Calibrator, model_file
-        from ..imageio import find_images
+        from ..imageio import check_image_file, find_images
 
         folder = Path(folder)
         if not folder.is_dir():
@@ -220,7 +220,7 @@ class Catalog:
         digest = sha256_file(model_path)
         stored_model = self._meta("model_sha256")
         reindex = stored_model is not None and stored_model != digest and not keep_model
-        files = [p.resolve() for p in find_images(folder)]
+        files = [p.resolve() if p.exists() else p.absolute() for p in find_images(folder)]
         if not files:
             raise ValueError(f"{folder}: no images found in this folder")
         report = IndexReport()
@@ -236,6 +236,12 @@ class Catalog:
                 report.removed += 1
         todo = []
         for p in files:
+            try:
+                check_image_file(p)  # a link to nothing is reported, the rest goes on
+            except ValueError as exc:
+                report.failed.append((str(p), str(exc)))
+                print(f"photocal: error: {exc}", file=sys.stderr)
+                continue
             st = p.stat()
             row = known.get(str(p))
             if row and row[0] == st.st_size and row[1] == st.st_mtime and not reindex:
