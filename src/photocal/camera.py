@@ -182,12 +182,12 @@ def check_camera(vfov: float, pitch: float, roll: float) -> None:
             raise ValueError(f"{name} must be a finite number, got {value}")
     if not 0.0 < vfov < math.pi:
         raise ValueError(
-            f"vertical field of view must lie strictly between 0 and 180 degrees, "
+            f"the vertical field of view must lie strictly between 0 and 180 degrees, "
             f"got {math.degrees(vfov):g}"
         )
     if abs(pitch) >= math.pi / 2:
         raise ValueError(
-            f"pitch must lie strictly between -90 and 90 degrees, got {math.degrees(pitch):g}"
+            f"the pitch must lie strictly between -90 and 90 degrees, got {math.degrees(pitch):g}"
         )
 
 

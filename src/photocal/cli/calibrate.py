@@ -204,28 +204,18 @@ def _cmd_calibrate(args) -> int:
             print(f"photocal: error: {msg}", file=sys.stderr)
     record = None
     if args.parquet:
-        done = _same_files(_ParquetSink.finished(Path(args.parquet)))
-        if done:
-            before = len(files)
-            files = [f for f in files if os.path.abspath(f) not in done]
-            done_before = before - len(files)
-            print(f"photocal: {done_before} inputs already in {args.parquet}, skipped",
-                  file=sys.stderr)  # fmt: skip
+        files, skipped = _skip_done(files, _ParquetSink.finished(Path(args.parquet)), args.parquet)
+        done_before = done_before if skipped is None else skipped
+    earlier = []  # the successful results already in -o (a batch export holds them too)
     if args.output:
-        done = _same_files(_finished_paths(Path(args.output)))
-        if done:
-            before = len(files)
-            files = [f for f in files if os.path.abspath(f) not in done]
-            done_before = before - len(files)
-            print(
-                f"photocal: {done_before} inputs already in {args.output}, skipped",
-                file=sys.stderr,
-            )
+        earlier = _finished_results(Path(args.output))
+        files, skipped = _skip_done(files, (r["path"] for r in earlier), args.output)
+        done_before = done_before if skipped is None else skipped
         Path(args.output).parent.mkdir(parents=True, exist_ok=True)
         _settings_file(args.output).write_text(json.dumps(_settings(args), indent=1) + "\n")
         record = open(args.output, "a")  # noqa: SIM115 - closed below
     calibrated = 0
-    exported = _earlier_results(Path(args.output)) if args.export and args.output else []
+    exported = earlier if args.export else []
     if files:
         bar = tqdm(
             total=len(files),
@@ -443,38 +433,38 @@ def _check_settings(args) -> None:
         )
 
 
-def _earlier_results(path: Path) -> list[dict]:
-    """The successful results an earlier run left in ``--output`` (for batch exports, which
-    hold every camera of the run)."""
-    from ..jsonl import read_jsonl
-
-    return [
-        row
-        for row in read_jsonl(path)
-        if isinstance(row, dict) and "error" not in row and "path" in row
-    ]
-
-
-def _same_files(paths) -> set[str]:
-    """``paths`` as absolute paths from the current folder: an input given as ``./a.jpg`` or
-    ``/abs/a.jpg`` is the ``a.jpg`` an earlier run wrote (run from the same folder)."""
-    return {os.path.abspath(p) for p in paths}
+def _skip_done(files, finished, where) -> tuple[list, int | None]:
+    """``files`` less those an earlier run finished (said on stderr), and how many were
+    skipped (None where nothing was finished). An input is known by its absolute path from the
+    current folder: ``./a.jpg`` and ``/abs/a.jpg`` are the ``a.jpg`` an earlier run wrote."""
+    done = {os.path.abspath(p) for p in finished}
+    if not done:
+        return files, None
+    left = [f for f in files if os.path.abspath(f) not in done]
+    print(f"photocal: {len(files) - len(left)} inputs already in {where}, skipped",
+          file=sys.stderr)  # fmt: skip
+    return left, len(files) - len(left)
 
 
-def _finished_paths(path: Path) -> set[str]:
-    """Inputs with a successful result in an earlier ``--output`` file (failures are retried).
+def _finished_results(path: Path) -> list[dict]:
+    """The successful results an earlier run left in ``--output`` (failures are retried; a
+    batch export holds every camera of the run).
 
     A last line cut short by an interrupted run is dropped from the file (and said on stderr),
     so that the lines appended next start on a line of their own.
     """
-    from ..jsonl import repair_jsonl
+    from ..jsonl import read_jsonl, repair_jsonl
 
     if repair_jsonl(path):
         print(
             f"photocal: {path}: dropped a partial last line left by an interrupted run",
             file=sys.stderr,
         )
-    return {row["path"] for row in _earlier_results(path)}
+    return [
+        row
+        for row in read_jsonl(path)
+        if isinstance(row, dict) and "error" not in row and "path" in row
+    ]
 
 
 def register(sub) -> None:

@@ -87,17 +87,15 @@ def _cmd_evaluate(args) -> int:
 def _cmd_perceptual(args) -> int:
     import json
 
+    from ..camera import check_camera
     from ..perceptual import default_measure, load_measure, perceptual_sensitivity
 
     for flag, cam in (("--truth", args.truth), ("--estimate", args.estimate)):
-        given = f"{flag} {','.join(f'{v:g}' for v in cam)} (VFOV,PITCH,ROLL)"
-        if not all(map(math.isfinite, cam)):
-            raise UsageError(f"{given}: every angle must be a number")
-        if not 0 < cam[0] < 180:
-            raise UsageError(f"{given}: the vertical field of view must lie strictly between 0 "
-                             "and 180 degrees")  # fmt: skip
-        if not abs(cam[1]) < 90:
-            raise UsageError(f"{given}: the pitch must lie strictly between -90 and 90 degrees")
+        try:
+            check_camera(*(math.radians(v) for v in cam))
+        except ValueError as exc:
+            given = f"{flag} {','.join(f'{v:g}' for v in cam)} (VFOV,PITCH,ROLL)"
+            raise UsageError(f"{given}: {exc}") from None
     measure = load_measure(args.measure) if args.measure else default_measure()
     s = perceptual_sensitivity(args.truth, args.estimate, measure)
     print(

@@ -62,7 +62,6 @@ def _cmd_explain(args) -> int:
     )
     write_image(args.output, out)
     if args.npy:
-        Path(args.npy).parent.mkdir(parents=True, exist_ok=True)
         np.save(args.npy, np.stack(maps) if len(maps) > 1 else maps[0])
     which = (
         f"the {params[0]} head"

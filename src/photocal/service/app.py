@@ -456,18 +456,12 @@ def create_app(config: ServiceConfig):
         if config.token and request.url.path.startswith("/v1/"):
             given = bearer_token(request.headers)
             if not secret_matches(given, config.token):
-                said = (
-                    "a bearer token is required (Authorization: Bearer ...)"
+                said, challenge = (
+                    ("a bearer token is required (Authorization: Bearer ...)", "Bearer")
                     if given is None
-                    else "the bearer token is not this service's"
+                    else ("the bearer token is not this service's", 'Bearer error="invalid_token"')
                 )
-                return JSONResponse(
-                    {"error": said},
-                    401,
-                    headers={"WWW-Authenticate": 'Bearer error="invalid_token"'}
-                    if given is not None
-                    else {"WWW-Authenticate": "Bearer"},
-                )
+                return JSONResponse({"error": said}, 401, headers={"WWW-Authenticate": challenge})
         return await call_next(request)
 
     # ------------------------------------------------------------- routes
@@ -519,13 +513,11 @@ def create_app(config: ServiceConfig):
         x, y = _float(form, "x"), _float(form, "y")
         if x is None or y is None:
             raise ApiError(422, "give the pixel x and y where the object stands")
-        mesh = form.get("mesh")
+        mesh, names = form.get("mesh"), available_meshes()
         if not mesh:  # as the CLI's --mesh: no object is chosen for the user
-            raise ApiError(422, f"give the mesh to insert: {', '.join(available_meshes())}")
-        if mesh not in available_meshes():
-            raise ApiError(
-                422, f"unknown mesh {mesh!r}: choose from {', '.join(available_meshes())}"
-            )
+            raise ApiError(422, f"give the mesh to insert: {', '.join(names)}")
+        if mesh not in names:
+            raise ApiError(422, f"unknown mesh {mesh!r}: choose from {', '.join(names)}")
         height = _float(form, "camera_height", 0, 1000) or 1.6
         spp = int(_float(form, "spp", 0, 4097) or config.insert_spp)
         light = str(form.get("light") or "photo")

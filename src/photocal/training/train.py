@@ -621,15 +621,17 @@ def _train(cfg: TrainConfig, procs: Processes, progress: bool) -> dict:
                     if not interrupted:
                         raise
                     batch = None
-                if procs.any(bool(interrupted)):
+                # the epoch ends when any process's share does, and the run when any was
+                # interrupted: one exchange a step, a second only then to tell which
+                if procs.any(batch is None or bool(interrupted)):
+                    if not procs.any(bool(interrupted)):
+                        break
                     save_last()
                     bar.close()
                     if procs.main:
                         print(f"interrupted at step {state['step']}, saved: rerun to resume",
                               file=sys.stderr)  # fmt: skip
                     raise KeyboardInterrupt
-                if procs.any(batch is None):  # the epoch ends when any process's share does
-                    break
                 images, labels = batch
                 images = images.to(device, non_blocking=True)
                 with torch.autocast(device.type, dtype=amp_dtype, enabled=cfg.amp):
