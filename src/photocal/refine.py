@@ -88,6 +88,7 @@ ITERATIONS = 10
 MAX_STEP = 0.25  # radians (and log focal) per iteration at most
 _PROPOSE_DEG = 2.0  # RANSAC inlier angle for proposing vanishing points (proposals only)
 _LOG_UNIFORM = -math.log(math.pi)  # density of an outlier's angle on (-pi/2, pi/2)
+_EXP_FLOOR = -60.0  # log of a share of a sum below which a term counts as none
 
 
 def _vfov_of(logf: float, h_norm: float) -> float:
@@ -123,43 +124,12 @@ class _Density:
             [2 * self.lo - self.grid[::-1], self.grid, 2 * self.hi - self.grid[::-1]]
         )
         width, log_amp = (np.concatenate([a[::-1], a, a[::-1]]) for a in (width, log_amp))
-        # the kernels within reach of x (8 widths) are a run of them: its bounds, made monotone
-        reach_right = np.maximum.accumulate(centre + 8 * width)
-        reach_left = np.minimum.accumulate((centre - 8 * width)[::-1])[::-1]
-        object.__setattr__(
-            self,
-            "_kernels",
-            (centre, 1.0 / width, log_amp, reach_right, reach_left, float(log_amp.max())),
-        )
+        object.__setattr__(self, "_kernels", (centre, 1.0 / width, log_amp))
+        object.__setattr__(self, "_alone", _Densities([self]))
 
     def __call__(self, x):
         """The log-density at ``x`` (a float, or an array of points evaluated at once)."""
-        xs = np.asarray(x, float).reshape(-1)
-        lo_x, hi_x = (float(xs[0]),) * 2 if len(xs) == 1 else (xs.min(), xs.max())
-        if not (math.isfinite(lo_x) and math.isfinite(hi_x)):  # nowhere: minus infinity
-            out = np.full(xs.shape, -np.inf)
-            ok = np.isfinite(xs)
-            if ok.any():
-                out[ok] = self(xs[ok])
-            return float(out[0]) if np.ndim(x) == 0 else out
-        centre, inv_width, log_amp, reach_right, reach_left, top = self._kernels
-        # the kernels within reach of any of the points: a run of them
-        a = int(reach_right.searchsorted(lo_x))
-        b = max(int(reach_left.searchsorted(hi_x, side="right")), a + 1)
-        a = min(a, len(centre) - 1)
-        z = (xs[:, None] - centre[a:b]) * inv_width[a:b]
-        terms = log_amp[a:b] - 0.5 * z * z
-        # within reach a term is at most 32 below its kernel's amplitude, so the largest
-        # amplitude is a safe shift; beyond every kernel's reach, each point's own largest term
-        total = np.exp(terms - top).sum(1)
-        if total.min() > 1e-250:
-            out = top + np.log(total)
-        else:
-            row = terms.max(1)
-            out = row + np.log(np.exp(terms - row[:, None]).sum(1))
-        if lo_x < self.lo or hi_x > self.hi:
-            beyond = np.maximum(np.maximum(self.lo - xs, xs - self.hi), 0.0)
-            out = out - 0.5 * (beyond / self.tail) ** 2
+        out = self._alone(np.asarray(x, float).reshape(1, -1))[0]
         return float(out[0]) if np.ndim(x) == 0 else out
 
     def moments(self) -> tuple[float, float]:
@@ -168,6 +138,78 @@ class _Density:
         p = p * w / (p * w).sum()
         m = float(p @ self.grid)
         return m, float(math.sqrt(max(p @ (self.grid - m) ** 2, 0.0)))
+
+
+class _Densities:
+    """Several ``_Density`` evaluated at once, at as many points each: one NumPy pass for all
+    (the fits evaluate the prior's three densities thousands of times a photo, a few points at
+    a time, so the per-call cost of NumPy, not the arithmetic, is what takes the time). Each
+    point sums the kernels within reach of it (8 widths: the rest are below 1e-14 of them), a
+    window of a fixed length from the first; a head's outermost bins, which hold everything
+    beyond its range and reach far into it, are wide kernels summed for every point."""
+
+    _REACH = 8.0
+    _SPAN = 1000.0  # each density's window search in its own stretch of one sorted array
+
+    def __init__(self, densities: list[_Density]):
+        parts, wide_parts = [], []
+        for d in densities:
+            centre, inv_width, log_amp = d._kernels
+            width = 1.0 / inv_width
+            wide = self._REACH * width > (d.hi - d.lo) / 8
+            c, w = centre[~wide], width[~wide]
+            # the kernels within reach of x are among those from the first whose reach to the
+            # right gets to x, to the last whose reach to the left does: bounds made monotone
+            right = np.maximum.accumulate(c + self._REACH * w)
+            left = np.minimum.accumulate((c - self._REACH * w)[::-1])[::-1]
+            runs = left.searchsorted(left, side="right") - right.searchsorted(left)
+            parts.append((c, inv_width[~wide], log_amp[~wide], right, int(max(runs.max(), 1))))
+            wide_parts.append((centre[wide], inv_width[wide], log_amp[wide]))
+        self.window = max(p[4] for p in parts) + 1
+        pad = np.zeros(self.window)
+        centre, inv_width, log_amp, right, self.first, self.last = [], [], [], [], [], []
+        start = 0
+        for i, (c, iw, la, r, _) in enumerate(parts):
+            self.first.append(start)
+            self.last.append(start + len(c) - 1)
+            centre += [c, pad]
+            inv_width += [iw, pad]
+            log_amp += [la, pad - np.inf]  # padding: no mass
+            right += [r + i * self._SPAN, pad + (i + 0.5) * self._SPAN]
+            start += len(c) + self.window
+        self.centre, self.inv_width, self.log_amp, self.right = (
+            np.concatenate(a) for a in (centre, inv_width, log_amp, right)
+        )
+        self.offset = self._SPAN * np.arange(len(densities))[:, None]
+        self.last = np.array(self.last)[:, None]
+        n_wide = max(max(len(w[0]) for w in wide_parts), 1)
+        self.wide = np.zeros((3, len(densities), n_wide))
+        self.wide[2] = -np.inf
+        for i, (c, iw, la) in enumerate(wide_parts):
+            self.wide[:, i, : len(c)] = c, iw, la
+        self.lo, self.hi, self.tail = (
+            np.array([getattr(d, k) for d in densities])[:, None] for k in ("lo", "hi", "tail")
+        )
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        """Log-densities ``(D, M)`` at points ``x`` ``(D, M)``, row ``i`` in density ``i``."""
+        finite = np.isfinite(x)
+        if not finite.all():  # nowhere: minus infinity
+            return np.where(finite, self(np.where(finite, x, 0.0)), -np.inf)
+        near = np.clip(x, -0.4 * self._SPAN, 0.4 * self._SPAN) + self.offset
+        first = np.minimum(self.right.searchsorted(near), self.last)
+        idx = first[..., None] + np.arange(self.window)
+        z = (x[..., None] - self.centre[idx]) * self.inv_width[idx]
+        terms = self.log_amp[idx] - 0.5 * z * z
+        c, iw, la = self.wide[:, :, None]
+        z = (x[..., None] - c) * iw
+        terms = np.concatenate([terms, la - 0.5 * z * z], -1)
+        top = terms.max(-1)
+        # terms far below the top are floored before exp (its underflow is several times
+        # slower than its normal path; e^-60 of the largest term is nothing)
+        out = top + np.log(np.exp(np.maximum(terms - top[..., None], _EXP_FLOOR)).sum(-1))
+        beyond = np.maximum(np.maximum(self.lo - x, x - self.hi), 0.0)
+        return out - 0.5 * (beyond / self.tail) ** 2
 
 
 def _density_from_bins(p: np.ndarray, bins: Bins, floor: float, tail: float) -> _Density:
@@ -193,6 +235,10 @@ class Belief:
     roll: _Density
     rho: _Density
     vfov: _Density
+    _all: _Densities = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        object.__setattr__(self, "_all", _Densities([self.roll, self.rho, self.vfov]))
 
     @classmethod
     def from_distributions(
@@ -239,7 +285,8 @@ class Belief:
         rho = -np.tan(pitch) / t
         # d rho / d pitch = -sec^2(pitch) / tan(vfov / 2);  d vfov / d log f = -sin(vfov)
         jac = np.log(np.sin(vfov) / (np.cos(pitch) ** 2 * t))
-        out = self.roll(roll) + self.rho(rho) + self.vfov(vfov) + jac
+        points = np.stack(np.broadcast_arrays(roll, rho, vfov)).reshape(3, -1)
+        out = self._all(points).sum(0).reshape(np.shape(jac)) + jac
         return float(out) if np.ndim(out) == 0 else out
 
 
@@ -283,26 +330,6 @@ class _Structure:
     def n_points(self) -> int:
         return int(self.vertical) + 2 * int(self.pair) + self.n_free
 
-    def vanishing_points(self, roll, pitch, f, azimuths) -> np.ndarray:
-        """Homogeneous vanishing points ``(K, 3)`` (normalised image units, y down)."""
-        one = np.ones(1)
-        return self.vanishing_points_many(roll * one, pitch * one, f * one, [azimuths])[0]
-
-    def vanishing_points_many(self, roll, pitch, f, azimuths) -> np.ndarray:
-        """``(M, K, 3)`` vanishing points of ``M`` cameras (arrays ``(M,)``; ``azimuths``
-        ``(M, n_azimuths)``)."""
-        rot = rotation_matrix(pitch, roll)  # (M, 3, 3): its columns image the world's x, up, z
-        x_axis, up, z_axis = rot[..., 0], rot[..., 1], rot[..., 2]
-        az = np.asarray(azimuths, float).reshape(len(rot), -1)
-        if self.pair:
-            az = np.concatenate([az[:, :1], az[:, :1] + math.pi / 2, az[:, 1:]], 1)
-        dirs = np.sin(az)[..., None] * x_axis[:, None] + np.cos(az)[..., None] * z_axis[:, None]
-        if self.vertical:
-            dirs = np.concatenate([up[:, None], dirs], 1)
-        scale = np.ones((len(rot), 1, 3))
-        scale[:, 0, 0], scale[:, 0, 1] = f, -f
-        return dirs * scale
-
 
 def _signed_residuals(vps: np.ndarray, mid: np.ndarray, d: np.ndarray) -> np.ndarray:
     """``(K, N)`` signed sine of the angle between each segment (unit direction ``d``, midpoint
@@ -325,27 +352,46 @@ class _Lines:
         self.n = len(seg)
 
 
-class _Problem:
-    """One model's posterior over ``theta``: the free ones of (roll, pitch, log f), then the
-    azimuths."""
+class _Fits:
+    """Every candidate model's posterior, fitted together: candidate ``c`` has the structure
+    ``structures[c]`` and the parameters ``theta`` = the free ones of (roll, pitch, log f), then
+    its azimuths. The candidates share the lines and the prior, so each step of the fit is done
+    for all of them in one NumPy pass (padded to the largest: a padded vanishing point has no
+    mixing weight, a padded azimuth moves nothing); one at a time, the per-call cost of NumPy
+    on arrays this small, not the arithmetic, is what takes the time."""
 
     def __init__(
         self,
         lines: _Lines,
         belief: Belief,
-        structure: _Structure,
+        structures: list[_Structure],
         h_norm: float,
         base: np.ndarray,
         free: np.ndarray,
     ):
-        self.lines, self.belief, self.s, self.h_norm = lines, belief, structure, h_norm
+        self.lines, self.belief, self.structures, self.h_norm = lines, belief, structures, h_norm
         self.base, self.free = base, free  # (roll, pitch, log f) with the fixed ones' values
         self.n_cam = int(free.sum())
-
-    def camera(self, theta) -> tuple[float, float, float, np.ndarray]:
-        cam = self.base.copy()
-        cam[self.free] = theta[: self.n_cam]
-        return cam[0], cam[1], cam[2], theta[self.n_cam :]
+        self.n_az = max(s.n_azimuths for s in structures)
+        self.k = max(s.n_points for s in structures)
+        c, k = len(structures), self.k
+        # each candidate's vanishing points: the vertical one, or an azimuth (an index into its
+        # azimuths, the padded zero at n_az for unused slots) plus an offset
+        self.is_up = np.zeros((c, k), bool)
+        self.az_index = np.full((c, k), self.n_az)
+        self.az_offset = np.zeros((c, k))
+        self.valid = np.zeros((c, k + 1), bool)  # the outlier last
+        for i, s in enumerate(structures):
+            slots = [(None, 0.0)] if s.vertical else []
+            if s.pair:
+                slots += [(0, 0.0), (0, math.pi / 2)]
+            slots += [(j, 0.0) for j in range(int(s.pair), s.n_azimuths)]
+            for m, (j, offset) in enumerate(slots):
+                self.is_up[i, m] = j is None
+                self.az_index[i, m] = self.n_az if j is None else j
+                self.az_offset[i, m] = offset
+            self.valid[i, : len(slots)] = self.valid[i, -1] = True
+        self.dims = np.array([self.n_cam + s.n_azimuths for s in structures])
 
     def cameras(self, thetas: np.ndarray) -> np.ndarray:
         """``(M, 3)`` (roll, pitch, log f) of ``(M, n)`` rows of parameters."""
@@ -354,19 +400,22 @@ class _Problem:
         cams[:, self.free] = thetas[:, : self.n_cam]
         return cams
 
-    def residuals_many(self, thetas: np.ndarray) -> np.ndarray:
-        """``(M, K, N)`` residuals of ``(M, n)`` rows of parameters, in one pass."""
+    def residuals(self, thetas: np.ndarray, cand: np.ndarray) -> np.ndarray:
+        """``(M, K, N)`` residuals of ``(M, n)`` rows of parameters of candidates ``cand``."""
         cams = self.cameras(thetas)
-        vps = self.s.vanishing_points_many(
-            cams[:, 0], cams[:, 1], np.exp(cams[:, 2]), thetas[:, self.n_cam :]
-        ).reshape(-1, 3)
-        r = _signed_residuals(vps, self.lines.mid, self.lines.d)
-        return r.reshape(len(thetas), -1, self.lines.n)
+        rot = rotation_matrix(cams[:, 1], cams[:, 0])  # columns: the world's x, up, z imaged
+        az = np.concatenate([thetas[:, self.n_cam :], np.zeros((len(thetas), 1))], 1)
+        az = np.take_along_axis(az, self.az_index[cand], 1) + self.az_offset[cand]
+        x_axis, up, z_axis = rot[:, None, :, 0], rot[:, None, :, 1], rot[:, None, :, 2]
+        dirs = np.sin(az)[..., None] * x_axis + np.cos(az)[..., None] * z_axis
+        dirs = np.where(self.is_up[cand][..., None], up, dirs)
+        f = np.exp(cams[:, 2])
+        dirs[..., 0] *= f[:, None]
+        dirs[..., 1] *= -f[:, None]
+        r = _signed_residuals(dirs.reshape(-1, 3), self.lines.mid, self.lines.d)
+        return r.reshape(len(thetas), self.k, self.lines.n)
 
-    def residuals(self, theta) -> np.ndarray:
-        return self.residuals_many(np.asarray(theta, float)[None])[0]
-
-    def log_prior_many(self, thetas: np.ndarray) -> np.ndarray:
+    def log_prior(self, thetas: np.ndarray) -> np.ndarray:
         """``(M,)`` log prior of ``(M, n)`` rows of parameters."""
         cams = self.cameras(thetas)
         out = np.full(len(cams), -1e12)
@@ -375,129 +424,149 @@ class _Problem:
             out[ok] = self.belief.log_prior(cams[ok, 0], cams[ok, 1], cams[ok, 2], self.h_norm)
         return out
 
-    def log_prior(self, theta) -> float:
-        return float(self.log_prior_many(np.asarray(theta, float)[None])[0])
-
-    def _mixture(self, r, weights, scale) -> tuple[np.ndarray, np.ndarray]:
+    def _mixture(self, r, log_w, scale) -> tuple[np.ndarray, np.ndarray]:
         """``(M, K + 1, N)`` log of weight times density (the outlier last) and ``(M, N)``
-        each segment's log-likelihood, for residuals ``r`` ``(M, K, N)``."""
+        each segment's log-likelihood, for residuals ``r`` ``(M, K, N)`` and log mixing weights
+        ``(M, K + 1)`` (minus infinity for a padded point)."""
         z = r / (self.lines.sigma * scale)
-        log_w = np.log(weights)
-        comp = np.empty((len(r), len(log_w), self.lines.n))
-        comp[:, :-1] = -0.5 * z * z - (self.lines.log_norm + math.log(scale)) + log_w[:-1, None]
-        out = _LOG_UNIFORM + log_w[-1]
+        comp = np.empty((len(r), self.k + 1, self.lines.n))
+        comp[:, :-1] = -0.5 * z * z - (self.lines.log_norm + math.log(scale))
+        comp[:, :-1] += log_w[:, :-1, None]
+        out = (_LOG_UNIFORM + log_w[:, -1])[:, None]
         comp[:, -1] = out
         # the outlier's constant term is a safe shift: an inlier's is bounded above by its
         # density's peak (a few nats), and one far below it only underflows to nothing
-        return comp, out + np.log1p(np.exp(comp[:, :-1] - out).sum(1))
+        rel = np.maximum(comp[:, :-1] - out[:, None], _EXP_FLOOR)  # see _Densities
+        return comp, out + np.log1p(np.exp(rel).sum(1))
 
-    def log_likelihood_many(self, thetas, weights, scale=1.0) -> np.ndarray:
-        return LINE_WEIGHT * self._mixture(self.residuals_many(thetas), weights, scale)[1].sum(-1)
+    def _log_weights(self, weights, cand):
+        with np.errstate(divide="ignore"):
+            return np.where(self.valid[cand], np.log(weights), -np.inf)
 
-    def log_likelihood(self, theta, weights, scale=1.0, r=None) -> tuple[float, np.ndarray]:
-        """The lines' log-likelihood and each segment's responsibilities ``(K + 1, N)``
-        (``r``: the residuals at ``theta``, where they are known)."""
-        r = self.residuals(theta) if r is None else r
-        comp, total = self._mixture(r[None], weights, scale)
-        return LINE_WEIGHT * float(total.sum()), np.exp(comp[0] - total[0])
+    def log_likelihood(self, thetas, cand, weights, scale=1.0, r=None):
+        """``(M,)`` the lines' log-likelihoods and ``(M, K + 1, N)`` responsibilities
+        (``r``: the residuals at ``thetas``, where they are known)."""
+        r = self.residuals(thetas, cand) if r is None else r
+        comp, total = self._mixture(r, self._log_weights(weights, cand), scale)
+        return LINE_WEIGHT * total.sum(-1), np.exp(np.maximum(comp - total[:, None], _EXP_FLOOR))
 
-    def prior_derivatives(self, theta) -> tuple[np.ndarray, np.ndarray, float]:
-        """Gradient and (clipped, diagonal) curvature of the negative log prior (central
-        differences, every point in one pass), and the log prior itself."""
-        n, m = len(theta), self.n_cam
-        g, c = np.zeros(n), np.zeros(n)
+    def _normal_equations(self, thetas, cand, resp, scale, r):
+        """Gauss-Newton's ``(H, g)`` of the negative log posterior of each row, and the log
+        prior there. The residuals' derivatives by forward differences, the prior's gradient
+        and (clipped, diagonal) curvature by central ones, every row's points in one pass."""
+        m_rows, n = thetas.shape
+        eps = 1e-6
+        probes = (thetas[:, None] + eps * np.eye(n)).reshape(-1, n)
+        jac = self.residuals(probes, np.repeat(cand, n)).reshape(m_rows, n, -1)
+        jac = (jac - r.reshape(m_rows, 1, -1)) / eps
+        w = LINE_WEIGHT * resp[:, :-1] / (self.lines.sigma * scale) ** 2
+        wf, rf = w.reshape(m_rows, -1), r.reshape(m_rows, -1)
+        h = (jac * wf[:, None]) @ jac.transpose(0, 2, 1)
+        g = (jac @ (wf * rf)[..., None])[..., 0]
+        m = self.n_cam
         steps = np.array([self.belief.roll.step, 2e-3, 4e-3])[self.free]
         e = np.zeros((m, n))
         e[np.arange(m), np.arange(m)] = steps
-        f = -self.log_prior_many(np.vstack([theta, theta + e, theta - e]))
-        f0, fp, fm = f[0], f[1 : 1 + m], f[1 + m :]
-        g[:m] = (fp - fm) / (2 * steps)
-        c[:m] = np.maximum((fp - 2 * f0 + fm) / steps**2, 0.0)
-        return g, c, -float(f0)
+        pts = np.concatenate([thetas[:, None], thetas[:, None] + e, thetas[:, None] - e], 1)
+        f = -self.log_prior(pts.reshape(-1, n)).reshape(m_rows, -1)
+        f0, fp, fm = f[:, 0], f[:, 1 : 1 + m], f[:, 1 + m :]
+        g[:, :m] += (fp - fm) / (2 * steps)
+        h[:, np.arange(m), np.arange(m)] += np.maximum((fp - 2 * f0[:, None] + fm) / steps**2, 0)
+        return h, g, -f0
 
-    def jacobian(self, theta, r) -> np.ndarray:
-        """``(n, K, N)`` derivatives of the residuals (forward differences, in one pass)."""
-        eps = 1e-6
-        return (self.residuals_many(theta + eps * np.eye(len(theta))) - r) / eps
-
-    def normal_equations(self, theta, resp, scale, r):
-        """Gauss-Newton's ``(H, g)`` of the negative log posterior at ``theta`` (residuals
-        ``r`` there), and the log prior there."""
-        jac = self.jacobian(theta, r)
-        w = LINE_WEIGHT * resp[:-1] / (self.lines.sigma * scale) ** 2  # (K, N)
-        jf = jac.reshape(len(theta), -1)
-        wf, rf = w.ravel(), r.ravel()
-        h = (jf * wf) @ jf.T
-        g = jf @ (wf * rf)
-        gp, cp, log_prior = self.prior_derivatives(theta)
-        return h + np.diag(cp), g + gp, log_prior
-
-    def objective(self, theta, weights, scale) -> tuple[float, np.ndarray]:
-        """The negative log posterior at ``theta`` and the residuals there."""
-        r = self.residuals(theta)
-        return -(self.log_likelihood(theta, weights, scale, r)[0] + self.log_prior(theta)), r
-
-    def fit(self, theta0) -> tuple[np.ndarray, np.ndarray, float]:
-        """MAP ``theta``, the Hessian there, and the log evidence (Laplace)."""
-        theta = np.array(theta0, float)
-        k = self.s.n_points
-        weights = np.r_[np.full(k, 0.5 / k), 0.5]
-        ridge = np.r_[np.full(self.n_cam, 1.0), np.full(len(theta) - self.n_cam, 1e-2)]
-        r = self.residuals(theta)
+    def fit(self, starts: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray, float]]:
+        """Each candidate's MAP ``theta``, the Hessian there, and its log evidence (Laplace),
+        from its start ``starts[c]``."""
+        c_all, n = len(starts), self.n_cam + self.n_az
+        cand = np.arange(c_all)
+        theta = np.zeros((c_all, n))
+        for i, t0 in enumerate(starts):
+            theta[i, : len(t0)] = t0
+        n_points = self.valid[:, :-1].sum(1)
+        weights = np.where(self.valid[:, :-1], 0.5 / np.maximum(n_points, 1)[:, None], 0.0)
+        weights = np.concatenate([weights, np.full((c_all, 1), 0.5)], 1)
+        ridge = np.r_[np.full(self.n_cam, 1.0), np.full(self.n_az, 1e-2)]
+        r = self.residuals(theta, cand)
+        active = np.ones(c_all, bool)
         for it in range(ITERATIONS):
             scale = ANNEAL[it] if it < len(ANNEAL) else 1.0
-            _, resp = self.log_likelihood(theta, weights, scale, r)
-            weights = np.maximum(resp.mean(1), 1e-3)
-            weights /= weights.sum()
-            h, g, log_prior = self.normal_equations(theta, resp, scale, r)
-            before = -(self.log_likelihood(theta, weights, scale, r)[0] + log_prior)
-            lam = 1e-3
-            for _ in range(6):  # damped Gauss-Newton step, halved until it helps
-                step = np.linalg.solve(h + np.diag(ridge * lam + 1e-9 * np.diag(h).max()), -g)
-                step *= min(1.0, MAX_STEP / max(np.max(np.abs(step)), 1e-12))
-                after, r_after = self.objective(theta + step, weights, scale)
-                if after < before:
-                    theta, r = theta + step, r_after
+            a = np.flatnonzero(active)
+            th, ra = theta[a], r[a]
+            _, resp = self.log_likelihood(th, a, weights[a], scale, ra)
+            w = np.where(self.valid[a], np.maximum(resp.mean(-1), 1e-3), 0.0)
+            weights[a] = w = w / w.sum(1, keepdims=True)
+            h, g, log_prior = self._normal_equations(th, a, resp, scale, ra)
+            before = -(self.log_likelihood(th, a, w, scale, ra)[0] + log_prior)
+            lam = np.full(len(a), 1e-3)
+            step = np.zeros_like(th)
+            pending = np.ones(len(a), bool)
+            top = np.einsum("cdd->cd", h).max(1)
+            for _ in range(6):  # damped Gauss-Newton steps, halved until they help
+                p = np.flatnonzero(pending)
+                damp = np.einsum("cdd->cd", h[p]).copy()
+                damp += ridge * lam[p, None] + 1e-9 * top[p, None]
+                hp = h[p].copy()
+                hp[:, np.arange(n), np.arange(n)] = damp
+                s = np.linalg.solve(hp, -g[p][..., None])[..., 0]
+                s *= np.minimum(1.0, MAX_STEP / np.maximum(np.abs(s).max(1), 1e-12))[:, None]
+                trial = th[p] + s
+                r_trial = self.residuals(trial, a[p])
+                after = -(
+                    self.log_likelihood(trial, a[p], w[p], scale, r_trial)[0]
+                    + self.log_prior(trial)
+                )
+                better = after < before[p]
+                took = p[better]
+                step[took], ra[took], th[took] = s[better], r_trial[better], trial[better]
+                pending[took] = False
+                lam[p[~better]] *= 10
+                if not pending.any():
                     break
-                lam *= 10
-            else:
-                step = np.zeros_like(theta)
-            if scale == 1.0 and np.max(np.abs(step)) < 1e-6:
-                break
-        loglik, resp = self.log_likelihood(theta, weights, r=r)
-        h, _, log_prior = self.normal_equations(theta, resp, 1.0, r)
+            theta[a], r[a] = th, ra
+            if scale == 1.0:
+                active[a[np.abs(step).max(1) < 1e-6]] = False
+                if not active.any():
+                    break
+        loglik, resp = self.log_likelihood(theta, cand, weights, r=r)
+        h, _, log_prior = self._normal_equations(theta, cand, resp, 1.0, r)
         h = h + np.diag(ridge)  # a proper, if wide, bound on what nothing constrains
-        sign, logdet = np.linalg.slogdet(h)
-        d = len(theta)
-        evidence = (
-            loglik
-            + log_prior
-            + self.s.n_azimuths * _LOG_UNIFORM
-            + 0.5 * d * math.log(2 * math.pi)
-            - 0.5 * logdet
-            - 0.5 * k * math.log(max(self.lines.n, 2))
-        )
         self.weights, self.resp = weights, resp
-        return theta, h, float(evidence)
+        out = []
+        for i, s in enumerate(self.structures):
+            d = self.dims[i]
+            _, logdet = np.linalg.slogdet(h[i, :d, :d])
+            evidence = (
+                loglik[i]
+                + log_prior[i]
+                + s.n_azimuths * _LOG_UNIFORM
+                + 0.5 * d * math.log(2 * math.pi)
+                - 0.5 * logdet
+                - 0.5 * s.n_points * math.log(max(self.lines.n, 2))
+            )
+            out.append((theta[i, :d], h[i, :d, :d], float(evidence)))
+        return out
 
 
-def _focal_marginal(prob: _Problem, theta: np.ndarray, cov: np.ndarray):
-    """The posterior over the focal length along its ridge, on a grid: a flat or two-peaked
-    belief that the lines do not resolve keeps its mass where it is, which a Gaussian around
-    the optimum would not. Returns the posterior mean camera (roll, pitch, vfov) and the
-    field of view's standard deviation."""
-    k = prob.n_cam - 1  # log f is the last free camera parameter
-    lo, hi = max(prob.belief.vfov.lo, 0.05), min(prob.belief.vfov.hi, 3.0)
-    logf_of = lambda v: math.log(float(vfov_to_focal(v, prob.h_norm)))  # noqa: E731
+def _focal_marginal(fits: _Fits, c: int, theta: np.ndarray, cov: np.ndarray):
+    """The posterior of candidate ``c`` over the focal length along its ridge, on a grid: a
+    flat or two-peaked belief that the lines do not resolve keeps its mass where it is, which a
+    Gaussian around the optimum would not. Returns the posterior mean camera (roll, pitch, vfov)
+    and the field of view's standard deviation."""
+    k = fits.n_cam - 1  # log f is the last free camera parameter
+    lo, hi = max(fits.belief.vfov.lo, 0.05), min(fits.belief.vfov.hi, 3.0)
+    logf_of = lambda v: math.log(float(vfov_to_focal(v, fits.h_norm)))  # noqa: E731
     sd = math.sqrt(cov[k, k])
     grid = np.unique(
         np.r_[[logf_of(v) for v in np.linspace(lo, hi, 41)], theta[k] + sd * np.linspace(-3, 3, 13)]
     )
     along = cov[:, k] / cov[k, k]  # the other parameters' conditional optimum moves so
     thetas = theta + np.outer(grid - theta[k], along)
-    logpost = prob.log_likelihood_many(thetas, prob.weights) + prob.log_prior_many(thetas)
-    cams = prob.cameras(thetas)
-    cams[:, 2] = focal_to_vfov(np.exp(cams[:, 2]), prob.h_norm)
+    rows = np.zeros((len(grid), fits.n_cam + fits.n_az))
+    rows[:, : len(theta)] = thetas
+    cand = np.full(len(grid), c)
+    logpost = fits.log_likelihood(rows, cand, fits.weights[cand])[0] + fits.log_prior(rows)
+    cams = fits.cameras(rows)
+    cams[:, 2] = focal_to_vfov(np.exp(cams[:, 2]), fits.h_norm)
     w = np.exp(logpost - logpost.max()) * np.gradient(grid)
     w /= w.sum()
     mean = w @ cams
@@ -591,7 +660,7 @@ def refine_camera(
     thresh = math.sin(math.radians(_PROPOSE_DEG))
 
     # Proposals: the vertical vanishing point near the network's, then horizontal ones.
-    up_vp = _Structure(True, False, 0).vanishing_points(roll, pitch, f0, [])
+    up_vp = (rotation_matrix(pitch, roll)[:, 1] * [f0, -f0, 1.0])[None]
     to_up = np.abs(_signed_residuals(up_vp, lines.mid, lines.d)[0])
     vz, vmask = ransac_vanishing_point(
         seg, hom, length, to_up < math.sin(math.radians(15)), rng, 150, thresh
@@ -661,13 +730,14 @@ def refine_camera(
             )
 
     evidence = {"network": network_evidence}
-    fits = []
-    for structure, theta0 in candidates:
-        prob = _Problem(lines, belief, structure, h_norm, base, free)
-        theta, hess, ev = prob.fit(theta0)
-        ev += STRUCTURE_LOG_PRIOR[structure.vertical]
-        evidence[structure.name] = max(evidence.get(structure.name, -np.inf), ev)
-        fits.append((ev, prob, theta, hess))
+    fits = []  # (evidence, candidate, theta, Hessian)
+    if candidates:
+        problem = _Fits(lines, belief, [c[0] for c in candidates], h_norm, base, free)
+        for c, (theta, hess, ev) in enumerate(problem.fit([c[1] for c in candidates])):
+            structure = candidates[c][0]
+            ev += STRUCTURE_LOG_PRIOR[structure.vertical]
+            evidence[structure.name] = max(evidence.get(structure.name, -np.inf), ev)
+            fits.append((ev, c, theta, hess))
     if not fits or max(f[0] for f in fits) <= network_evidence:
         return unchanged("no model of the lines beats the network alone", evidence)
     # The camera is averaged over the models by their posterior probabilities (the evidence):
@@ -682,8 +752,8 @@ def refine_camera(
         )
     ]
     answers += [
-        (ev, *_posterior_camera(prob, theta, hess, vfov))
-        for ev, prob, theta, hess in fits
+        (ev, *_posterior_camera(problem, c, theta, hess, vfov))
+        for ev, c, theta, hess in fits
         if ev > top - 7.0
     ]  # the rest weigh < 1e-3
     ev = np.array([a[0] for a in answers])
@@ -696,7 +766,8 @@ def refine_camera(
     mean[~free] = base[~free]  # what was given stays exactly as given
     mean[2] = vfov if fix_vfov else mean[2]
     best = max(fits, key=lambda f: f[0])[1]
-    inliers = int((best.resp[:-1].max(0) > best.resp[-1]).sum())
+    resp = problem.resp[best]
+    inliers = int((resp[:-1].max(0) > resp[-1]).sum())
     _, prior_sd = belief.vfov.moments()
     focal_from_lines = bool(free[2] and sd[2] ** 2 <= 0.5 * prior_sd**2)
     return Refinement(
@@ -706,7 +777,7 @@ def refine_camera(
         float(sd[0]),
         float(sd[1]),
         float(sd[2]),
-        best.s.name,
+        problem.structures[best].name,
         inliers,
         n,
         focal_from_lines=focal_from_lines,
@@ -714,15 +785,15 @@ def refine_camera(
     )
 
 
-def _posterior_camera(prob: _Problem, theta: np.ndarray, hess: np.ndarray, vfov: float):
-    """Posterior mean (roll, pitch, vfov) of one model's fit and its standard deviations."""
-    r, p, logf, _ = prob.camera(theta)
+def _posterior_camera(fits: _Fits, c: int, theta: np.ndarray, hess: np.ndarray, vfov: float):
+    """Posterior mean (roll, pitch, vfov) of candidate ``c``'s fit and its standard deviations."""
+    r, p, _ = fits.cameras(theta[None])[0]
     full_cov = np.linalg.inv(hess)
     sd = np.zeros(3)
-    sd[prob.free] = np.sqrt(np.clip(np.diag(full_cov)[: prob.n_cam], 0, None))
+    sd[fits.free] = np.sqrt(np.clip(np.diag(full_cov)[: fits.n_cam], 0, None))
     cam = np.array([r, p, vfov])
-    if prob.free[2]:
-        cam, sd[2] = _focal_marginal(prob, theta, full_cov)
+    if fits.free[2]:
+        cam, sd[2] = _focal_marginal(fits, c, theta, full_cov)
     return cam, sd
 
 
