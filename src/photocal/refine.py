@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 
 import cv2
 import numpy as np
@@ -125,7 +126,10 @@ class _Density:
         )
         width, log_amp = (np.concatenate([a[::-1], a, a[::-1]]) for a in (width, log_amp))
         object.__setattr__(self, "_kernels", (centre, 1.0 / width, log_amp))
-        object.__setattr__(self, "_alone", _Densities([self]))
+
+    @cached_property
+    def _alone(self) -> _Densities:
+        return _Densities([self])
 
     def __call__(self, x):
         """The log-density at ``x`` (a float, or an array of points evaluated at once)."""
@@ -235,10 +239,10 @@ class Belief:
     roll: _Density
     rho: _Density
     vfov: _Density
-    _all: _Densities = field(init=False, repr=False, compare=False)
 
-    def __post_init__(self):
-        object.__setattr__(self, "_all", _Densities([self.roll, self.rho, self.vfov]))
+    @cached_property
+    def _all(self) -> _Densities:
+        return _Densities([self.roll, self.rho, self.vfov])
 
     @classmethod
     def from_distributions(
