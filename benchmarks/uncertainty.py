@@ -1,14 +1,15 @@
 """How well the reported uncertainties hold: +-1 sigma should hold the truth for 68 % of images.
 
-    python benchmarks/uncertainty.py --fit valset/ --test testset/ \
-        [--steep panoramas/VAL_SCENE.exr ...] [--plot P] [--json J]
+    python benchmarks/uncertainty.py --fit valset/ [--fit valset-wide/] --test testset/ \
+        [--test testset-wide/] [--steep panoramas/VAL_SCENE.exr ...] [--plot P] [--json J]
 
 Fits the network's sigma scales, the per-model floors of the line fusion and (with ``--steep``)
-the low-confidence threshold on the validation folder exactly as ``photocal model
+the low-confidence threshold on the validation folders exactly as ``photocal model
 fit-uncertainty`` does (``photocal.eval.uncertainty``), then reports the coverage of +-1 sigma
-before and after on the test scenes, which neither training nor early stopping saw: per source,
-for the default pipeline over all images, and per quartile of the reported sigma. To write the
-fitted values into a checkpoint, use ``photocal model fit-uncertainty``.
+before and after on each test folder (the test scenes, which neither training nor early
+stopping saw): per source (the images each answers in the default pipeline), for the pipeline
+over all images, and per quartile of the reported sigma. The plot shows the first test folder.
+To write the fitted values into a checkpoint, use ``photocal model fit-uncertainty``.
 """
 
 from __future__ import annotations
@@ -32,10 +33,74 @@ from photocal.eval.uncertainty import (
 )
 
 
+def _report(calib, folder: Path, scales: dict, floors: dict) -> tuple[dict, dict]:
+    """Coverage of +-1 sigma on a labelled test folder, before and after the calibration; and
+    the calibrated |error| / sigma of each source's images (for the plot)."""
+    calib.std_floor = {}  # test coverage before (the refinement's raw sigma) and after
+    pipe = collect(calib, folder)  # the default pipeline: refined where lines allow
+    test = {s: dict(pipe[s]) for s in ("network", *REFINED)}  # a copy: rewritten below
+    # Over all images as the pipeline reports them: the network's (already scaled) sigma where
+    # it was not refined, the refined sigma with its floor where it was.
+    overall = {
+        k: coverage(
+            np.concatenate(
+                [zs(pipe["network"][k])] + [zs(pipe[s][k], floors[s][k]) for s in REFINED]
+            )
+        )
+        for k in KEYS
+    }
+    result = {"sources": {}}
+    print(f"{folder}:")
+    print("| source | parameter | n (test) | ±1σ coverage before | after |")
+    print("|---|---|---|---|---|")
+    for s in scales:
+        for k in KEYS:
+            if s == "network":  # reported already scaled: undo it for "before"
+                z = zs(test[s][k]) * scales[s][k]
+                after_z = z / scales[s][k]
+            else:
+                z = zs(test[s][k])
+                after_z = zs(test[s][k], floors[s][k])
+            before, after = coverage(z), coverage(after_z)
+            test[s][k] = after_z  # for the plot: after calibration
+            result["sources"][f"{s}_{k}"] = {"n": len(test[s][k]), "before": before, "after": after}
+            print(f"| {s} | {k} | {len(test[s][k])} | {before:.1f} % | {after:.1f} % |")
+    n_all = len(pipe["network"]["roll"]) + sum(len(pipe[s]["roll"]) for s in REFINED)
+    print(
+        f"default pipeline, all {n_all} images of {folder.name}: ±1σ holds "
+        + ", ".join(f"{k} {overall[k]:.1f} %" for k in KEYS)
+    )
+    result["pipeline"] = {"n": n_all, **{k: overall[k] for k in KEYS}}
+    # Reliability by the reported sigma: a global scale can hold 68 % overall while small
+    # sigmas are overconfident and large ones not.
+    result["pipeline_quartiles"] = {}
+    print("| parameter | ±1σ coverage in each quartile of the reported σ (σ ranges, deg) |")
+    print("|---|---|")
+    for k in KEYS:
+        pairs = [
+            (e, math.hypot(sd, floors[s][k]) if s != "network" else sd)
+            for s in ("network", *REFINED)
+            for e, sd in pipe[s][k]
+        ]
+        a = np.asarray(pairs, float).reshape(-1, 2)
+        edges = np.quantile(a[:, 1], [0, 0.25, 0.5, 0.75, 1])
+        q = np.clip(np.searchsorted(edges[1:-1], a[:, 1], side="right"), 0, 3)
+        cov_q = [coverage(a[q == i, 0] / a[q == i, 1]) for i in range(4)]
+        result["pipeline_quartiles"][k] = {"edges_deg": edges.tolist(), "coverage": cov_q}
+        print(
+            f"| {k} | "
+            + " · ".join(
+                f"{c:.0f} % ({edges[i]:.2f}–{edges[i + 1]:.2f})" for i, c in enumerate(cov_q)
+            )
+            + " |"
+        )
+    return result, test
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fit", required=True, type=Path, action="append", help="repeat to pool")
-    ap.add_argument("--test", required=True, type=Path)
+    ap.add_argument("--test", required=True, type=Path, action="append", help="repeatable")
     ap.add_argument("--model")
     ap.add_argument(
         "--steep",
@@ -64,72 +129,19 @@ def main() -> None:
             f"fitted on {fit}: {fitted['n_fit'][s]} images {s}; floors (deg) "
             + ", ".join(f"{k} {v:.2f}" for k, v in floors[s].items())
         )
-    calib.std_floor = {}  # test coverage before (the refinement's raw sigma) and after
-    pipe = collect(calib, args.test)  # the default pipeline: refined where lines allow
-    test = {
-        "network": collect(calib, args.test, refine=False)["network"],
-        **{s: dict(pipe[s]) for s in REFINED},
-    }  # a copy: the table below rewrites it
-    # Over all images as the pipeline reports them: the network's (already scaled) sigma where
-    # it was not refined, the refined sigma with its floor where it was.
-    overall = {
-        k: coverage(
-            np.concatenate(
-                [zs(pipe["network"][k])] + [zs(pipe[s][k], floors[s][k]) for s in REFINED]
-            )
-        )
-        for k in KEYS
-    }
+    print("network scales: " + ", ".join(f"{k} {v:.3f}" for k, v in scales["network"].items()))
     result = {
         "scales": scales,
         "refined_floor_deg": floors,
-        "test": {},
         "low_confidence_pitch_std_deg": threshold,
         "n_fit": fitted["n_fit"],
+        "n_network": fitted["n_network"],
+        "test": {},
     }
-    print("| source | parameter | n (test) | ±1σ coverage before | after |")
-    print("|---|---|---|---|---|")
-    for s in scales:
-        for k in KEYS:
-            if s == "network":  # reported already scaled: undo it for "before"
-                z = zs(test[s][k]) * scales[s][k]
-                after_z = z / scales[s][k]
-            else:
-                z = zs(test[s][k])
-                after_z = zs(test[s][k], floors[s][k])
-            before, after = coverage(z), coverage(after_z)
-            test[s][k] = after_z  # for the plot: after calibration
-            result["test"][f"{s}_{k}"] = {"n": len(test[s][k]), "before": before, "after": after}
-            print(f"| {s} | {k} | {len(test[s][k])} | {before:.1f} % | {after:.1f} % |")
-    n_all = len(pipe["network"]["roll"]) + sum(len(pipe[s]["roll"]) for s in REFINED)
-    print(
-        f"default pipeline, all {n_all} test images: ±1σ holds "
-        + ", ".join(f"{k} {overall[k]:.1f} %" for k in KEYS)
-    )
-    result["pipeline"] = {"n": n_all, **{k: overall[k] for k in KEYS}}
-    # Reliability by the reported sigma: a global scale can hold 68 % overall while small
-    # sigmas are overconfident and large ones not.
-    result["pipeline_quartiles"] = {}
-    print("| parameter | ±1σ coverage in each quartile of the reported σ (σ ranges, deg) |")
-    print("|---|---|")
-    for k in KEYS:
-        pairs = [
-            (e, math.hypot(sd, floors[s][k]) if s != "network" else sd)
-            for s in ("network", *REFINED)
-            for e, sd in pipe[s][k]
-        ]
-        a = np.asarray(pairs, float).reshape(-1, 2)
-        edges = np.quantile(a[:, 1], [0, 0.25, 0.5, 0.75, 1])
-        q = np.clip(np.searchsorted(edges[1:-1], a[:, 1], side="right"), 0, 3)
-        cov_q = [coverage(a[q == i, 0] / a[q == i, 1]) for i in range(4)]
-        result["pipeline_quartiles"][k] = {"edges_deg": edges.tolist(), "coverage": cov_q}
-        print(
-            f"| {k} | "
-            + " · ".join(
-                f"{c:.0f} % ({edges[i]:.2f}–{edges[i + 1]:.2f})" for i, c in enumerate(cov_q)
-            )
-            + " |"
-        )
+    plotted = None
+    for folder in args.test:
+        result["test"][folder.name], after = _report(calib, folder, scales, floors)
+        plotted = plotted or after
     if args.plot:
         import matplotlib
 
@@ -142,7 +154,7 @@ def main() -> None:
         ax.plot(2 * norm.cdf(grid) - 1, 2 * norm.cdf(grid) - 1, "k--", lw=0.8, label="ideal")
         for s in scales:
             for k in KEYS:
-                z = np.abs(test[s][k])
+                z = np.abs(plotted[s][k])
                 if len(z):
                     ax.plot(
                         2 * norm.cdf(grid) - 1,
@@ -150,7 +162,7 @@ def main() -> None:
                         label=f"{s} {k} (n={len(z)})",
                     )
         ax.set_xlabel("expected share within ±z sigma (Gaussian)")
-        ax.set_ylabel("observed share on the test scenes")
+        ax.set_ylabel(f"observed share on {args.test[0].name}")
         ax.legend(fontsize=7)
         ax.grid(alpha=0.3)
         fig.tight_layout()

@@ -6,7 +6,16 @@ import numpy as np
 import pytest
 
 from photocal.cli import main
-from photocal.eval.uncertainty import KEYS, MIN_FIT, MIN_FIT_FLOOR, fit_floor, fit_scales, zs
+from photocal.eval.uncertainty import (
+    KEYS,
+    MIN_FIT,
+    MIN_FIT_FLOOR,
+    REFINED,
+    fit_floor,
+    fit_network_scales,
+    fit_scales,
+    zs,
+)
 
 
 def _pairs(n, true_sd, reported_sd, seed=0):
@@ -21,6 +30,35 @@ def test_a_scale_makes_one_sigma_hold_68_percent():
         assert scales[k] == pytest.approx(2.0, rel=0.06)  # twice overconfident
         assert (zs(pairs[k]) / scales[k] <= 1).mean() == pytest.approx(0.683, abs=0.01)
     assert fit_scales({k: _pairs(MIN_FIT - 1, 2.0, 1.0) for k in KEYS}) == dict.fromkeys(KEYS, 1.0)
+
+
+def _folder(network, fused=()):
+    out = {s: dict.fromkeys(KEYS, []) for s in REFINED}
+    out["network"] = dict.fromkeys(KEYS, network)
+    out[REFINED[0]] = dict.fromkeys(KEYS, list(fused))
+    return out
+
+
+def test_the_network_scale_holds_the_worst_folder_and_counts_the_fused_photos():
+    no_floor = {s: dict.fromkeys(KEYS, 0.0) for s in REFINED}
+    one = fit_network_scales([_folder(_pairs(4000, 2.0, 1.0))], no_floor)
+    assert one == pytest.approx(dict.fromkeys(KEYS, 2.0), rel=0.06)
+    # Two kinds of camera, the network twice and three times overconfident: neither folder's
+    # coverage can be 68 %; the scale puts both equally far from it, between the two.
+    two = fit_network_scales(
+        [_folder(_pairs(3000, 2.0, 1.0)), _folder(_pairs(1000, 3.0, 1.0, 1))], no_floor
+    )
+    for k in KEYS:
+        low, high = (
+            (zs(_pairs(n, sd, 1.0, i)) <= two[k]).mean()
+            for n, sd, i in ((3000, 2.0, 0), (1000, 3.0, 1))
+        )
+        assert 2.0 < two[k] < 3.0 and low - 0.6827 == pytest.approx(0.6827 - high, abs=0.01)
+    # Fused photos all covered: the network's share must cover less for the folder's 68 %.
+    fused = [(0.1, 1.0)] * 1000
+    with_fused = fit_network_scales([_folder(_pairs(1000, 2.0, 1.0), fused)], no_floor)
+    assert with_fused["roll"] < 0.8 * one["roll"]
+    assert fit_network_scales([_folder(_pairs(MIN_FIT - 1, 2.0, 1.0))], no_floor) is None
 
 
 def test_a_floor_covers_what_the_sigma_misses():

@@ -1,12 +1,17 @@
 """Calibrating the reported uncertainties: +-1 sigma should hold the truth for 68 % of images.
 
-One scale per parameter (roll, pitch, vFoV) for the network's distributions, fitted on labelled
-validation images with the refinement off (the quantile 0.683 of |error| / sigma), and one floor
-per parameter, added in quadrature to the line refinement's posterior sigma, per model of the
-lines (``photocal.refine.MODELS``), fitted on the validation images each model changes. With
-steep validation crops (pitch 45-75 degrees, ``photocal.eval.steep``) also the "low confidence
-in pitch" threshold. ``photocal model fit-uncertainty`` writes them into a checkpoint, where the
-calibrator reads them.
+Fitted on labelled validation folders, from one pass of the default pipeline: one floor per
+parameter, added in quadrature to the line fusion's posterior sigma, per model of the lines
+(``photocal.refine.MODELS``), fitted on the images each model answers; and one scale per
+parameter (roll, pitch, vFoV) for the network's sigma, fitted on the images whose answer stays
+the network's — photos without usable lines, harder than the average photo, so that a scale
+fitted on every image is overconfident there. With several folders (Table 1's cameras and
+wide ones) the scale is the one that holds the worst folder's +-1 sigma (all its images, as the
+pipeline reports them) closest to 68 %: pooling would let the larger kind of camera decide.
+With steep validation crops (pitch 45-75 degrees, ``photocal.eval.steep``) also the "low
+confidence in pitch" threshold. ``photocal model fit-uncertainty`` writes them into a
+checkpoint, where the calibrator reads them (the fusion's prior is the network's raw
+distributions: the scale changes what is reported, not the fused camera).
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ __all__ = [
     "zs",
     "fit_floor",
     "fit_scales",
+    "fit_network_scales",
     "fit_low_confidence",
     "coverage",
     "fit_uncertainty",
@@ -89,6 +95,29 @@ def fit_scales(pairs: dict) -> dict:
     }
 
 
+def fit_network_scales(per_folder: list[dict], floors: dict) -> dict | None:
+    """The network's sigma scale per parameter from the pipeline's ``(error, sigma)`` pairs of
+    each folder (``collect``, raw sigmas): the one whose worst folder's +-1 sigma coverage (its
+    network-answered images scaled, its fused ones with their ``floors``) is closest to 68.3 %
+    (ties: the closest on average). None where fewer than ``MIN_FIT`` images are the network's.
+    """
+    if sum(len(f["network"]["roll"]) for f in per_folder) < MIN_FIT:
+        return None
+    grid = np.geomspace(0.05, 20.0, 4001)
+    out = {}
+    for k in KEYS:
+        dev = []
+        for f in per_folder:
+            net = np.sort(zs(f["network"][k]))
+            fused = sum(int((zs(f[s][k], floors[s][k]) <= 1).sum()) for s in REFINED)
+            n = len(net) + sum(len(f[s][k]) for s in REFINED)
+            if n:
+                dev.append(np.abs((net.searchsorted(grid, side="right") + fused) / n - 0.6827))
+        dev = np.array(dev)
+        out[k] = float(grid[np.argmin(dev.max(0) + 1e-3 * dev.mean(0))])
+    return out
+
+
 def fit_low_confidence(calib, panoramas: list[Path], progress: bool = True) -> tuple[float, int]:
     """The pitch sigma (degrees, calibrated) that ``STEEP_FLAGGED`` of the steep crops of
     ``panoramas`` exceed (a horizon placed outside the image counts as exceeding any), and the
@@ -111,23 +140,15 @@ def coverage(z, scale=1.0) -> float:
 
 
 def fit_uncertainty(calib, folder, steep: list[Path] = (), progress: bool = True) -> dict:
-    """Fit the scales, floors and (with ``steep`` panoramas) the low-confidence threshold on a
-    labelled validation folder, or several pooled (Table 1's cameras and wide ones); returns
-    the checkpoint metadata the calibrator reads (``uncertainty_scale``,
+    """Fit the floors, the network's scales and (with ``steep`` panoramas) the low-confidence
+    threshold on a labelled validation folder, or several (Table 1's cameras and wide ones);
+    returns the checkpoint metadata the calibrator reads (``uncertainty_scale``,
     ``uncertainty_floor_deg``, ``low_confidence_pitch_std_deg``) and ``n_fit`` (images per
     model of the lines). ``calib`` ends up calibrated with them."""
-    # The network's sigmas first, on every image with the refinement off (what the network
-    # says does not depend on whether lines follow); the refinement's prior is the scaled
-    # network, so its own posterior sigmas are fitted in a second pass with those scales on.
+    folders = [folder] if isinstance(folder, (str, Path)) else list(folder)
     calib.std_scale, calib.std_floor = {}, {}
-    network = fit_scales(collect(calib, folder, refine=False, progress=progress)["network"])
-    calib.std_scale = {"network": network}
-    fitted = {}
-    if steep:
-        fitted["low_confidence_pitch_std_deg"], fitted["n_steep"] = fit_low_confidence(
-            calib, list(steep), progress
-        )
-    second = collect(calib, folder, progress=progress)
+    per_folder = [collect(calib, f, progress=progress) for f in folders]
+    second = {s: {k: sum((f[s][k] for f in per_folder), []) for k in KEYS} for s in per_folder[0]}
     # The lines' posterior sigma misses systematic errors (lens, imperfect lines, a focal
     # length only the prior knows): a floor added in quadrature, not a scale, which would blow
     # up the tiny sigmas of line-rich images; one per model of the lines. A model with fewer
@@ -141,9 +162,16 @@ def fit_uncertainty(calib, folder, steep: list[Path] = (), progress: bool = True
             if len(second[s]["roll"]) >= MIN_FIT_FLOOR
             else dict(floors["refined"])
         )
+    network = fit_network_scales(per_folder, floors)
+    if network is None:  # too few photos without lines: the network judged on every image
+        network = fit_scales(collect(calib, folders, refine=False, progress=progress)["network"])
     scales = {"network": network, **{s: {k: 1.0 for k in KEYS} for s in REFINED}}
     calib.std_scale, calib.std_floor = scales, floors
-    if "low_confidence_pitch_std_deg" in fitted:
+    fitted = {}
+    if steep:  # the threshold is on the scaled sigma
+        fitted["low_confidence_pitch_std_deg"], fitted["n_steep"] = fit_low_confidence(
+            calib, list(steep), progress
+        )
         calib.low_confidence_pitch_std = math.radians(fitted["low_confidence_pitch_std_deg"])
     return {
         "uncertainty_scale": scales,
