@@ -289,7 +289,10 @@ class Belief:
         rho = -np.tan(pitch) / t
         # d rho / d pitch = -sec^2(pitch) / tan(vfov / 2);  d vfov / d log f = -sin(vfov)
         jac = np.log(np.sin(vfov) / (np.cos(pitch) ** 2 * t))
-        points = np.stack(np.broadcast_arrays(roll, rho, vfov)).reshape(3, -1)
+        if np.shape(roll) == np.shape(rho) == np.shape(vfov):
+            points = np.stack((roll, rho, vfov)).reshape(3, -1)
+        else:
+            points = np.stack(np.broadcast_arrays(roll, rho, vfov)).reshape(3, -1)
         out = self._all(points).sum(0).reshape(np.shape(jac)) + jac
         return float(out) if np.ndim(out) == 0 else out
 
@@ -395,6 +398,7 @@ class _Fits:
                 self.az_index[i, m] = self.n_az if j is None else j
                 self.az_offset[i, m] = offset
             self.valid[i, : len(slots)] = self.valid[i, -1] = True
+        self.no_point = np.where(self.valid, 0.0, -np.inf)  # added to a log weight
         self.dims = np.array([self.n_cam + s.n_azimuths for s in structures])
 
     def cameras(self, thetas: np.ndarray) -> np.ndarray:
@@ -409,7 +413,7 @@ class _Fits:
         cams = self.cameras(thetas)
         rot = rotation_matrix(cams[:, 1], cams[:, 0])  # columns: the world's x, up, z imaged
         az = np.concatenate([thetas[:, self.n_cam :], np.zeros((len(thetas), 1))], 1)
-        az = np.take_along_axis(az, self.az_index[cand], 1) + self.az_offset[cand]
+        az = az[np.arange(len(az))[:, None], self.az_index[cand]] + self.az_offset[cand]
         x_axis, up, z_axis = rot[:, None, :, 0], rot[:, None, :, 1], rot[:, None, :, 2]
         dirs = np.sin(az)[..., None] * x_axis + np.cos(az)[..., None] * z_axis
         dirs = np.where(self.is_up[cand][..., None], up, dirs)
@@ -444,8 +448,7 @@ class _Fits:
         return comp, out + np.log1p(np.exp(rel).sum(1))
 
     def _log_weights(self, weights, cand):
-        with np.errstate(divide="ignore"):
-            return np.where(self.valid[cand], np.log(weights), -np.inf)
+        return np.log(np.maximum(weights, 1e-300)) + self.no_point[cand]
 
     def log_likelihood(self, thetas, cand, weights, scale=1.0, r=None):
         """``(M,)`` the lines' log-likelihoods and ``(M, K + 1, N)`` responsibilities
@@ -504,10 +507,10 @@ class _Fits:
             lam = np.full(len(a), 1e-3)
             step = np.zeros_like(th)
             pending = np.ones(len(a), bool)
-            top = np.einsum("cdd->cd", h).max(1)
+            top = np.diagonal(h, axis1=1, axis2=2).max(1)
             for _ in range(6):  # damped Gauss-Newton steps, halved until they help
                 p = np.flatnonzero(pending)
-                damp = np.einsum("cdd->cd", h[p]).copy()
+                damp = np.diagonal(h[p], axis1=1, axis2=2).copy()
                 damp += ridge * lam[p, None] + 1e-9 * top[p, None]
                 hp = h[p].copy()
                 hp[:, np.arange(n), np.arange(n)] = damp
