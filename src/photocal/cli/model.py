@@ -94,7 +94,8 @@ def register(sub) -> None:
         "--fit",
         required=True,
         action="append",
-        help="a labelled validation folder (data export); repeat to pool several",
+        help="a labelled validation folder (data export); repeatable: one per kind of camera, the "
+        "scales then hold the worst folder nearest 68 %%",
     )
     mf.add_argument("--model", help="checkpoint to calibrate (default: the shipped one)")
     mf.add_argument("-o", "--out", required=True, help="the calibrated checkpoint to write")
