@@ -130,6 +130,47 @@ def test_the_belief_is_a_smooth_density_that_keeps_its_mass(head, at_deg):
     assert mass == pytest.approx(1.0, abs=0.02)
 
 
+@pytest.mark.parametrize("pitch_deg", [5.0, 60.0, 86.0])
+def test_the_prior_is_its_kernels_summed_wherever_its_values_lie(pitch_deg):
+    """The three densities evaluated together equal each one's kernels summed directly, also
+    for an outside prior (an IMU's) whose horizon offset lies hundreds of half-heights away
+    (a telephoto pointed steeply); far outside every kernel's reach, far below them."""
+    belief = Belief.gaussian(*rad([1.0, pitch_deg, 10.0]), *rad([2.0, 3.0, 3.0]))
+    rho0 = float(pitch_to_rho(rad(pitch_deg), rad(10.0)))
+
+    def direct(density, x):
+        centre, inv_width, log_amp = density._kernels
+        terms = log_amp - 0.5 * ((x[:, None] - centre) * inv_width) ** 2
+        top = terms.max(1)
+        out = top + np.log(np.exp(terms - top[:, None]).sum(1))
+        beyond = np.maximum(np.maximum(density.lo - x, x - density.hi), 0.0)
+        return out - 0.5 * (beyond / density.tail) ** 2
+
+    rng = np.random.default_rng(0)
+    for density, mid, spread in (
+        (belief.roll, rad(1.0), rad(10)),
+        (belief.rho, rho0, 10 * belief.rho.tail),
+        (belief.vfov, rad(10.0), rad(15)),
+    ):
+        x = mid + spread * np.r_[rng.normal(size=200), -40, -8, 8, 40]
+        got, want = density(x), direct(density, x)
+        near = want > -60  # beyond every kernel's reach the nearest one alone is summed
+        assert near.sum() > 100 and not near.all()
+        np.testing.assert_allclose(got[near], want[near], rtol=1e-9, atol=1e-9)
+        assert np.all(got[~near] < -55)
+    n = 50
+    roll, pitch = (
+        rad(1.0) + rad(5) * rng.normal(size=n),
+        rad(pitch_deg) + rad(2) * rng.normal(size=n),
+    )
+    logf = np.log(1.0 / np.tan(rad(10.0) / 2)) + 0.1 * rng.normal(size=n)
+    together = belief.log_prior(roll, pitch, logf, 1.0)
+    one_by_one = [belief.log_prior(r, p, f, 1.0) for r, p, f in zip(roll, pitch, logf)]
+    np.testing.assert_allclose(together, one_by_one, rtol=1e-12)
+    # a scalar pitch and focal length with several rolls: one value per roll
+    assert belief.log_prior(roll[:3], pitch[0], logf[0], 1.0).shape == (3,)
+
+
 def test_a_sharp_belief_holds_the_lines_and_a_flat_one_lets_them_decide():
     cam = Camera.from_vfov(640, 480, *rad([60, 5, -2]))
     img = manhattan_image(cam, seed=3, yaw_deg=40, n=30)

@@ -603,10 +603,11 @@ class Calibrator:
         if prior is not None:  # given or EXIF: its own sigma, not the network's
             stds["vfov_std"] = prior_std
         if stds["pitch_std"] is not None and stds["pitch_std"] > self.low_confidence_pitch_std:
+            alone = math.degrees(stds["pitch_std"])
             warnings.append(
-                f"low confidence in pitch (±{math.degrees(stds['pitch_std']):.0f}°): the "
-                "camera may point far up or down, beyond what the horizon model can "
-                "express, or the photo be turned on its side or upside down"
+                f"low confidence in pitch (the network's alone ±{alone:.0f}°, before the "
+                "lines): the camera may point far up or down, beyond what the "
+                "horizon model can express, or the photo be turned on its side or upside down"
             )
         return CameraEstimate(
             width=w,

@@ -149,11 +149,11 @@ class _Densities:
     (the fits evaluate the prior's three densities thousands of times a photo, a few points at
     a time, so the per-call cost of NumPy, not the arithmetic, is what takes the time). Each
     point sums the kernels within reach of it (8 widths: the rest are below 1e-14 of them), a
-    window of a fixed length from the first; a head's outermost bins, which hold everything
-    beyond its range and reach far into it, are wide kernels summed for every point."""
+    window of a fixed length from the first; kernels so wide that they reach across an eighth
+    of the range (the outermost roll bins hold everything beyond it) are summed for every point.
+    """
 
     _REACH = 8.0
-    _SPAN = 1000.0  # each density's window search in its own stretch of one sorted array
 
     def __init__(self, densities: list[_Density]):
         parts, wide_parts = [], []
@@ -170,22 +170,29 @@ class _Densities:
             parts.append((c, inv_width[~wide], log_amp[~wide], right, int(max(runs.max(), 1))))
             wide_parts.append((centre[wide], inv_width[wide], log_amp[wide]))
         self.window = max(p[4] for p in parts) + 1
+        # every density's window search in its own stretch of one sorted array: its reaches
+        # shifted there, a point clipped to just beyond them
         pad = np.zeros(self.window)
-        centre, inv_width, log_amp, right, self.first, self.last = [], [], [], [], [], []
-        start = 0
-        for i, (c, iw, la, r, _) in enumerate(parts):
-            self.first.append(start)
-            self.last.append(start + len(c) - 1)
+        centre, inv_width, log_amp, right, last, shift, lo, hi = ([] for _ in range(8))
+        start, base = 0, 0.0
+        for c, iw, la, r, _ in parts:
+            extent = float(r[-1] - r[0])
+            last.append(start + len(c) - 1)
+            shift.append(base - r[0])
+            lo.append(r[0] - 0.5)
+            hi.append(r[-1] + 0.5)
             centre += [c, pad]
             inv_width += [iw, pad]
             log_amp += [la, pad - np.inf]  # padding: no mass
-            right += [r + i * self._SPAN, pad + (i + 0.5) * self._SPAN]
+            right += [r - r[0] + base, pad + base + extent + 1.0]
             start += len(c) + self.window
+            base += extent + 2.0
         self.centre, self.inv_width, self.log_amp, self.right = (
             np.concatenate(a) for a in (centre, inv_width, log_amp, right)
         )
-        self.offset = self._SPAN * np.arange(len(densities))[:, None]
-        self.last = np.array(self.last)[:, None]
+        self.last, self.shift, self.near_lo, self.near_hi = (
+            np.array(a)[:, None] for a in (last, shift, lo, hi)
+        )
         n_wide = max(max(len(w[0]) for w in wide_parts), 1)
         self.wide = np.zeros((3, len(densities), n_wide))
         self.wide[2] = -np.inf
@@ -200,7 +207,7 @@ class _Densities:
         finite = np.isfinite(x)
         if not finite.all():  # nowhere: minus infinity
             return np.where(finite, self(np.where(finite, x, 0.0)), -np.inf)
-        near = np.clip(x, -0.4 * self._SPAN, 0.4 * self._SPAN) + self.offset
+        near = np.clip(x, self.near_lo, self.near_hi) + self.shift
         first = np.minimum(self.right.searchsorted(near), self.last)
         idx = first[..., None] + np.arange(self.window)
         z = (x[..., None] - self.centre[idx]) * self.inv_width[idx]
@@ -289,11 +296,14 @@ class Belief:
         rho = -np.tan(pitch) / t
         # d rho / d pitch = -sec^2(pitch) / tan(vfov / 2);  d vfov / d log f = -sin(vfov)
         jac = np.log(np.sin(vfov) / (np.cos(pitch) ** 2 * t))
-        if np.shape(roll) == np.shape(rho) == np.shape(vfov):
+        shape = np.shape(jac)
+        if np.shape(roll) == np.shape(rho) == shape:
             points = np.stack((roll, rho, vfov)).reshape(3, -1)
         else:
-            points = np.stack(np.broadcast_arrays(roll, rho, vfov)).reshape(3, -1)
-        out = self._all(points).sum(0).reshape(np.shape(jac)) + jac
+            roll, rho, vfov, jac = np.broadcast_arrays(roll, rho, vfov, jac)
+            shape = np.shape(jac)
+            points = np.stack((roll, rho, vfov)).reshape(3, -1)
+        out = self._all(points).sum(0).reshape(shape) + jac
         return float(out) if np.ndim(out) == 0 else out
 
 
@@ -455,7 +465,8 @@ class _Fits:
         (``r``: the residuals at ``thetas``, where they are known)."""
         r = self.residuals(thetas, cand) if r is None else r
         comp, total = self._mixture(r, self._log_weights(weights, cand), scale)
-        return LINE_WEIGHT * total.sum(-1), np.exp(np.maximum(comp - total[:, None], _EXP_FLOOR))
+        resp = np.exp(np.maximum(comp - total[:, None], _EXP_FLOOR)) * self.valid[cand][..., None]
+        return LINE_WEIGHT * total.sum(-1), resp
 
     def _normal_equations(self, thetas, cand, resp, scale, r):
         """Gauss-Newton's ``(H, g)`` of the negative log posterior of each row, and the log

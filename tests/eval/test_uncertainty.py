@@ -39,26 +39,20 @@ def _folder(network, fused=()):
     return out
 
 
-def test_the_network_scale_holds_the_worst_folder_and_counts_the_fused_photos():
-    no_floor = {s: dict.fromkeys(KEYS, 0.0) for s in REFINED}
-    one = fit_network_scales([_folder(_pairs(4000, 2.0, 1.0))], no_floor)
+def test_the_network_scale_holds_the_worst_folder_on_the_photos_it_answers():
+    one = fit_network_scales([_folder(_pairs(4000, 2.0, 1.0))])
     assert one == pytest.approx(dict.fromkeys(KEYS, 2.0), rel=0.06)
     # Two kinds of camera, the network twice and three times overconfident: neither folder's
     # coverage can be 68 %; the scale puts both equally far from it, between the two.
-    two = fit_network_scales(
-        [_folder(_pairs(3000, 2.0, 1.0)), _folder(_pairs(1000, 3.0, 1.0, 1))], no_floor
-    )
+    kinds = ((3000, 2.0, 0), (1000, 3.0, 1))
+    two = fit_network_scales([_folder(_pairs(n, sd, 1.0, i)) for n, sd, i in kinds])
     for k in KEYS:
-        low, high = (
-            (zs(_pairs(n, sd, 1.0, i)) <= two[k]).mean()
-            for n, sd, i in ((3000, 2.0, 0), (1000, 3.0, 1))
-        )
+        low, high = ((zs(_pairs(n, sd, 1.0, i)) <= two[k]).mean() for n, sd, i in kinds)
         assert 2.0 < two[k] < 3.0 and low - 0.6827 == pytest.approx(0.6827 - high, abs=0.01)
-    # Fused photos all covered: the network's share must cover less for the folder's 68 %.
-    fused = [(0.1, 1.0)] * 1000
-    with_fused = fit_network_scales([_folder(_pairs(1000, 2.0, 1.0), fused)], no_floor)
-    assert with_fused["roll"] < 0.8 * one["roll"]
-    assert fit_network_scales([_folder(_pairs(MIN_FIT - 1, 2.0, 1.0))], no_floor) is None
+    # The photos the lines answer have sigmas of their own (their floors): they do not count.
+    fused = [(5.0, 1.0)] * 1000
+    assert fit_network_scales([_folder(_pairs(4000, 2.0, 1.0), fused)]) == one
+    assert fit_network_scales([_folder(_pairs(MIN_FIT - 1, 2.0, 1.0))]) is None
 
 
 def test_a_floor_covers_what_the_sigma_misses():
@@ -76,11 +70,19 @@ def test_fit_uncertainty_writes_a_checkpoint_the_calibrator_reads(folder, tmp_pa
 
     out = tmp_path / "calibrated.safetensors"
     assert main(["model", "fit-uncertainty", "--fit", str(folder), "-o", str(out), "-q"]) == 0
-    fitted = json.loads(capsys.readouterr().out)
+    said = capsys.readouterr()
+    fitted = json.loads(said.out)
     info = read_checkpoint_info(out)
     assert info["uncertainty_scale"] == fitted["uncertainty_scale"]
     assert info["uncertainty_floor_deg"] == fitted["uncertainty_floor_deg"]
     assert sum(fitted["n_fit"].values()) + fitted["n_network"] == 6  # every image counted
+    # Six images fit no scale: the checkpoint's own are kept, and the output says so.
+    shipped = Calibrator.load(backend="torch")
+    assert fitted["uncertainty_scale"]["network"] == pytest.approx(shipped.std_scale["network"])
+    assert "scales not fitted" in said.err
+    assert info["low_confidence_pitch_std_deg"] == pytest.approx(
+        shipped.info["low_confidence_pitch_std_deg"]
+    )  # the same pitch scale: the same threshold
     calib = Calibrator.load(out)
     assert calib.std_scale == fitted["uncertainty_scale"]
     assert main(["model", "info", str(out)]) == 0
@@ -90,3 +92,5 @@ def test_fit_uncertainty_writes_a_checkpoint_the_calibrator_reads(folder, tmp_pa
     )
     assert main(["model", "fit-uncertainty", "--fit", str(tmp_path), "-o", str(out)]) == 1
     assert "labels.json" in capsys.readouterr().err
+    assert main(["model", "fit-uncertainty", "--fit", str(folder), "-o", "x.onnx"]) == 2
+    assert "a .safetensors checkpoint is needed" in capsys.readouterr().err

@@ -196,12 +196,6 @@ def _cmd_calibrate(args) -> int:
         dict(zip(files, overlay_paths(Path(args.overlay), files, example))) if args.overlay else {}
     )
     failed = done_before = 0
-    for raw, msg in errors:
-        failed += 1
-        if args.json:
-            print(json.dumps({"path": raw, "error": msg}), flush=True)
-        else:
-            print(f"photocal: error: {msg}", file=sys.stderr)
     record = None
     if args.parquet:
         files, skipped = _skip_done(files, _ParquetSink.finished(Path(args.parquet)), args.parquet)
@@ -214,6 +208,14 @@ def _cmd_calibrate(args) -> int:
         Path(args.output).parent.mkdir(parents=True, exist_ok=True)
         _settings_file(args.output).write_text(json.dumps(_settings(args), indent=1) + "\n")
         record = open(args.output, "a")  # noqa: SIM115 - closed below
+    for raw, msg in errors:  # inputs that named nothing readable: failures like the rest
+        failed += 1
+        if record is not None:
+            record.write(json.dumps({"path": raw, "error": msg}) + "\n")
+        if args.json:
+            print(json.dumps({"path": raw, "error": msg}), flush=True)
+        else:
+            print(f"photocal: error: {msg}", file=sys.stderr)
     calibrated = 0
     exported = earlier if args.export else []
     if files:

@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 from ..extras import needs, require
-from .common import Parser
+from .common import Parser, UsageError
 
 __all__ = ["register"]
 
@@ -39,6 +39,10 @@ def _cmd_model_fit_uncertainty(args) -> int:
     from ..model import update_checkpoint_info
 
     src = Path(args.model) if args.model else default_model_path()
+    for name, path in (("--model", src), ("-o", Path(args.out))):
+        if path.suffix != ".safetensors":
+            raise UsageError(f"{name} {path}: a .safetensors checkpoint is needed (ONNX files "
+                             "are made from one by 'photocal model export-onnx')")  # fmt: skip
     for folder in args.fit:
         load_labels(folder)  # a bad folder fails before the model loads
     if args.steep:
@@ -48,6 +52,8 @@ def _cmd_model_fit_uncertainty(args) -> int:
     keys = ("uncertainty_scale", "uncertainty_floor_deg", "low_confidence_pitch_std_deg")
     update_checkpoint_info(src, args.out, {k: fitted[k] for k in keys if k in fitted})
     print(json.dumps(fitted, indent=1))
+    for w in fitted["warnings"]:
+        print(f"photocal: warning: {w}", file=sys.stderr)
     print(f"uncertainty calibration written into {args.out}", file=sys.stderr)
     return 0
 
@@ -87,8 +93,10 @@ def register(sub) -> None:
         help="fit the sigma scales, floors and low-confidence threshold on validation images",
         description="Fit the factors that make +-1 sigma hold the truth for 68 % of images "
         "(network scales, per-model floors of the line fusion, and with --steep the low-"
-        "confidence pitch threshold) on a labelled validation folder, and write a checkpoint "
-        "carrying them.",
+        "confidence pitch threshold; without it the threshold follows the pitch scale) on "
+        "labelled validation folders, and write a checkpoint carrying them. The network's "
+        "scales need 200 images, a floor 50 images of its model of the lines; where there are "
+        "fewer, a warning says what was kept instead.",
     )
     mf.add_argument(
         "--fit",

@@ -6,8 +6,8 @@ parameter, added in quadrature to the line fusion's posterior sigma, per model o
 parameter (roll, pitch, vFoV) for the network's sigma, fitted on the images whose answer stays
 the network's — photos without usable lines, harder than the average photo, so that a scale
 fitted on every image is overconfident there. With several folders (Table 1's cameras and
-wide ones) the scale is the one that holds the worst folder's +-1 sigma (all its images, as the
-pipeline reports them) closest to 68 %: pooling would let the larger kind of camera decide.
+wide ones) the scale is the one that holds the worst folder's +-1 sigma on those images
+closest to 68 %: pooling would let the larger kind of camera decide.
 With steep validation crops (pitch 45-75 degrees, ``photocal.eval.steep``) also the "low
 confidence in pitch" threshold. ``photocal model fit-uncertainty`` writes them into a
 checkpoint, where the calibrator reads them (the fusion's prior is the network's raw
@@ -95,26 +95,23 @@ def fit_scales(pairs: dict) -> dict:
     }
 
 
-def fit_network_scales(per_folder: list[dict], floors: dict) -> dict | None:
+def fit_network_scales(per_folder: list[dict]) -> dict | None:
     """The network's sigma scale per parameter from the pipeline's ``(error, sigma)`` pairs of
-    each folder (``collect``, raw sigmas): the one whose worst folder's +-1 sigma coverage (its
-    network-answered images scaled, its fused ones with their ``floors``) is closest to 68.3 %
-    (ties: the closest on average). None where fewer than ``MIN_FIT`` images are the network's.
-    """
+    each folder (``collect``, raw sigmas), on the images the network answers: the one whose
+    worst folder's +-1 sigma coverage there is closest to 68.3 % (ties: the closest on
+    average). None where fewer than ``MIN_FIT`` images are the network's."""
     if sum(len(f["network"]["roll"]) for f in per_folder) < MIN_FIT:
         return None
     grid = np.geomspace(0.05, 20.0, 4001)
     out = {}
     for k in KEYS:
-        dev = []
-        for f in per_folder:
-            net = np.sort(zs(f["network"][k]))
-            fused = sum(int((zs(f[s][k], floors[s][k]) <= 1).sum()) for s in REFINED)
-            n = len(net) + sum(len(f[s][k]) for s in REFINED)
-            if n:
-                dev.append(np.abs((net.searchsorted(grid, side="right") + fused) / n - 0.6827))
+        dev = [
+            np.abs(np.sort(z).searchsorted(grid, side="right") / len(z) - 0.6827)
+            for z in (zs(f["network"][k]) for f in per_folder)
+            if len(z)
+        ]
         dev = np.array(dev)
-        out[k] = float(grid[np.argmin(dev.max(0) + 1e-3 * dev.mean(0))])
+        out[k] = float(grid[np.argmin(dev.max(0) + 1e-3 * dev.mean(0))]) if len(dev) else 1.0
     return out
 
 
@@ -143,18 +140,26 @@ def fit_uncertainty(calib, folder, steep: list[Path] = (), progress: bool = True
     """Fit the floors, the network's scales and (with ``steep`` panoramas) the low-confidence
     threshold on a labelled validation folder, or several (Table 1's cameras and wide ones);
     returns the checkpoint metadata the calibrator reads (``uncertainty_scale``,
-    ``uncertainty_floor_deg``, ``low_confidence_pitch_std_deg``) and ``n_fit`` (images per
-    model of the lines). ``calib`` ends up calibrated with them."""
+    ``uncertainty_floor_deg``, ``low_confidence_pitch_std_deg``), ``n_fit`` (images per model
+    of the lines) and ``warnings`` (what could not be fitted, and what was kept instead).
+    ``calib`` ends up calibrated with them."""
     folders = [folder] if isinstance(folder, (str, Path)) else list(folder)
+    before = dict(calib.std_scale.get("network", {}))
     calib.std_scale, calib.std_floor = {}, {}
     per_folder = [collect(calib, f, progress=progress) for f in folders]
     second = {s: {k: sum((f[s][k] for f in per_folder), []) for k in KEYS} for s in per_folder[0]}
+    warnings = []
     # The lines' posterior sigma misses systematic errors (lens, imperfect lines, a focal
     # length only the prior knows): a floor added in quadrature, not a scale, which would blow
     # up the tiny sigmas of line-rich images; one per model of the lines. A model with fewer
     # than MIN_FIT_FLOOR images takes the floors of all fused images pooled (stored as
     # "refined", which the calibrator falls back to).
     pooled = {k: sum((second[s][k] for s in REFINED), []) for k in KEYS}
+    if len(pooled["roll"]) < MIN_FIT_FLOOR:
+        warnings.append(
+            f"only {len(pooled['roll'])} images fused with their lines (fewer than "
+            f"{MIN_FIT_FLOOR}): no floors fitted, the fusion's own sigmas stand"
+        )
     floors = {"refined": {k: fit_floor(pooled[k]) for k in KEYS}}
     for s in REFINED:
         floors[s] = (
@@ -162,9 +167,20 @@ def fit_uncertainty(calib, folder, steep: list[Path] = (), progress: bool = True
             if len(second[s]["roll"]) >= MIN_FIT_FLOOR
             else dict(floors["refined"])
         )
-    network = fit_network_scales(per_folder, floors)
-    if network is None:  # too few photos without lines: the network judged on every image
+    network = fit_network_scales(per_folder)
+    n_all = len(second["network"]["roll"]) + len(pooled["roll"])
+    if network is None and n_all >= MIN_FIT:  # few photos without lines: judged on every one
+        warnings.append(
+            f"only {len(second['network']['roll'])} images answered by the network alone "
+            f"(fewer than {MIN_FIT}): its scales fitted on all {n_all}, lines off"
+        )
         network = fit_scales(collect(calib, folders, refine=False, progress=progress)["network"])
+    elif network is None:
+        network = {k: before.get(k, 1.0) for k in KEYS}
+        warnings.append(
+            f"only {n_all} images (fewer than {MIN_FIT}): the network's scales not fitted, the "
+            "checkpoint's own kept (" + ", ".join(f"{k} {v:.3f}" for k, v in network.items()) + ")"
+        )
     scales = {"network": network, **{s: {k: 1.0 for k in KEYS} for s in REFINED}}
     calib.std_scale, calib.std_floor = scales, floors
     fitted = {}
@@ -172,11 +188,17 @@ def fit_uncertainty(calib, folder, steep: list[Path] = (), progress: bool = True
         fitted["low_confidence_pitch_std_deg"], fitted["n_steep"] = fit_low_confidence(
             calib, list(steep), progress
         )
-        calib.low_confidence_pitch_std = math.radians(fitted["low_confidence_pitch_std_deg"])
+    else:  # the same raw sigma as before keeps being flagged
+        ratio = network["pitch"] / before.get("pitch", 1.0)
+        fitted["low_confidence_pitch_std_deg"] = (
+            math.degrees(calib.low_confidence_pitch_std) * ratio
+        )
+    calib.low_confidence_pitch_std = math.radians(fitted["low_confidence_pitch_std_deg"])
     return {
         "uncertainty_scale": scales,
         "uncertainty_floor_deg": floors,
         **fitted,
         "n_fit": {s: len(second[s]["roll"]) for s in REFINED},
         "n_network": len(second["network"]["roll"]),
+        "warnings": warnings,
     }
