@@ -138,10 +138,10 @@ def main() -> None:
         "n_network": fitted["n_network"],
         "test": {},
     }
-    plotted = None
+    plotted = None  # the first test folder's
     for folder in args.test:
-        result["test"][folder.name], after = _report(calib, folder, scales, floors)
-        plotted = plotted or after
+        result["test"][str(folder)], after = _report(calib, folder, scales, floors)
+        plotted = after if plotted is None else plotted
     if args.plot:
         import matplotlib
 
