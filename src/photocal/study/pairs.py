@@ -14,6 +14,7 @@ seed, so the set is reproducible, and a rerun only makes the pairs still missing
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import sys
@@ -211,6 +212,26 @@ def _make_pair(
         if box[3] - box[1] < 1.05 * min_px:
             raise ValueError("object too small to judge")
 
+    scales = (1.0, 0.7, 0.5, 0.35)  # smaller where a big one would not fit
+    nowhere = f"{record['file']}: no ground visible where an object fits, tall enough to judge"
+
+    def fits_truth(x: float, y: float, scale: float) -> bool:
+        try:
+            p = ground_point(cam_t, x, y, cfg.camera_height)
+            if np.hypot(p[0], p[2]) > 40:
+                return False
+            fits(_projected(cam_t, x, y, scale * hulls[0], yaws[0], cfg.camera_height))
+        except ValueError:
+            return False
+        return True
+
+    # The distorted camera only adds conditions: where the first object fits nowhere under the
+    # true camera (a grid of the spots drawn below), no distortion drawn again will help.
+    grid = itertools.product(
+        np.linspace(0.12 * w, 0.88 * w, 33), np.linspace(0.55 * h, 0.95 * h, 17), scales
+    )
+    if not any(fits_truth(x, y, s) for x, y, s in grid):
+        raise ValueError(nowhere)
     best = (None, [])
     for _ in range(50):
         est = distort(truth, rng, which, sentinel)
@@ -219,7 +240,7 @@ def _make_pair(
         for _ in range(200):  # ground points below the horizon of both cameras
             x, y = rng.uniform(0.12 * w, 0.88 * w), rng.uniform(0.55 * h, 0.95 * h)
             k, yaw = len(spots), yaws[len(spots)]
-            for scale in (1.0, 0.7, 0.5, 0.35):  # smaller where a big one would not fit
+            for scale in scales:
                 try:
                     for cam in (cam_t, cam_d):
                         p = ground_point(cam, x, y, cfg.camera_height)
@@ -244,7 +265,7 @@ def _make_pair(
             break
     est, spots = best  # fewer objects where the ground leaves no room for all of them
     if not spots:
-        raise ValueError(f"{record['file']}: no ground visible under both cameras")
+        raise ValueError(nowhere)
     names, meshes = names[: len(spots)], meshes[: len(spots)]
     objects = []
     img_t, img_d = photo, photo
