@@ -11,6 +11,7 @@ from photocal.model import (
     load_checkpoint,
     pair_checkpoints,
     save_checkpoint,
+    unpair_checkpoint,
 )
 from photocal.preprocess import Preprocess
 
@@ -142,6 +143,19 @@ def test_a_paired_checkpoint_reads_roll_and_horizon_from_one_network_and_vfov_fr
     with pytest.raises(ValueError, match="already a paired checkpoint"):
         pair_checkpoints(out, tmp_path / "b.safetensors", tmp_path / "again.safetensors")
 
+    # Each network back out of the pair, as it went in (its sigmas' calibration not kept).
+    for role, net, note in (("angles", nets[0], "a"), ("vfov", nets[1], "b")):
+        sha = unpair_checkpoint(out, role, tmp_path / f"{role}.safetensors")
+        assert sha == info["paired"][role]["sha256"]
+        back, _, bpre, binfo = load_checkpoint(tmp_path / f"{role}.safetensors")
+        assert isinstance(back, CalibrationNet) and bpre == pre and binfo == {"note": note}
+        with torch.no_grad():
+            assert all(torch.equal(back(x)[k], net(x)[k]) for k in HEADS)
+    with pytest.raises(ValueError, match="not a paired checkpoint"):
+        unpair_checkpoint(tmp_path / "a.safetensors", "vfov", tmp_path / "x.safetensors")
+    with pytest.raises(ValueError, match="no network 'roll'"):
+        unpair_checkpoint(out, "roll", tmp_path / "x.safetensors")
+
 
 def test_cli_model_pair(bins, tmp_path, capsys):
     from photocal.cli import main
@@ -156,3 +170,13 @@ def test_cli_model_pair(bins, tmp_path, capsys):
     assert main(args + ["--vfov", str(tmp_path / "missing.safetensors")]) == 1
     err = capsys.readouterr().err.strip()
     assert "missing.safetensors: no such checkpoint" in err and "\n" not in err
+    back = tmp_path / "back.safetensors"
+    assert main(["model", "unpair", str(out), "--part", "vfov", "-o", str(back)]) == 0
+    assert "the vfov network of" in capsys.readouterr().err
+    assert isinstance(load_checkpoint(back)[0], CalibrationNet)
+    with pytest.raises(SystemExit) as stop:  # argparse's own usage error
+        main(["model", "unpair", str(out), "--part", "roll", "-o", str(back)])
+    assert stop.value.code == 2
+    assert "invalid choice" in capsys.readouterr().err
+    assert main(["model", "unpair", str(back), "--part", "vfov", "-o", str(out)]) == 1
+    assert "not a paired checkpoint" in capsys.readouterr().err

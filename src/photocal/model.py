@@ -37,6 +37,7 @@ __all__ = [
     "load_checkpoint",
     "update_checkpoint_info",
     "pair_checkpoints",
+    "unpair_checkpoint",
     "HEADS",
 ]
 
@@ -310,6 +311,24 @@ def pair_checkpoints(angles: str | Path, vfov: str | Path, out: str | Path) -> N
     if "train_mean_camera" in about["angles"]["info"]:  # the constant baseline's camera
         info["train_mean_camera"] = about["angles"]["info"]["train_mean_camera"]
     save_checkpoint(out, PairedNet(a, v), bins_a, pre_a, info, half_a and half_v)
+
+
+def unpair_checkpoint(pair: str | Path, role: str, out: str | Path) -> str:
+    """Write ``out``: the network ``role`` (``"angles"`` or ``"vfov"``) of the paired checkpoint
+    ``pair`` as a checkpoint of its own, with the info it was paired with (its sigmas'
+    calibration was not kept), e.g. to fine-tune it further (``--set init=OUT``). Returns the
+    sha256 its source had when paired (equal to ``out``'s where the source carried no sigmas)."""
+    if role not in ("angles", "vfov"):
+        raise ValueError(f"no network {role!r} in a pair: 'angles' or 'vfov'")
+    if Path(pair).suffix == ".onnx":
+        raise ValueError(f"{pair}: an ONNX export; unpair the .safetensors checkpoint")
+    model, bins, pre, info = load_checkpoint(pair)
+    if not isinstance(model, PairedNet):
+        raise ValueError(f"{pair}: not a paired checkpoint")
+    net = model.angles_net if role == "angles" else model.vfov_net
+    about = info["paired"][role]
+    save_checkpoint(out, net, bins, pre, about["info"], half=_stored_half(pair))
+    return about["sha256"]
 
 
 # Keys of a checkpoint's info that calibrate its sigmas (fitted for that network alone).

@@ -1,4 +1,4 @@
-"""``photocal model info | fit-uncertainty | export-onnx | pair``."""
+"""``photocal model info | fit-uncertainty | export-onnx | pair | unpair``."""
 
 from __future__ import annotations
 
@@ -80,6 +80,23 @@ def _cmd_model_pair(args) -> int:
     return 0
 
 
+def _cmd_model_unpair(args) -> int:
+    from ..model import unpair_checkpoint
+    from ..registry import sha256_file
+
+    src = unpair_checkpoint(args.pair, args.part, args.out)
+    same = (
+        "the file it was paired from"
+        if sha256_file(Path(args.out)) == src
+        else (
+            "the same weights and training info, its sigmas' calibration not kept (the file it "
+            f"was paired from: sha256 {src[:16]}...)"
+        )
+    )
+    print(f"{args.out}: the {args.part} network of {args.pair}: {same}", file=sys.stderr)
+    return 0
+
+
 def register(sub) -> None:
     mo = sub.add_parser("model", help="inspect a checkpoint or calibrate its uncertainties")
     msub = mo.add_subparsers(dest="model_command", parser_class=Parser, required=True)
@@ -141,3 +158,15 @@ def register(sub) -> None:
     mp.add_argument("-o", "--out", required=True, help="the paired checkpoint to write")
     mp.set_defaults(func=_cmd_model_pair)
     needs(mp, "torch")
+    mu = msub.add_parser(
+        "unpair",
+        help="one network of a paired checkpoint as a checkpoint of its own",
+        description="Write the --part network (angles: roll and horizon; vfov: the field of "
+        "view) of a checkpoint made by 'photocal model pair', with the metadata it was paired "
+        "with, e.g. to fine-tune it further ('photocal train --set init=OUT').",
+    )
+    mu.add_argument("pair", help="a paired .safetensors checkpoint (the shipped one is)")
+    mu.add_argument("--part", required=True, choices=("angles", "vfov"))
+    mu.add_argument("-o", "--out", required=True, help="the checkpoint to write")
+    mu.set_defaults(func=_cmd_model_unpair)
+    needs(mu, "torch")
