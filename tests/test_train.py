@@ -3,6 +3,7 @@ import math
 import os
 import signal
 
+import numpy as np
 import pytest
 
 from photocal.data.build import BuildConfig, build_dataset
@@ -68,11 +69,22 @@ def test_train_writes_a_run_and_resumes(tiny_dataset, tmp_path):
         ("zoom=2", "zoom is a share of the training crops"),
         ("field_weight=1", "needs head=spatial"),
         ("batch_size=0", "batch_size must be at least 1"),
+        ("score=roll,yaw", "sum of one or more of roll, pitch, vfov"),
+        ("score=", "sum of one or more of roll, pitch, vfov"),
     ],
 )
 def test_a_bad_override_is_named(override, message):
     with pytest.raises(ValueError, match=message):
         resolve_config([override])
+
+
+def test_the_validation_score_sums_the_medians_named():
+    from photocal.training.train import validation_metrics
+
+    errs = {"roll": np.array([1.0, 3.0]), "pitch": np.array([2.0, 2.0]), "vfov": np.array([5, 9.0])}
+    assert validation_metrics(errs, 0.0)["score"] == 2 + 2 + 7
+    assert resolve_config(["score=vfov"]).score_params == ("vfov",)
+    assert validation_metrics(errs, 0.0, ("vfov",))["score"] == 7
 
 
 def test_config_errors(tmp_path):

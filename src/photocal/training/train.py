@@ -90,8 +90,15 @@ class TrainConfig:
     # from its distributions to the model's, beside the loss on the labels
     distill_weight: float = 0.0
     distill_heads: str = "psi,rho"
+    # the parameters whose validation medians, summed, choose best.safetensors ("vfov" for a
+    # network read only for its field of view, photocal model pair --vfov)
+    score: str = "roll,pitch,vfov"
     device: str = "auto"  # auto (a CUDA GPU where there is one), cpu, cuda or cuda:N
     amp: bool = False  # mixed precision
+
+    @property
+    def score_params(self) -> tuple[str, ...]:
+        return tuple(k.strip() for k in self.score.split(",") if k.strip())
 
     def __post_init__(self):
         check_architecture(self.backbone, self.head)
@@ -110,6 +117,8 @@ class TrainConfig:
         bad = [h for h in self.distill_heads.split(",") if h.strip() not in HEADS]
         if bad:
             raise ValueError(f"distill_heads: unknown head {bad[0]!r} (heads: {', '.join(HEADS)})")
+        if not set(self.score_params) <= {"roll", "pitch", "vfov"} or not self.score_params:
+            raise ValueError(f"score: {self.score!r}: sum of one or more of roll, pitch, vfov")
         if self.field_weight < 0 or (self.field_weight > 0 and self.head != "spatial"):
             raise ValueError(
                 "field_weight must be >= 0, and > 0 needs head=spatial (its cells "
@@ -207,20 +216,25 @@ def split_errors(model: CalibrationNet, loader, bins) -> tuple[dict[str, np.ndar
     return {k: np.concatenate(v) if v else np.zeros(0) for k, v in errs.items()}, loss_sum
 
 
-def validation_metrics(errs: dict[str, np.ndarray], loss_sum: float) -> dict:
-    """Loss, medians and means in degrees, and the validation score (sum of the medians)."""
+def validation_metrics(
+    errs: dict[str, np.ndarray], loss_sum: float, score: tuple[str, ...] = ("roll", "pitch", "vfov")
+) -> dict:
+    """Loss, medians and means in degrees, and the validation score (the sum of the medians of
+    the parameters ``score``)."""
     n = len(errs["roll"])
     out = {"loss": loss_sum / max(n, 1), "n": n}
     for key, e in errs.items():
         out[f"{key}_median_deg"] = float(np.median(e))
         out[f"{key}_mean_deg"] = float(np.mean(e))
-    out["score"] = out["roll_median_deg"] + out["pitch_median_deg"] + out["vfov_median_deg"]
+    out["score"] = sum(out[f"{k}_median_deg"] for k in score)
     return out
 
 
-def evaluate_split(model: CalibrationNet, loader, bins) -> dict:
+def evaluate_split(
+    model: CalibrationNet, loader, bins, score: tuple[str, ...] = ("roll", "pitch", "vfov")
+) -> dict:
     """Loss and errors in degrees over a loader of ``(images, labels)``."""
-    return validation_metrics(*split_errors(model, loader, bins))
+    return validation_metrics(*split_errors(model, loader, bins), score=score)
 
 
 def distill_loss(logits: dict, teacher: torch.nn.Module, images, heads: str) -> torch.Tensor:
@@ -445,7 +459,7 @@ class _Run:
         """Score the saved weights (the EMA's, if any) on validation; keep them if better."""
         state = self.state
         judged = self.ema.module if self.ema is not None else self.model
-        metrics = evaluate_split(judged, loader, bins)
+        metrics = evaluate_split(judged, loader, bins, cfg.score_params)
         metrics.update(
             step=state["step"],
             epoch=state["epoch"],
