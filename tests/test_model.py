@@ -145,8 +145,10 @@ def test_a_paired_checkpoint_reads_roll_and_horizon_from_one_network_and_vfov_fr
 
     # Each network back out of the pair, as it went in (its sigmas' calibration not kept).
     for role, net, note in (("angles", nets[0], "a"), ("vfov", nets[1], "b")):
-        sha = unpair_checkpoint(out, role, tmp_path / f"{role}.safetensors")
-        assert sha == info["paired"][role]["sha256"]
+        assert (
+            unpair_checkpoint(out, role, tmp_path / f"{role}.safetensors")["file"]
+            == f"{note}.safetensors"
+        )
         back, _, bpre, binfo = load_checkpoint(tmp_path / f"{role}.safetensors")
         assert isinstance(back, CalibrationNet) and bpre == pre and binfo == {"note": note}
         with torch.no_grad():
@@ -155,6 +157,10 @@ def test_a_paired_checkpoint_reads_roll_and_horizon_from_one_network_and_vfov_fr
         unpair_checkpoint(tmp_path / "a.safetensors", "vfov", tmp_path / "x.safetensors")
     with pytest.raises(ValueError, match="no network 'roll'"):
         unpair_checkpoint(out, "roll", tmp_path / "x.safetensors")
+    with pytest.raises(ValueError, match="the pair itself"):
+        unpair_checkpoint(out, "vfov", out)
+    with pytest.raises(ValueError, match="written as a .safetensors checkpoint"):
+        unpair_checkpoint(out, "vfov", tmp_path / "x.onnx")
 
 
 def test_cli_model_pair(bins, tmp_path, capsys):
@@ -172,7 +178,8 @@ def test_cli_model_pair(bins, tmp_path, capsys):
     assert "missing.safetensors: no such checkpoint" in err and "\n" not in err
     back = tmp_path / "back.safetensors"
     assert main(["model", "unpair", str(out), "--part", "vfov", "-o", str(back)]) == 0
-    assert "the vfov network of" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert f"{back}: the vfov network of {out} (a.safetensors when paired" in err
     assert isinstance(load_checkpoint(back)[0], CalibrationNet)
     with pytest.raises(SystemExit) as stop:  # argparse's own usage error
         main(["model", "unpair", str(out), "--part", "roll", "-o", str(back)])

@@ -33,6 +33,7 @@ def test_train_writes_a_run_and_resumes(tiny_dataset, tmp_path):
         "val_every=3",
         "checkpoint_every=2",
         "workers=0",
+        "score=vfov",
     ]
     cfg = resolve_config(overrides + ["epochs=1"], data=str(tiny_dataset), out=str(run))
     best = train(cfg, progress=False)
@@ -51,6 +52,11 @@ def test_train_writes_a_run_and_resumes(tiny_dataset, tmp_path):
     train(cfg2, progress=False)
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert [m["step"] for m in lines] == [3, 6, 9, 12]
+    assert all(m["score"] == m["vfov_median_deg"] for m in lines)  # score=vfov: its median alone
+    with pytest.raises(ValueError, match="holds a run with other score"):  # resumed, summed anew
+        train(
+            resolve_config(overrides[:-1] + ["epochs=3"], data=data, out=str(run)), progress=False
+        )
 
     from photocal.calibrator import Calibrator
 
@@ -69,8 +75,10 @@ def test_train_writes_a_run_and_resumes(tiny_dataset, tmp_path):
         ("zoom=2", "zoom is a share of the training crops"),
         ("field_weight=1", "needs head=spatial"),
         ("batch_size=0", "batch_size must be at least 1"),
-        ("score=roll,yaw", "sum of one or more of roll, pitch, vfov"),
-        ("score=", "sum of one or more of roll, pitch, vfov"),
+        ("score=roll,yaw", "score: unknown parameter 'yaw'"),
+        ("score=", "score: unknown parameter ''"),
+        ("score=roll,,vfov", "score: unknown parameter ''"),
+        ("score=vfov,roll,vfov", "score: a repeated parameter 'vfov'"),
     ],
 )
 def test_a_bad_override_is_named(override, message):

@@ -313,22 +313,26 @@ def pair_checkpoints(angles: str | Path, vfov: str | Path, out: str | Path) -> N
     save_checkpoint(out, PairedNet(a, v), bins_a, pre_a, info, half_a and half_v)
 
 
-def unpair_checkpoint(pair: str | Path, role: str, out: str | Path) -> str:
+def unpair_checkpoint(pair: str | Path, role: str, out: str | Path) -> dict:
     """Write ``out``: the network ``role`` (``"angles"`` or ``"vfov"``) of the paired checkpoint
-    ``pair`` as a checkpoint of its own, with the info it was paired with (its sigmas'
-    calibration was not kept), e.g. to fine-tune it further (``--set init=OUT``). Returns the
-    sha256 its source had when paired (equal to ``out``'s where the source carried no sigmas)."""
+    ``pair`` as a checkpoint of its own, with the info it was paired with (the sigmas'
+    calibration, fitted for it alone, was not kept), e.g. to fine-tune it further (``--set
+    init=OUT``). Returns what the pair records of its source (``file``, ``sha256``, ``info``)."""
     if role not in ("angles", "vfov"):
         raise ValueError(f"no network {role!r} in a pair: 'angles' or 'vfov'")
     if Path(pair).suffix == ".onnx":
         raise ValueError(f"{pair}: an ONNX export; unpair the .safetensors checkpoint")
+    if Path(out).suffix != ".safetensors":
+        raise ValueError(f"{out}: the network is written as a .safetensors checkpoint")
+    if Path(out).resolve() == Path(pair).resolve():
+        raise ValueError(f"{out}: the pair itself; write the network to another file")
     model, bins, pre, info = load_checkpoint(pair)
-    if not isinstance(model, PairedNet):
+    if not isinstance(model, PairedNet) or role not in info.get("paired", {}):
         raise ValueError(f"{pair}: not a paired checkpoint")
     net = model.angles_net if role == "angles" else model.vfov_net
     about = info["paired"][role]
     save_checkpoint(out, net, bins, pre, about["info"], half=_stored_half(pair))
-    return about["sha256"]
+    return about
 
 
 # Keys of a checkpoint's info that calibrate its sigmas (fitted for that network alone).

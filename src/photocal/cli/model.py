@@ -82,18 +82,11 @@ def _cmd_model_pair(args) -> int:
 
 def _cmd_model_unpair(args) -> int:
     from ..model import unpair_checkpoint
-    from ..registry import sha256_file
 
     src = unpair_checkpoint(args.pair, args.part, args.out)
-    same = (
-        "the file it was paired from"
-        if sha256_file(Path(args.out)) == src
-        else (
-            "the same weights and training info, its sigmas' calibration not kept (the file it "
-            f"was paired from: sha256 {src[:16]}...)"
-        )
-    )
-    print(f"{args.out}: the {args.part} network of {args.pair}: {same}", file=sys.stderr)
+    print(f"{args.out}: the {args.part} network of {args.pair} ({src['file']} when paired, "
+          "its weights and training info; its sigmas' calibration was not kept: "
+          "'photocal model fit-uncertainty' fits them)", file=sys.stderr)  # fmt: skip
     return 0
 
 

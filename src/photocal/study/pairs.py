@@ -231,7 +231,7 @@ def _make_pair(
         np.linspace(0.12 * w, 0.88 * w, 33), np.linspace(0.55 * h, 0.95 * h, 17), scales
     )
     if not any(fits_truth(x, y, s) for x, y, s in grid):
-        raise ValueError(nowhere)
+        raise ValueError(nowhere + ", under the true camera")
     best = (None, [])
     for _ in range(50):
         est = distort(truth, rng, which, sentinel)
@@ -265,7 +265,7 @@ def _make_pair(
             break
     est, spots = best  # fewer objects where the ground leaves no room for all of them
     if not spots:
-        raise ValueError(nowhere)
+        raise ValueError(nowhere + ", under both cameras")
     names, meshes = names[: len(spots)], meshes[: len(spots)]
     objects = []
     img_t, img_d = photo, photo

@@ -98,7 +98,7 @@ class TrainConfig:
 
     @property
     def score_params(self) -> tuple[str, ...]:
-        return tuple(k.strip() for k in self.score.split(",") if k.strip())
+        return tuple(k.strip() for k in self.score.split(","))
 
     def __post_init__(self):
         check_architecture(self.backbone, self.head)
@@ -117,8 +117,12 @@ class TrainConfig:
         bad = [h for h in self.distill_heads.split(",") if h.strip() not in HEADS]
         if bad:
             raise ValueError(f"distill_heads: unknown head {bad[0]!r} (heads: {', '.join(HEADS)})")
-        if not set(self.score_params) <= {"roll", "pitch", "vfov"} or not self.score_params:
-            raise ValueError(f"score: {self.score!r}: sum of one or more of roll, pitch, vfov")
+        for i, k in enumerate(self.score_params):
+            if k not in ("roll", "pitch", "vfov") or k in self.score_params[:i]:
+                raise ValueError(
+                    f"score: {'a repeated' if k in self.score_params[:i] else 'unknown'} "
+                    f"parameter {k!r} (a comma-separated list of roll, pitch, vfov, each once)"
+                )
         if self.field_weight < 0 or (self.field_weight > 0 and self.head != "spatial"):
             raise ValueError(
                 "field_weight must be >= 0, and > 0 needs head=spatial (its cells "
@@ -294,6 +298,9 @@ def _run_folders(cfg: TrainConfig, write: bool = True) -> tuple[Path, Path]:
     if cfg_path.exists():
         saved = json.loads(cfg_path.read_text())
         changed = {k for k in ("backbone", "head", "input_size") if saved.get(k) != getattr(cfg, k)}
+        # the best checkpoint's score is kept in the run: another sum would compare unlike numbers
+        if tuple(saved.get("score", "roll,pitch,vfov").split(",")) != cfg.score_params:
+            changed.add("score")
         # the same folder however it is spelt (kept absolute since; relative: from here)
         if not saved.get("data") or Path(saved["data"]).resolve() != data.resolve():
             changed.add("data")
