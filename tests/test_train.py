@@ -86,6 +86,45 @@ def test_a_bad_override_is_named(override, message):
         resolve_config([override])
 
 
+def test_validation_on_photos_sees_them_as_the_calibrator_does(tiny_dataset, pano_folder, tmp_path):
+    from photocal.calibrator import Calibrator
+    from photocal.data.build import export_labelled_folder
+    from photocal.imageio import read_rgb
+    from photocal.training.train import photo_batches
+
+    photos = tmp_path / "photos"
+    export_labelled_folder(pano_folder, tiny_dataset, photos, split="val", progress=False)
+    kept = json.loads((photos / "labels.json").read_text())
+    (photos / kept.pop()["file"]).unlink()  # 3 photos, against the shards' 4 validation crops
+    (photos / "labels.json").write_text(json.dumps(kept))
+    run = tmp_path / "run"
+    overrides = ["pretrained=false", "input_size=64", "batch_size=4", "val_every=3", "workers=0",
+                 "epochs=1", f"val_photos={photos}"]  # fmt: skip
+    train(resolve_config(overrides, data=str(tiny_dataset), out=str(run)), progress=False)
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [m["n"] for m in lines] == [3, 3]  # the folder's photos, not the shards' crops
+    # The batches are the calibrator's own network inputs, and the labels the folder's.
+    calib = Calibrator.load(run / "best.safetensors", backend="torch", flip_tta=False)
+    (images, labels), *_ = photo_batches(photos, calib.preprocess, 1.6)
+    first = json.loads((photos / "labels.json").read_text())[0]
+    want = calib.preprocess(read_rgb(photos / first["file"]))
+    assert np.array_equal(images[0].numpy(), want)
+    assert math.isclose(math.degrees(labels[0]["vfov"]), first["vfov_deg"])
+    # the best validation's errors are the calibrator's, network alone, on those photos
+    errs = []
+    for x in json.loads((photos / "labels.json").read_text()):
+        got = calib.calibrate_json(read_rgb(photos / x["file"]), refine=False)["vfov_deg"]
+        errs.append(abs(got - x["vfov_deg"]))
+    best = min(lines, key=lambda m: m["score"])
+    assert math.isclose(best["vfov_median_deg"], float(np.median(errs)), abs_tol=0.05)
+    twice = overrides[:-1] + [f"val_photos={photos},{photos}"]  # the folders add up
+    train(resolve_config(twice, data=str(tiny_dataset), out=str(tmp_path / "r1")), progress=False)
+    assert json.loads((tmp_path / "r1" / "metrics.jsonl").read_text().splitlines()[0])["n"] == 6
+    with pytest.raises(ValueError, match="no such folder"):
+        bad = overrides[:-1] + [f"val_photos={tmp_path / 'missing'}"]
+        train(resolve_config(bad, data=str(tiny_dataset), out=str(tmp_path / "r2")), progress=False)
+
+
 def test_the_validation_score_sums_the_medians_named():
     from photocal.training.train import validation_metrics
 

@@ -90,6 +90,10 @@ class TrainConfig:
     # from its distributions to the model's, beside the loss on the labels
     distill_weight: float = 0.0
     distill_heads: str = "psi,rho"
+    # labelled folders of photos (photocal data export; comma-separated) to validate on as the
+    # calibrator sees them (area-downsampled to effective_height), instead of the build's
+    # validation crops, which each keep the resolution they were cut at
+    val_photos: str = ""
     # the parameters whose validation medians, summed, choose best.safetensors ("vfov" for a
     # network read only for its field of view, photocal model pair --vfov)
     score: str = "roll,pitch,vfov"
@@ -218,6 +222,31 @@ def split_errors(model: CalibrationNet, loader, bins) -> tuple[dict[str, np.ndar
             truth = np.array([x[key] for x in labels])
             errs[key].append(np.degrees(np.abs(est[key] - truth)))
     return {k: np.concatenate(v) if v else np.zeros(0) for k, v in errs.items()}, loss_sum
+
+
+def photo_batches(folder: str | Path, pre: Preprocess, rho_limit: float, batch: int = 64):
+    """A labelled photo folder as validation batches ``(images, labels)``, each photo made the
+    network's input as :class:`~photocal.calibrator.Calibrator` makes it (labels in radians,
+    as the build's shards hold them)."""
+    from ..camera import pitch_to_rho
+    from ..eval.labels import load_labels
+    from ..imageio import read_rgb
+
+    labels = load_labels(folder)
+    if not labels:
+        raise ValueError(f"{folder}: no labelled photos to validate on")
+    out = []
+    for i in range(0, len(labels), batch):
+        chunk = labels[i : i + batch]
+        images = np.stack([pre(read_rgb(Path(folder) / x["file"])) for x in chunk])
+        rows = []
+        for x in chunk:
+            roll, pitch, vfov = (math.radians(x[f"{k}_deg"]) for k in ("roll", "pitch", "vfov"))
+            rho = float(pitch_to_rho(pitch, vfov))
+            rows.append({"roll": roll, "pitch": pitch, "vfov": vfov, "rho": rho,
+                         "rho_clipped": float(np.clip(rho, -rho_limit, rho_limit))})  # fmt: skip
+        out.append((torch.from_numpy(images), rows))
+    return out
 
 
 def validation_metrics(
@@ -563,8 +592,13 @@ def _train(cfg: TrainConfig, procs: Processes, progress: bool) -> dict:
         field=field_head is not None,
     )
     train_ds.rank, train_ds.world = procs.rank, procs.world
-    val_ds = ShardStream(data, "val", pre, augment=False, shuffle=False)
-    val_loader = DataLoader(val_ds, batch_size=64, collate_fn=collate, num_workers=0)
+    if cfg.val_photos:
+        rho_limit = json.loads((data / "config.json").read_text())["build"]["rho_limit"]
+        folders = [f.strip() for f in cfg.val_photos.split(",") if f.strip()] if procs.main else []
+        val_loader = [b for f in folders for b in photo_batches(f, pre, rho_limit)]
+    else:
+        val_ds = ShardStream(data, "val", pre, augment=False, shuffle=False)
+        val_loader = DataLoader(val_ds, batch_size=64, collate_fn=collate, num_workers=0)
     summary = json.loads((data / "summary.json").read_text())
     n_train = summary["splits"]["train"]["crops"]
     steps_per_epoch = math.ceil(n_train / cfg.batch_size)
