@@ -24,7 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from photocal import Calibrator
-from photocal.eval.labels import load_labels
+from photocal.data.labels import load_labels
 from photocal.imageio import read_rgb
 
 KEYS = ("roll", "pitch", "vfov")

@@ -35,8 +35,8 @@ import numpy as np
 
 from photocal import Calibrator
 from photocal.calibrator import example_photo_path
+from photocal.data.labels import load_labels
 from photocal.eval.explain import HEAD_OF, focus_map, guided
-from photocal.eval.labels import load_labels
 from photocal.imageio import read_rgb
 from photocal.lines import detect_segments
 

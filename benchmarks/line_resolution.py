@@ -29,7 +29,7 @@ import numpy as np
 from tqdm import tqdm
 
 from photocal import Calibrator
-from photocal.eval.labels import load_labels
+from photocal.data.labels import load_labels
 from photocal.imageio import read_rgb, write_image
 from photocal.metrics import angle_errors
 from photocal.refine import Belief, refine_camera

@@ -23,7 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from photocal import Calibrator
-from photocal.eval.labels import load_labels
+from photocal.data.labels import load_labels
 from photocal.eval.steep import flagged, steep_crops
 from photocal.imageio import read_rgb
 

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from photocal import Calibrator
-from photocal.eval.labels import load_labels
+from photocal.data.labels import load_labels
 from photocal.imageio import read_rgb, write_image
 
 

@@ -26,7 +26,7 @@ import numpy as np
 from tqdm import tqdm
 
 from photocal import Calibrator
-from photocal.eval.labels import load_labels
+from photocal.data.labels import load_labels
 from photocal.imageio import read_rgb
 from photocal.lines import calibrate_from_lines
 from photocal.refine import Belief, refine_camera

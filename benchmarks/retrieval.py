@@ -20,7 +20,7 @@ import numpy as np
 
 from photocal.apps.catalog import Catalog
 from photocal.camera import Camera
-from photocal.eval.labels import load_labels
+from photocal.data.labels import load_labels
 from photocal.imageio import image_size
 
 

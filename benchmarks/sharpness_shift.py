@@ -19,7 +19,7 @@ import numpy as np
 from tqdm import tqdm
 
 from photocal import Calibrator
-from photocal.eval.labels import load_labels
+from photocal.data.labels import load_labels
 from photocal.imageio import read_rgb
 from photocal.preprocess import letterbox_box
 

@@ -34,8 +34,8 @@ def _provenance(model: str | None, argv: list[str]) -> dict:
 
 
 def _cmd_evaluate(args) -> int:
+    from ..data.labels import load_labels
     from ..eval.evaluate import PARAMS, evaluate
-    from ..eval.labels import load_labels
     from ..eval.methods import available_methods, make_method
 
     names = [m.strip() for m in args.methods.split(",") if m.strip()]

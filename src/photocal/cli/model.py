@@ -34,7 +34,7 @@ def _cmd_model_fit_uncertainty(args) -> int:
     import json
 
     from ..calibrator import Calibrator, default_model_path
-    from ..eval.labels import load_labels
+    from ..data.labels import load_labels
     from ..eval.uncertainty import fit_uncertainty
     from ..model import update_checkpoint_info
 

@@ -30,9 +30,9 @@ from pathlib import Path
 import numpy as np
 
 from ..camera import horizon_endpoints, vfov_to_focal
+from ..data.labels import load_labels
 from ..jsonl import read_jsonl
 from ..metrics import angle_errors, number_or_dash, recall_auc, summarise_errors
-from .labels import load_labels
 from .methods import Method
 
 __all__ = ["run_method", "horizon_error", "score", "evaluate", "PARAMS"]

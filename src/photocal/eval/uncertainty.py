@@ -22,9 +22,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from ..data.labels import load_labels
 from ..imageio import read_rgb
 from ..refine import MODELS
-from .labels import load_labels
 from .steep import STEEP_CROPS, steep_crops
 
 __all__ = [

@@ -333,7 +333,7 @@ def make_pairs(
     """Make (or finish making) the study pairs; returns the manifest records."""
     from tqdm import tqdm
 
-    from ..eval.labels import load_labels
+    from ..data.labels import load_labels
 
     cfg = cfg or PairConfig()
     folder, out = Path(folder), Path(out)

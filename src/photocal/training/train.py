@@ -229,7 +229,7 @@ def photo_batches(folder: str | Path, pre: Preprocess, rho_limit: float, batch: 
     network's input as :class:`~photocal.calibrator.Calibrator` makes it (labels in radians,
     as the build's shards hold them)."""
     from ..camera import pitch_to_rho
-    from ..eval.labels import load_labels
+    from ..data.labels import load_labels
     from ..imageio import read_rgb
 
     labels = load_labels(folder)
