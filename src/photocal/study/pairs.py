@@ -215,12 +215,17 @@ def _make_pair(
     scales = (1.0, 0.7, 0.5, 0.35)  # smaller where a big one would not fit
     nowhere = f"{record['file']}: no ground visible where an object fits, tall enough to judge"
 
+    def stands(cam: Camera, x: float, y: float, hull: np.ndarray, yaw: float) -> None:
+        """An object (its hull) standing at pixel ``(x, y)`` under ``cam``: on ground near
+        enough, and fitting the picture (``ValueError`` otherwise)."""
+        p = ground_point(cam, x, y, cfg.camera_height)
+        if np.hypot(p[0], p[2]) > 40:
+            raise ValueError("too far")
+        fits(_projected(cam, x, y, hull, yaw, cfg.camera_height))
+
     def fits_truth(x: float, y: float, scale: float) -> bool:
         try:
-            p = ground_point(cam_t, x, y, cfg.camera_height)
-            if np.hypot(p[0], p[2]) > 40:
-                return False
-            fits(_projected(cam_t, x, y, scale * hulls[0], yaws[0], cfg.camera_height))
+            stands(cam_t, x, y, scale * hulls[0], yaws[0])
         except ValueError:
             return False
         return True
@@ -242,16 +247,12 @@ def _make_pair(
             k, yaw = len(spots), yaws[len(spots)]
             for scale in scales:
                 try:
-                    for cam in (cam_t, cam_d):
-                        p = ground_point(cam, x, y, cfg.camera_height)
-                        if np.hypot(p[0], p[2]) > 40:
-                            raise ValueError("too far")
                     hull = scale * hulls[k]
-                    fits(_projected(cam_t, x, y, hull, yaw, cfg.camera_height))
+                    stands(cam_t, x, y, hull, yaw)
                     matched = hull * _matching_scale(
                         cam_t, cam_d, x, y, hull, yaw, cfg.camera_height
                     )
-                    fits(_projected(cam_d, x, y, matched, yaw, cfg.camera_height))
+                    stands(cam_d, x, y, matched, yaw)
                 except ValueError:
                     continue
                 if all(abs(x - sx) > 0.2 * w for sx, _, _ in spots):
