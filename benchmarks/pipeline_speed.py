@@ -1,7 +1,8 @@
 """The whole default pipeline against the classical lu-vp-detect, photo file to JSON, one thread.
 
     pip install --no-deps lu-vp-detect==1.0.4      # the reference (uses OpenCV's LSD only)
-    python benchmarks/pipeline_speed.py --folder testset/ [--n 200] [--height 384] [--model M]
+    OMP_NUM_THREADS=1 python benchmarks/pipeline_speed.py --folder testset/ [--n 200] \\
+        [--height 384] [--model M] [--onnx float.onnx]
 
 The labelled folder's crops are first written as JPEGs ``--height`` pixels tall (aspect kept) to a
 temporary folder; then, one photo at a time in one process on one thread, the methods taking
@@ -11,7 +12,9 @@ fusion with the lines, the JSON object serialised), the fusion alone (on the dec
 network excluded), and lu-vp-detect's ``find_vps`` with the true focal length given (it decodes
 the file itself; under OpenCV 5 its LSD's segments are given the layout of OpenCV 4, which it
 indexes — without that it raises on every photo, after detecting the segments). Prints median and
-mean milliseconds per photo, the ratio, and on how many photos lu-vp-detect raised.
+mean milliseconds per photo, the ratio, and on how many photos lu-vp-detect raised. ONNX Runtime,
+PyTorch and OpenCV are held to one thread here (ONNX Runtime's default is every core);
+``OMP_NUM_THREADS=1`` holds NumPy's BLAS, which both methods use.
 """
 
 from __future__ import annotations
@@ -76,7 +79,14 @@ def main() -> None:
     ap.add_argument("--folder", required=True, type=Path)
     ap.add_argument("--n", type=int, default=200)
     ap.add_argument("--height", type=int, default=384)
-    ap.add_argument("--model")
+    ap.add_argument("--model", help="the checkpoint of the PyTorch rows (default: the shipped one)")
+    ap.add_argument(
+        "--onnx",
+        action="append",
+        default=[],
+        metavar="M.onnx",
+        help="another ONNX export to time beside the shipped one (repeatable)",
+    )
     args = ap.parse_args()
     import lu_vp_detect.vp_detection
     from lu_vp_detect import VPDetection
@@ -102,11 +112,16 @@ def main() -> None:
         for backend in ("torch", "onnx"):
             for tta in (True, False):
                 model = args.model if backend == "torch" else None  # the shipped ONNX model
-                calib = Calibrator.load(model, flip_tta=tta, backend=backend)
+                calib = Calibrator.load(model, flip_tta=tta, backend=backend, threads=1)
                 methods[f"photocal ({backend}), mirror averaging {'on' if tta else 'off'}"] = (
                     lambda i, c=calib: json.dumps(c.calibrate(items[i][0]).to_json())
                 )
-        calib = Calibrator.load(args.model)
+        for path in args.onnx:  # e.g. a float export beside the shipped int8 one
+            calib = Calibrator.load(path, threads=1)
+            methods[f"photocal ({Path(path).name}), mirror averaging on"] = lambda i, c=calib: (
+                json.dumps(c.calibrate(items[i][0]).to_json())
+            )
+        calib = Calibrator.load(args.model, threads=1)
         from photocal.refine import Belief, refine_camera
 
         prepared = []

@@ -1,10 +1,11 @@
 """Network time per photo, PyTorch against ONNX Runtime, one thread.
 
-    python benchmarks/runtime_speed.py [--repeats 30]
+    python benchmarks/runtime_speed.py [--repeats 30] [--onnx float.onnx]
 
 The shipped network on preprocessed inputs (no decoding, no lines), at batch 1 and 32, with and
 without mirror averaging (a photo and its mirror image in one batch); milliseconds per photo,
-the median of ``--repeats`` runs.
+the median of ``--repeats`` runs; ``--onnx`` adds other exports (e.g. the float export beside the
+shipped int8 one).
 """
 
 from __future__ import annotations
@@ -24,11 +25,13 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--onnx", action="append", default=[], metavar="M.onnx")
     args = ap.parse_args()
     torch.set_num_threads(1)
     nets = {
         "torch": TorchNet(load_checkpoint(default_model_path())[0]),
         "onnxruntime": load_onnx(default_model_path("onnx"), threads=1)[0],
+        **{f"onnxruntime, {m}": load_onnx(m, threads=1)[0] for m in args.onnx},
     }
     rng = np.random.default_rng(0)
     print("| backend | batch | mirror averaging | ms per photo |")
