@@ -16,6 +16,7 @@ up, docs/CONVENTIONS.md) with ``f`` the focal length in the same units.
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass, field
 
 import cv2
@@ -36,6 +37,13 @@ __all__ = [
 ]
 
 MAX_SIDE = 1024  # LSD runs on at most this long side; angles do not change with the scale
+_LSD = threading.local()  # one detector a thread: its first detection allocates what it keeps
+
+
+def _detector():
+    if not hasattr(_LSD, "detector"):
+        _LSD.detector = cv2.createLineSegmentDetector(cv2.LSD_REFINE_STD)
+    return _LSD.detector
 
 
 def detect_segments(
@@ -51,7 +59,7 @@ def detect_segments(
     scale = min(1.0, max_side / max(h, w))
     if scale < 1.0:
         gray = cv2.resize(gray, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA)
-    found = cv2.createLineSegmentDetector(cv2.LSD_REFINE_STD).detect(gray)[0]
+    found = _detector().detect(gray)[0]
     if found is None:
         return np.zeros((0, 4)), scale
     seg = found.reshape(-1, 4).astype(float) / scale
