@@ -167,11 +167,16 @@ def test_bad_inputs(calib, tmp_path):
 def test_mirror_averaging_makes_a_mirrored_photo_the_mirrored_camera(calib, crops):
     img, _ = crops[2]
     mirrored = np.ascontiguousarray(img[:, ::-1])
-    a, b = calib.calibrate(img, refine=False), calib.calibrate(mirrored, refine=False)
+    exact = Calibrator.load(backend="torch", refine=False)  # the float networks
+    a, b = exact.calibrate(img), exact.calibrate(mirrored)
     # Equal up to resampling: a mirrored image resizes onto a slightly shifted pixel grid.
     assert b.roll == pytest.approx(-a.roll, abs=1e-3)
     assert b.vfov == pytest.approx(a.vfov, abs=1e-3) and b.pitch == pytest.approx(a.pitch, abs=1e-3)
-    plain = Calibrator.load(flip_tta=False, refine=False)
+    # the int8 default rounds that shift into its activations: within a few tenths of a degree
+    a, b = calib.calibrate(img, refine=False), calib.calibrate(mirrored, refine=False)
+    assert abs(b.roll + a.roll) < 5e-3 and abs(b.vfov - a.vfov) < 5e-3
+    assert abs(b.pitch - a.pitch) < 5e-3
+    plain = Calibrator.load(backend="torch", flip_tta=False, refine=False)
     c, d = plain.calibrate(img), plain.calibrate(mirrored)
     # Without it the network alone is not symmetric (in roll, pitch or vFoV: which one shows it
     # on a given crop depends on the weights).

@@ -7,28 +7,39 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import onnx
 import pytest
 
 from photocal import Calibrator
 from photocal.calibrator import default_model_path, example_photo_path
 from photocal.cli import main
-from photocal.runtime import load_onnx, read_checkpoint_info
+from photocal.imageio import read_rgb
+from photocal.runtime import load_onnx, quantize_onnx, read_checkpoint_info
 
 FIXTURES = Path(__file__).parent / "fixtures"
 PHOTOS = [example_photo_path(), *sorted(FIXTURES.glob("*.jpg"))]
 
 
-def test_the_shipped_onnx_model_agrees_with_the_checkpoint():
+# How far the int8 model may answer from the float checkpoint, degrees (roll, pitch, vFoV):
+# about the 95th percentile of the differences over 800 validation crops
+INT8_AGREEMENT_DEG = {"roll": 0.5, "pitch": 0.5, "vfov": 1.0}
+
+
+def test_the_shipped_onnx_model_is_the_checkpoint_in_int8():
     torch_calib = Calibrator.load(backend="torch", refine=False)
     onnx_calib = Calibrator.load(backend="onnx", refine=False)
     for photo in PHOTOS:
         a, b = torch_calib.calibrate(photo), onnx_calib.calibrate(photo)
-        for k in ("roll", "pitch", "vfov"):
-            assert math.degrees(abs(getattr(a, k) - getattr(b, k))) < 0.05, (photo, k)
+        for k, tol in INT8_AGREEMENT_DEG.items():
+            assert math.degrees(abs(getattr(a, k) - getattr(b, k))) < tol, (photo, k)
         assert a.to_json().keys() == b.to_json().keys()
-    _, bins, pre, info = load_onnx(default_model_path("onnx"))
+    net, bins, pre, info = load_onnx(default_model_path("onnx"))
     assert pre == torch_calib.preprocess and info == torch_calib.info
     assert all(np.array_equal(bins[k].edges, torch_calib.bins[k].edges) for k in bins)
+    meta = net.session.get_modelmeta().custom_metadata_map
+    assert json.loads(meta["photocal_quantization"])["calibration_photos"] == 256
+    ops = {n.op_type for n in onnx.load(default_model_path("onnx")).graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear", "Conv", "Gemm"} <= ops
 
 
 def test_the_onnx_backend_calibrates_without_importing_torch():
@@ -50,17 +61,44 @@ def test_export_onnx_writes_a_complete_model(tmp_path, capsys):
     assert "opset" in capsys.readouterr().err and out.stat().st_size < 25e6
     assert [p.name for p in tmp_path.iterdir()] == ["m.onnx"]  # one self-contained file
     calib = Calibrator.load(out)  # an .onnx path runs on ONNX Runtime
-    shipped = Calibrator.load(backend="onnx")
+    checkpoint = Calibrator.load(backend="torch")  # the float export computes what it does
     probs = [
-        c.predict_distributions([np.full((60, 80, 3), 90, np.uint8)]) for c in (calib, shipped)
+        c.predict_distributions([np.full((60, 80, 3), 90, np.uint8)]) for c in (calib, checkpoint)
     ]
-    assert all(np.allclose(probs[0][k], probs[1][k], atol=1e-6) for k in probs[0])
+    assert all(np.allclose(probs[0][k], probs[1][k], atol=1e-5) for k in probs[0])
     assert main(["calibrate", "--example", "--json", "--model", str(out)]) == 0
     assert json.loads(capsys.readouterr().out.splitlines()[0])["vfov_deg"] > 0
     assert main(["model", "info", str(out)]) == 0  # an export's metadata reads like its source
     printed = capsys.readouterr()
     assert json.loads(printed.out) == read_checkpoint_info(default_model_path())
     assert "roll and horizon from" in printed.err and "field of view from" in printed.err
+
+    # int8 from the float export, calibrated on a few photos: smaller, and close to the float
+    small = quantize_onnx(out, [read_rgb(p) for p in PHOTOS], tmp_path / "q.onnx")
+    assert small.stat().st_size < 0.7 * out.stat().st_size
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.onnx", "q.onnx"]  # nothing left
+    quantized, float_ = (Calibrator.load(m, refine=False) for m in (small, out))
+    for photo in PHOTOS:
+        a, b = float_.calibrate(photo), quantized.calibrate(photo)
+        for k, tol in INT8_AGREEMENT_DEG.items():
+            assert math.degrees(abs(getattr(a, k) - getattr(b, k))) < tol, (photo, k)
+    assert read_checkpoint_info(small) == read_checkpoint_info(out)
+    meta = load_onnx(small)[0].session.get_modelmeta().custom_metadata_map
+    assert json.loads(meta["photocal_quantization"])["calibration_photos"] == len(PHOTOS)
+    assert main(["model", "info", str(small)]) == 0
+    assert f"calibrated on {len(PHOTOS)} photos" in capsys.readouterr().err
+
+
+def test_an_int8_export_needs_photos_to_calibrate_on(tmp_path, capsys):
+    out = str(tmp_path / "q.onnx")
+    assert main(["model", "export-onnx", out, "--int8", str(tmp_path / "nowhere")]) == 1
+    assert "no such folder" in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    assert main(["model", "export-onnx", out, "--int8", str(tmp_path / "empty")]) == 1
+    assert "no photos and no dataset build" in capsys.readouterr().err
+    assert main(["model", "export-onnx", out, "--int8", str(tmp_path), "--int8-photos", "0"]) == 2
+    assert "--int8-photos 0: must be at least 1" in capsys.readouterr().err
+    assert not (tmp_path / "q.onnx").exists()
 
 
 def test_backend_choices_are_checked(tmp_path):

@@ -6,7 +6,8 @@ an ONNX file made by :func:`export_onnx` (``photocal model export-onnx``), which
 checkpoint's bins, preprocessing and metadata (sigma calibration included) in its metadata, so an
 ONNX file alone is a complete model. Its weights are float32 with batch norm folded into the
 convolutions by the exporter (half precision would round the folded weights: up to 0.09 deg of
-pitch), so it computes what the checkpoint does to about 1e-5 deg.
+pitch), so it computes what the checkpoint does to about 1e-5 deg. :func:`quantize_onnx` makes
+an int8 model of an export (the shipped ``default.onnx`` is one), about twice as fast on a CPU.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import contextlib
 import json
 import logging
 import warnings
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -28,12 +30,16 @@ __all__ = [
     "OnnxNet",
     "load_onnx",
     "export_onnx",
+    "quantize_onnx",
     "read_checkpoint_info",
     "OPSET",
 ]
 
 HEADS = ("psi", "rho", "vfov")
 OPSET = 18
+# Each network's first convolutions (by depth from the input) and its heads stay float in an
+# int8 export: quantizing them moves the answers most (docs/EXPERIMENTS.md, "Int8 ONNX")
+INT8_FLOAT_CONVS = 3
 
 
 class TorchNet:
@@ -206,5 +212,91 @@ def export_onnx(checkpoint: str | Path, out: str | Path) -> Path:
     for k, v in meta.items():
         proto.metadata_props.add(key=k, value=v)
     onnx.checker.check_model(proto)
+    onnx.save(proto, str(out))
+    return out
+
+
+def _float_nodes(graph, float_convs: int) -> list[str]:
+    """Names of the nodes an int8 export keeps float: the heads (``Gemm``) and each
+    convolution within the first ``float_convs`` of any path from the input."""
+    depth, keep = {}, []
+    for node in graph.node:  # ONNX graphs are stored in topological order
+        d = max((depth.get(i, 0) for i in node.input), default=0) + (node.op_type == "Conv")
+        for o in node.output:
+            depth[o] = d
+        if node.op_type == "Gemm" or (node.op_type == "Conv" and d <= float_convs):
+            keep.append(node.name)
+    return keep
+
+
+def quantize_onnx(
+    model: str | Path,
+    photos: Iterable[np.ndarray],
+    out: str | Path,
+    float_convs: int = INT8_FLOAT_CONVS,
+) -> Path:
+    """Static int8 quantization of an exported model (QDQ: weights int8 per output channel,
+    activations uint8 with ranges calibrated on ``photos`` — uint8 RGB, each also mirrored, as
+    the calibrator preprocesses them); the heads and each network's first ``float_convs``
+    convolutions stay float. One self-contained ``.onnx`` with the model's metadata and a
+    ``photocal_quantization`` record; it runs where the float export does."""
+    from .extras import require
+
+    require("export", "quantizing an ONNX model")
+    import onnx
+    from onnxruntime.quantization import (
+        CalibrationDataReader,
+        CalibrationMethod,
+        QuantFormat,
+        QuantType,
+        quantize_static,
+    )
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    _, _, pre, _ = load_onnx(model, threads=1)
+    batches = []
+    for image in photos:
+        x = pre(image)
+        batches.append(np.stack([x, x[..., ::-1]]).astype(np.float32))
+    if not batches:
+        raise ValueError("no photos to calibrate the int8 quantization on")
+
+    class Reader(CalibrationDataReader):
+        def __init__(self):
+            self.left = iter(batches)
+
+        def get_next(self):
+            batch = next(self.left, None)
+            return None if batch is None else {"image": batch}
+
+    source = onnx.load(str(model))
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".pre.onnx")
+    try:
+        # shapes inferred and the graph optimised first (the half-precision weights' casts
+        # folded), as ONNX Runtime's quantizer expects
+        with warnings.catch_warnings(), _quiet_loggers("root"):
+            warnings.simplefilter("ignore")
+            quant_pre_process(str(model), str(tmp))
+            keep = _float_nodes(onnx.load(str(tmp), load_external_data=False).graph, float_convs)
+            quantize_static(str(tmp), str(out), Reader(), quant_format=QuantFormat.QDQ,
+                            per_channel=True, weight_type=QuantType.QInt8,
+                            activation_type=QuantType.QUInt8,
+                            calibrate_method=CalibrationMethod.MinMax,
+                            nodes_to_exclude=keep)  # fmt: skip
+    finally:
+        for f in tmp.parent.glob(tmp.stem + "*"):
+            f.unlink()
+    proto = onnx.load(str(out))
+    meta = {p.key: p.value for p in source.metadata_props}
+    meta["photocal_quantization"] = json.dumps(
+        {"scheme": "int8 QDQ, weights per channel, activations uint8 (min-max)",
+         "float": f"heads and each network's first {float_convs} convolutions",
+         "calibration_photos": len(batches)}
+    )  # fmt: skip
+    del proto.metadata_props[:]
+    for k, v in meta.items():
+        proto.metadata_props.add(key=k, value=v)
     onnx.save(proto, str(out))
     return out

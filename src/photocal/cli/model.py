@@ -22,6 +22,15 @@ def _cmd_model_info(args) -> int:
         raise ValueError(f"{path}: no such checkpoint")
     info = read_checkpoint_info(path)
     print(json.dumps(info, indent=1))
+    if path.suffix == ".onnx":
+        from ..runtime import load_onnx
+
+        meta = load_onnx(path, threads=1)[0].session.get_modelmeta().custom_metadata_map
+        if "photocal_quantization" in meta:
+            q = json.loads(meta["photocal_quantization"])
+            print(f"{path.name}: quantized, {q['scheme']}; float: {q['float']}; "
+                  f"calibrated on {q['calibration_photos']} photos and their mirrors",
+                  file=sys.stderr)  # fmt: skip
     if "paired" in info:
         a, v = (info["paired"][r] for r in ("angles", "vfov"))
         print(f"{path.name}: a pair of networks: roll and horizon from {a['file']} (sha256 "
@@ -65,10 +74,51 @@ def _cmd_model_export_onnx(args) -> int:
     src = Path(args.model) if args.model else default_model_path()
     if not src.exists():
         raise ValueError(f"{src}: no such checkpoint")
-    out = export_onnx(src, args.out)
-    print(f"{out}: {src.name} as ONNX (opset {OPSET}), {out.stat().st_size / 1e6:.1f} MB",
-          file=sys.stderr)  # fmt: skip
+    if args.int8 is None:
+        out = export_onnx(src, args.out)
+        print(f"{out}: {src.name} as ONNX (opset {OPSET}), {out.stat().st_size / 1e6:.1f} MB",
+              file=sys.stderr)  # fmt: skip
+        return 0
+    import tempfile
+
+    from ..runtime import quantize_onnx
+
+    photos = _calibration_photos(Path(args.int8), args.int8_photos)  # a bad folder fails first
+    with tempfile.TemporaryDirectory() as tmp:
+        full = export_onnx(src, Path(tmp) / "float.onnx")
+        out = quantize_onnx(full, photos, args.out)
+    print(f"{out}: {src.name} as int8 ONNX (opset {OPSET}), calibrated on {len(photos)} photos "
+          f"of {args.int8}, {out.stat().st_size / 1e6:.1f} MB", file=sys.stderr)  # fmt: skip
     return 0
+
+
+def _calibration_photos(folder: Path, n: int) -> list:
+    """Up to ``n`` photos for an int8 calibration, drawn at random (seed 0): from a dataset
+    build's training crops, or a folder of photos."""
+    import numpy as np
+
+    from ..data.build import decode_png, iter_shard, list_shards
+    from ..imageio import find_images, read_rgb
+
+    if n < 1:
+        raise UsageError(f"--int8-photos {n}: must be at least 1")
+    if not folder.is_dir():
+        raise ValueError(f"--int8 {folder}: no such folder")
+    rng = np.random.default_rng(0)
+    shards = list_shards(folder, "train")
+    if shards:  # a build: a few crops from each of some shards
+        per_shard = 32
+        picked = rng.permutation(len(shards))[: -(-n // per_shard)]
+        photos = []
+        for i in sorted(picked):
+            crops = [png for png, _ in iter_shard(shards[i], decode=False)]
+            take = rng.permutation(len(crops))[: min(per_shard, n - len(photos))]
+            photos += [decode_png(crops[j]) for j in sorted(take)]
+        return photos
+    files = find_images(folder)
+    if not files:
+        raise ValueError(f"--int8 {folder}: no photos and no dataset build in it")
+    return [read_rgb(files[j]) for j in sorted(rng.permutation(len(files))[:n])]
 
 
 def _cmd_model_pair(args) -> int:
@@ -135,6 +185,19 @@ def register(sub) -> None:
     )
     mx.add_argument("out", metavar="OUT.onnx")
     mx.add_argument("--model", help="a .safetensors checkpoint (default: the shipped one)")
+    mx.add_argument(
+        "--int8",
+        metavar="FOLDER",
+        help="quantize to int8 (about twice as fast on a CPU), calibrated on photos "
+        "of FOLDER: a dataset build (its training crops) or a folder of photos",
+    )
+    mx.add_argument(
+        "--int8-photos",
+        type=int,
+        default=256,
+        metavar="N",
+        help="how many photos of --int8 to calibrate on (default 256)",
+    )
     mx.set_defaults(func=_cmd_model_export_onnx)
     needs(mx, "torch", "export")
     mp = msub.add_parser(
