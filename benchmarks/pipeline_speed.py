@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -96,6 +97,8 @@ def main() -> None:
 
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
+    if os.environ.get("OMP_NUM_THREADS") != "1":
+        print("note: OMP_NUM_THREADS is not 1: NumPy's BLAS may use more than one thread")
     labels = load_labels(args.folder)[: args.n]
     with tempfile.TemporaryDirectory() as tmp:
         items = []

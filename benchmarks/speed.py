@@ -21,13 +21,14 @@ from pathlib import Path
 EXAMPLE = Path(__file__).resolve().parents[1] / "src" / "photocal" / "assets" / "example.jpg"
 
 
-def peak_memory_mib() -> tuple[float, float]:
+def peak_memory_mib(model: str | None, backend: str | None) -> tuple[float, float]:
     """(peak RSS in MiB, seconds) of a fresh process that loads the model, calibrates one photo.
 
     Run before this script imports torch: Linux carries a parent's peak RSS over into a child.
     """
     code = (
-        "import resource, photocal; c = photocal.Calibrator.load(); "
+        "import resource, photocal; "
+        f"c = photocal.Calibrator.load({model!r}, backend={backend!r}); "
         f"c.calibrate({str(EXAMPLE)!r}); "
         "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
     )
@@ -42,7 +43,7 @@ def main() -> None:
     ap.add_argument("--backend", choices=("torch", "onnx"), help="default: the library's")
     ap.add_argument("--panorama", default="tests/fixtures/courtyard.exr")
     args = ap.parse_args()
-    peak, cold = peak_memory_mib()
+    peak, cold = peak_memory_mib(args.model, args.backend)
 
     import numpy as np
     import torch

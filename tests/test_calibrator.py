@@ -172,15 +172,16 @@ def test_mirror_averaging_makes_a_mirrored_photo_the_mirrored_camera(calib, crop
     # Equal up to resampling: a mirrored image resizes onto a slightly shifted pixel grid.
     assert b.roll == pytest.approx(-a.roll, abs=1e-3)
     assert b.vfov == pytest.approx(a.vfov, abs=1e-3) and b.pitch == pytest.approx(a.pitch, abs=1e-3)
-    # the int8 default rounds that shift into its activations: within a few tenths of a degree
-    a, b = calib.calibrate(img, refine=False), calib.calibrate(mirrored, refine=False)
-    assert abs(b.roll + a.roll) < 5e-3 and abs(b.vfov - a.vfov) < 5e-3
-    assert abs(b.pitch - a.pitch) < 5e-3
-    plain = Calibrator.load(backend="torch", flip_tta=False, refine=False)
-    c, d = plain.calibrate(img), plain.calibrate(mirrored)
-    # Without it the network alone is not symmetric (in roll, pitch or vFoV: which one shows it
-    # on a given crop depends on the weights).
-    assert max(abs(d.roll + c.roll), abs(d.pitch - c.pitch), abs(d.vfov - c.vfov)) > 2e-3
+    # At the network's own resolution the grid is the same both ways, and the mirror exact on
+    # the int8 default too; without mirror averaging the network alone is not symmetric (in
+    # roll, pitch or vFoV: which one shows it on a given crop depends on the weights).
+    small = cv2.resize(img, (64, 48), interpolation=cv2.INTER_AREA)
+    flipped = np.ascontiguousarray(small[:, ::-1])
+    asymmetry = []
+    for c in (calib, Calibrator.load(flip_tta=False, refine=False)):
+        a, b = c.calibrate(small, refine=False), c.calibrate(flipped, refine=False)
+        asymmetry.append(max(abs(b.roll + a.roll), abs(b.pitch - a.pitch), abs(b.vfov - a.vfov)))
+    assert asymmetry[0] < 1e-9 and asymmetry[1] > 2e-3, asymmetry
 
 
 def test_steep_cameras_get_a_low_confidence_warning(calib):

@@ -38,8 +38,15 @@ def test_the_shipped_onnx_model_is_the_checkpoint_in_int8():
     assert all(np.array_equal(bins[k].edges, torch_calib.bins[k].edges) for k in bins)
     meta = net.session.get_modelmeta().custom_metadata_map
     assert json.loads(meta["photocal_quantization"])["calibration_photos"] == 256
-    ops = {n.op_type for n in onnx.load(default_model_path("onnx")).graph.node}
-    assert {"QuantizeLinear", "DequantizeLinear", "Conv", "Gemm"} <= ops
+    # float weights (an initializer, not a DequantizeLinear's output): the three heads and each
+    # network's first three convolutions, nothing else
+    graph = onnx.load(default_model_path("onnx")).graph
+    weights = {t.name for t in graph.initializer}
+    float_ops = [
+        n.op_type for n in graph.node if n.op_type in ("Conv", "Gemm") and n.input[1] in weights
+    ]
+    assert sorted(float_ops) == ["Conv"] * 6 + ["Gemm"] * 3
+    assert sum(n.op_type == "Conv" for n in graph.node) == 130  # the rest quantized
 
 
 def test_the_onnx_backend_calibrates_without_importing_torch():
@@ -98,7 +105,16 @@ def test_an_int8_export_needs_photos_to_calibrate_on(tmp_path, capsys):
     assert "no photos and no dataset build" in capsys.readouterr().err
     assert main(["model", "export-onnx", out, "--int8", str(tmp_path), "--int8-photos", "0"]) == 2
     assert "--int8-photos 0: must be at least 1" in capsys.readouterr().err
+    assert main(["model", "export-onnx", out, "--int8-photos", "8"]) == 2
+    assert "only with --int8" in capsys.readouterr().err
+    assert main(["model", "export-onnx", str(tmp_path), "--int8", str(tmp_path)]) == 2
+    assert "is a folder" in capsys.readouterr().err
+    (tmp_path / "val-00000.tar").write_bytes(b"")
+    assert main(["model", "export-onnx", out, "--int8", str(tmp_path)]) == 1
+    assert "a dataset build without training shards" in capsys.readouterr().err
     assert not (tmp_path / "q.onnx").exists()
+    with pytest.raises(ValueError, match="would overwrite the model"):
+        quantize_onnx(default_model_path("onnx"), [], default_model_path("onnx"))
 
 
 def test_backend_choices_are_checked(tmp_path):

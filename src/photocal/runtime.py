@@ -4,10 +4,12 @@ A network here is a callable from a float32 batch ``(B, 3, S, S)`` (the preproce
 ``{head: (B, n) logits}`` as NumPy arrays. ``TorchNet`` wraps a ``CalibrationNet``; ``OnnxNet``
 an ONNX file made by :func:`export_onnx` (``photocal model export-onnx``), which carries the
 checkpoint's bins, preprocessing and metadata (sigma calibration included) in its metadata, so an
-ONNX file alone is a complete model. Its weights are float32 with batch norm folded into the
-convolutions by the exporter (half precision would round the folded weights: up to 0.09 deg of
-pitch), so it computes what the checkpoint does to about 1e-5 deg. :func:`quantize_onnx` makes
-an int8 model of an export (the shipped ``default.onnx`` is one), about twice as fast on a CPU.
+ONNX file alone is a complete model. Its weights are the checkpoint's, stored in half precision
+as they are and with batch norm unfolded (ONNX Runtime folds it when it loads the file; storing
+folded weights in half precision would round them: up to 0.09 deg of pitch), so it computes
+what the checkpoint does to about 1e-5 deg. :func:`quantize_onnx` makes an int8 model of an
+export (the shipped ``default.onnx`` is one): on a CPU, about half the float export's time with
+mirror averaging.
 """
 
 from __future__ import annotations
@@ -15,6 +17,8 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import os
+import tempfile
 import warnings
 from collections.abc import Iterable
 from pathlib import Path
@@ -38,7 +42,8 @@ __all__ = [
 HEADS = ("psi", "rho", "vfov")
 OPSET = 18
 # Each network's first convolutions (by depth from the input) and its heads stay float in an
-# int8 export: quantizing them moves the answers most (docs/EXPERIMENTS.md, "Int8 ONNX")
+# int8 export: quantizing them moves the answers most (docs/EXPERIMENTS.md, "Static int8
+# quantization of the ONNX export")
 INT8_FLOAT_CONVS = 3
 
 
@@ -243,6 +248,9 @@ def quantize_onnx(
     from .extras import require
 
     require("export", "quantizing an ONNX model")
+    out = Path(out)
+    if out.resolve() == Path(model).resolve():
+        raise ValueError(f"{out}: the output would overwrite the model it quantizes")
     import onnx
     from onnxruntime.quantization import (
         CalibrationDataReader,
@@ -270,25 +278,20 @@ def quantize_onnx(
             return None if batch is None else {"image": batch}
 
     source = onnx.load(str(model))
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".pre.onnx")
-    try:
+    with tempfile.TemporaryDirectory() as tmp:
+        pre, quantized = Path(tmp) / "pre.onnx", Path(tmp) / "int8.onnx"
         # shapes inferred and the graph optimised first (the half-precision weights' casts
         # folded), as ONNX Runtime's quantizer expects
         with warnings.catch_warnings(), _quiet_loggers("root"):
             warnings.simplefilter("ignore")
-            quant_pre_process(str(model), str(tmp))
-            keep = _float_nodes(onnx.load(str(tmp), load_external_data=False).graph, float_convs)
-            quantize_static(str(tmp), str(out), Reader(), quant_format=QuantFormat.QDQ,
+            quant_pre_process(str(model), str(pre))
+            keep = _float_nodes(onnx.load(str(pre), load_external_data=False).graph, float_convs)
+            quantize_static(str(pre), str(quantized), Reader(), quant_format=QuantFormat.QDQ,
                             per_channel=True, weight_type=QuantType.QInt8,
                             activation_type=QuantType.QUInt8,
                             calibrate_method=CalibrationMethod.MinMax,
                             nodes_to_exclude=keep)  # fmt: skip
-    finally:
-        for f in tmp.parent.glob(tmp.stem + "*"):
-            f.unlink()
-    proto = onnx.load(str(out))
+        proto = onnx.load(str(quantized))
     meta = {p.key: p.value for p in source.metadata_props}
     meta["photocal_quantization"] = json.dumps(
         {"scheme": "int8 QDQ, weights per channel, activations uint8 (min-max)",
@@ -298,5 +301,8 @@ def quantize_onnx(
     del proto.metadata_props[:]
     for k, v in meta.items():
         proto.metadata_props.add(key=k, value=v)
-    onnx.save(proto, str(out))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    partial = out.with_name(f".{out.name}.partial")  # whole, or not there at all
+    onnx.save(proto, str(partial))
+    os.replace(partial, out)
     return out

@@ -12,6 +12,7 @@ from photocal.data.build import (
     export_labelled_folder,
     iter_shard,
     list_shards,
+    sample_crops,
 )
 from photocal.data.sources import read_manifest
 
@@ -214,3 +215,36 @@ def test_build_cameras_option_cuts_wide_crops_that_the_source_resolves(
             ]
         )
     assert exc.value.code == 2
+
+
+def _fake_shard(path, first, n):
+    """A shard of ``n`` 8x8 crops numbered from ``first``, each a flat grey of its number."""
+    import io
+    import tarfile
+
+    import cv2
+
+    with tarfile.open(path, "w") as tar:
+        for i in range(first, first + n):
+            for ext, data in (
+                ("png", cv2.imencode(".png", np.full((8, 8, 3), i, np.uint8))[1].tobytes()),
+                ("json", json.dumps({"roll": 0.0}).encode()),
+            ):
+                info = tarfile.TarInfo(f"{i:07d}.{ext}")
+                info.size = len(data)
+                tar.addfile(info, io.BytesIO(data))
+
+
+def test_sample_crops_draws_across_shards_until_it_has_enough(tmp_path):
+    _fake_shard(tmp_path / "train-00000.tar", 0, 10)
+    _fake_shard(tmp_path / "train-00001.tar", 10, 10)
+    picked = sample_crops(tmp_path, 15)
+    values = [int(c[0, 0, 0]) for c in picked]
+    assert len(values) == len(set(values)) == 15  # ten of one shard, five of the other
+    assert sorted(values) == sorted(int(c[0, 0, 0]) for c in sample_crops(tmp_path, 15))
+    assert len(sample_crops(tmp_path, 256)) == 20  # all there is
+    with pytest.raises(ValueError, match="no 'val' shards"):
+        sample_crops(tmp_path, 4, split="val")
+    (tmp_path / "train-00002.tar").write_bytes(b"not a tar file")
+    with pytest.raises(ValueError, match="train-00002.tar: not a readable shard"):
+        sample_crops(tmp_path, 30)

@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 from ..extras import needs, require
-from .common import Parser, UsageError
+from .common import Parser, UsageError, output_file
 
 __all__ = ["register"]
 
@@ -71,6 +71,9 @@ def _cmd_model_export_onnx(args) -> int:
     from ..calibrator import default_model_path
     from ..runtime import OPSET, export_onnx
 
+    if args.int8 is None and args.int8_photos is not None:
+        raise UsageError("--int8-photos: only with --int8 FOLDER")
+    output_file("OUT", args.out)
     src = Path(args.model) if args.model else default_model_path()
     if not src.exists():
         raise ValueError(f"{src}: no such checkpoint")
@@ -83,9 +86,19 @@ def _cmd_model_export_onnx(args) -> int:
 
     from ..runtime import quantize_onnx
 
-    photos = _calibration_photos(Path(args.int8), args.int8_photos)  # a bad folder fails first
+    n = 256 if args.int8_photos is None else args.int8_photos
+    if n < 1:
+        raise UsageError(f"--int8-photos {n}: must be at least 1")
+    print(f"reading up to {n} photos of {args.int8} ...", file=sys.stderr)
+    photos = _calibration_photos(Path(args.int8), n)  # a bad folder fails before the export
+    if len(photos) < n:
+        print(f"photocal: warning: --int8 {args.int8}: {len(photos)} photos, not {n}",
+              file=sys.stderr)  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:
+        print(f"exporting {src.name} ...", file=sys.stderr)
         full = export_onnx(src, Path(tmp) / "float.onnx")
+        print(f"quantizing, calibrated on {len(photos)} photos and their mirrors (about a "
+              "minute for 256) ...", file=sys.stderr)  # fmt: skip
         out = quantize_onnx(full, photos, args.out)
     print(f"{out}: {src.name} as int8 ONNX (opset {OPSET}), calibrated on {len(photos)} photos "
           f"of {args.int8}, {out.stat().st_size / 1e6:.1f} MB", file=sys.stderr)  # fmt: skip
@@ -93,32 +106,42 @@ def _cmd_model_export_onnx(args) -> int:
 
 
 def _calibration_photos(folder: Path, n: int) -> list:
-    """Up to ``n`` photos for an int8 calibration, drawn at random (seed 0): from a dataset
-    build's training crops, or a folder of photos."""
+    """Up to ``n`` photos for an int8 calibration, drawn at random (seed 0): a dataset build's
+    training crops, or photos of a folder, each decoded at most 480 px tall (the network sees
+    48); an unreadable photo is reported and another drawn."""
+    import cv2
     import numpy as np
 
-    from ..data.build import decode_png, iter_shard, list_shards
-    from ..imageio import find_images, read_rgb
+    from ..data.build import list_shards, sample_crops
+    from ..imageio import find_images, open_photo
 
-    if n < 1:
-        raise UsageError(f"--int8-photos {n}: must be at least 1")
     if not folder.is_dir():
         raise ValueError(f"--int8 {folder}: no such folder")
-    rng = np.random.default_rng(0)
-    shards = list_shards(folder, "train")
-    if shards:  # a build: a few crops from each of some shards
-        per_shard = 32
-        picked = rng.permutation(len(shards))[: -(-n // per_shard)]
-        photos = []
-        for i in sorted(picked):
-            crops = [png for png, _ in iter_shard(shards[i], decode=False)]
-            take = rng.permutation(len(crops))[: min(per_shard, n - len(photos))]
-            photos += [decode_png(crops[j]) for j in sorted(take)]
-        return photos
+    if list_shards(folder, "train"):
+        return sample_crops(folder, n)
+    if any(list_shards(folder, split) for split in ("val", "test")):
+        raise ValueError(f"--int8 {folder}: a dataset build without training shards")
     files = find_images(folder)
     if not files:
         raise ValueError(f"--int8 {folder}: no photos and no dataset build in it")
-    return [read_rgb(files[j]) for j in sorted(rng.permutation(len(files))[:n])]
+    photos = []
+    for j in np.random.default_rng(0).permutation(len(files)):
+        if len(photos) >= n:
+            break
+        try:
+            image = np.asarray(open_photo(files[j], draft_height=480, with_exif=True)[0])
+        except ValueError as exc:
+            print(f"photocal: warning: skipped {exc}", file=sys.stderr)
+            continue
+        h, w = image.shape[:2]
+        if h > 480:
+            image = cv2.resize(
+                image, (max(1, round(w * 480 / h)), 480), interpolation=cv2.INTER_AREA
+            )
+        photos.append(image)
+    if not photos:
+        raise ValueError(f"--int8 {folder}: none of its photos could be read")
+    return photos
 
 
 def _cmd_model_pair(args) -> int:
@@ -188,13 +211,13 @@ def register(sub) -> None:
     mx.add_argument(
         "--int8",
         metavar="FOLDER",
-        help="quantize to int8 (about twice as fast on a CPU), calibrated on photos "
+        help="quantize to int8 (the networks at about half their time with mirror "
+        "averaging, on a CPU), calibrated on photos "
         "of FOLDER: a dataset build (its training crops) or a folder of photos",
     )
     mx.add_argument(
         "--int8-photos",
         type=int,
-        default=256,
         metavar="N",
         help="how many photos of --int8 to calibrate on (default 256)",
     )

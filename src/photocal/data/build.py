@@ -47,6 +47,7 @@ __all__ = [
     "iter_shard",
     "decode_png",
     "list_shards",
+    "sample_crops",
 ]
 
 SPLITS = ("train", "val", "test")
@@ -385,6 +386,29 @@ def iter_shard(path: str | Path, decode: bool = True):
                 item = pending.pop(key)
                 image = decode_png(item["png"]) if decode else item["png"]
                 yield image, json.loads(item["json"])
+
+
+def sample_crops(folder: str | Path, n: int, split: str = "train", seed: int = 0) -> list:
+    """Up to ``n`` crops (uint8 RGB) of a build's ``split``, drawn at random (``seed``): as many
+    from each of a few shards as make ``n`` (about 32 a shard), more shards read where those
+    hold too few. Raises ``ValueError`` naming a folder without such shards or a broken one."""
+    shards = list_shards(folder, split)
+    if not shards:
+        raise ValueError(f"{folder}: no '{split}' shards in it")
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(len(shards))
+    quota = -(-n // min(len(shards), -(-n // 32)))
+    crops = []
+    for i in order:
+        if len(crops) >= n:
+            break
+        try:
+            pngs = [png for png, _ in iter_shard(shards[i], decode=False)]
+        except (tarfile.TarError, OSError, KeyError, ValueError) as exc:
+            raise ValueError(f"{shards[i]}: not a readable shard ({exc})") from None
+        take = rng.permutation(len(pngs))[: min(quota, n - len(crops))]
+        crops += [decode_png(pngs[j]) for j in sorted(take)]
+    return crops
 
 
 def _shard_labels(path: Path) -> list[dict]:
