@@ -396,8 +396,10 @@ def sample_crops(folder: str | Path, n: int, split: str = "train", seed: int = 0
     if not shards:
         raise ValueError(f"{folder}: no '{split}' shards in it")
     rng = np.random.default_rng(seed)
+    first = min(len(shards), -(-n // 32))  # the shards that should hold enough, read in order
     order = rng.permutation(len(shards))
-    quota = -(-n // min(len(shards), -(-n // 32)))
+    order = [*sorted(order[:first]), *order[first:]]
+    quota = -(-n // first)
     crops = []
     for i in order:
         if len(crops) >= n:
