@@ -93,13 +93,19 @@ def test_export_onnx_writes_a_complete_model(tmp_path, capsys):
     meta = load_onnx(small)[0].session.get_modelmeta().custom_metadata_map
     assert json.loads(meta["photocal_quantization"])["calibration_photos"] == len(PHOTOS)
     assert main(["model", "info", str(small)]) == 0
-    assert f"calibrated on {len(PHOTOS)} photos" in capsys.readouterr().err
+    printed = capsys.readouterr()
+    assert f"calibrated on {len(PHOTOS)} photos" in printed.err
+    assert json.loads(printed.out)["quantization"]["calibration_photos"] == len(PHOTOS)
 
 
 def test_an_int8_export_needs_photos_to_calibrate_on(tmp_path, capsys):
     out = str(tmp_path / "q.onnx")
     assert main(["model", "export-onnx", out, "--int8", str(tmp_path / "nowhere")]) == 1
     assert "no such folder" in capsys.readouterr().err
+    assert main(["model", "export-onnx", out, "--int8", str(PHOTOS[0])]) == 1
+    assert "not a folder" in capsys.readouterr().err
+    assert main(["model", "export-onnx", out, "--model", str(default_model_path("onnx"))]) == 2
+    assert "a .safetensors checkpoint is needed" in capsys.readouterr().err
     (tmp_path / "empty").mkdir()
     assert main(["model", "export-onnx", out, "--int8", str(tmp_path / "empty")]) == 1
     assert "no photos and no dataset build" in capsys.readouterr().err

@@ -21,16 +21,17 @@ def _cmd_model_info(args) -> int:
     if not path.exists():
         raise ValueError(f"{path}: no such checkpoint")
     info = read_checkpoint_info(path)
-    print(json.dumps(info, indent=1))
+    quantized = None
     if path.suffix == ".onnx":
         from ..runtime import load_onnx
 
         meta = load_onnx(path, threads=1)[0].session.get_modelmeta().custom_metadata_map
-        if "photocal_quantization" in meta:
-            q = json.loads(meta["photocal_quantization"])
-            print(f"{path.name}: quantized, {q['scheme']}; float: {q['float']}; "
-                  f"calibrated on {q['calibration_photos']} photos and their mirrors",
-                  file=sys.stderr)  # fmt: skip
+        quantized = json.loads(meta.get("photocal_quantization", "null"))
+    print(json.dumps(info if quantized is None else {**info, "quantization": quantized}, indent=1))
+    if quantized is not None:
+        print(f"{path.name}: quantized, {quantized['scheme']}; float: {quantized['float']}; "
+              f"calibrated on {_photos(quantized['calibration_photos'])} and their mirrors",
+              file=sys.stderr)  # fmt: skip
     if "paired" in info:
         a, v = (info["paired"][r] for r in ("angles", "vfov"))
         print(f"{path.name}: a pair of networks: roll and horizon from {a['file']} (sha256 "
@@ -75,6 +76,9 @@ def _cmd_model_export_onnx(args) -> int:
         raise UsageError("--int8-photos: only with --int8 FOLDER")
     output_file("OUT", args.out)
     src = Path(args.model) if args.model else default_model_path()
+    if src.suffix != ".safetensors":
+        raise UsageError(f"--model {src}: a .safetensors checkpoint is needed (an ONNX file "
+                         "is an export already)")  # fmt: skip
     if not src.exists():
         raise ValueError(f"{src}: no such checkpoint")
     if args.int8 is None:
@@ -89,20 +93,23 @@ def _cmd_model_export_onnx(args) -> int:
     n = 256 if args.int8_photos is None else args.int8_photos
     if n < 1:
         raise UsageError(f"--int8-photos {n}: must be at least 1")
-    print(f"reading up to {n} photos of {args.int8} ...", file=sys.stderr)
     photos = _calibration_photos(Path(args.int8), n)  # a bad folder fails before the export
     if len(photos) < n:
-        print(f"photocal: warning: --int8 {args.int8}: {len(photos)} photos, not {n}",
-              file=sys.stderr)  # fmt: skip
+        print(f"photocal: warning: --int8 {args.int8}: calibrating on {_photos(len(photos))} "
+              f"only ({n} asked for)", file=sys.stderr)  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:
         print(f"exporting {src.name} ...", file=sys.stderr)
         full = export_onnx(src, Path(tmp) / "float.onnx")
-        print(f"quantizing, calibrated on {len(photos)} photos and their mirrors (about a "
+        print(f"quantizing, calibrated on {_photos(len(photos))} and their mirrors (about a "
               "minute for 256) ...", file=sys.stderr)  # fmt: skip
         out = quantize_onnx(full, photos, args.out)
-    print(f"{out}: {src.name} as int8 ONNX (opset {OPSET}), calibrated on {len(photos)} photos "
+    print(f"{out}: {src.name} as int8 ONNX (opset {OPSET}), calibrated on {_photos(len(photos))} "
           f"of {args.int8}, {out.stat().st_size / 1e6:.1f} MB", file=sys.stderr)  # fmt: skip
     return 0
+
+
+def _photos(n: int) -> str:
+    return f"{n} photo{'' if n == 1 else 's'}"
 
 
 def _calibration_photos(folder: Path, n: int) -> list:
@@ -115,8 +122,10 @@ def _calibration_photos(folder: Path, n: int) -> list:
     from ..data.build import list_shards, sample_crops
     from ..imageio import find_images, open_photo
 
-    if not folder.is_dir():
+    if not folder.exists():
         raise ValueError(f"--int8 {folder}: no such folder")
+    if not folder.is_dir():
+        raise ValueError(f"--int8 {folder}: not a folder (a folder of photos or a dataset build)")
     if list_shards(folder, "train"):
         return sample_crops(folder, n)
     if any(list_shards(folder, split) for split in ("val", "test")):
@@ -124,6 +133,7 @@ def _calibration_photos(folder: Path, n: int) -> list:
     files = find_images(folder)
     if not files:
         raise ValueError(f"--int8 {folder}: no photos and no dataset build in it")
+    print(f"reading up to {_photos(n)} of {folder} ...", file=sys.stderr)
     photos = []
     for j in np.random.default_rng(0).permutation(len(files)):
         if len(photos) >= n:
