@@ -111,18 +111,21 @@ def main() -> None:
             write_image(path, img)
             focal = args.height / (2 * math.tan(math.radians(lab["vfov_deg"]) / 2))
             items.append((path, focal, width))
+
+        def pipeline(calib):  # photo file to JSON
+            return lambda i: json.dumps(calib.calibrate(items[i][0]).to_json())
+
         methods = {}
         for backend in ("torch", "onnx"):
             for tta in (True, False):
                 model = args.model if backend == "torch" else None  # the shipped ONNX model
                 calib = Calibrator.load(model, flip_tta=tta, backend=backend, threads=1)
                 methods[f"photocal ({backend}), mirror averaging {'on' if tta else 'off'}"] = (
-                    lambda i, c=calib: json.dumps(c.calibrate(items[i][0]).to_json())
+                    pipeline(calib)
                 )
         for path in args.onnx:  # e.g. a float export beside the shipped int8 one
-            calib = Calibrator.load(path, threads=1)
-            methods[f"photocal ({Path(path).name}), mirror averaging on"] = lambda i, c=calib: (
-                json.dumps(c.calibrate(items[i][0]).to_json())
+            methods[f"photocal ({Path(path).name}), mirror averaging on"] = pipeline(
+                Calibrator.load(path, threads=1)
             )
         calib = Calibrator.load(args.model, threads=1)
         from photocal.refine import Belief, refine_camera

@@ -122,13 +122,16 @@ def load_onnx(path: str | Path, threads: int = 0):
         net = OnnxNet(path, threads)
     except Exception as exc:  # onnxruntime raises its own load errors
         raise ValueError(f"{path}: not an ONNX model ({str(exc).splitlines()[0]})") from None
-    meta = net.session.get_modelmeta().custom_metadata_map
+    return (net, *_photocal_metadata(net.session.get_modelmeta().custom_metadata_map, path))
+
+
+def _photocal_metadata(meta: dict, path) -> tuple[dict, Preprocess, dict]:
+    """``(bins, preprocess, info)`` from an export's metadata ``{key: value}``."""
     if "photocal_bins" not in meta:
         raise ValueError(f"{path}: not a photocal ONNX model (no bins in its metadata)")
     bins = {k: Bins(np.asarray(v, float)) for k, v in json.loads(meta["photocal_bins"]).items()}
     pre = Preprocess(**json.loads(meta["photocal_preprocess"]))
-    info = json.loads(meta.get("photocal_info", "{}"))
-    return net, bins, pre, info
+    return bins, pre, json.loads(meta.get("photocal_info", "{}"))
 
 
 def _store_half(proto) -> None:
@@ -261,10 +264,12 @@ def quantize_onnx(
     )
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
-    _, _, pre, _ = load_onnx(model, threads=1)
+    source = onnx.load(str(model))
+    meta = {p.key: p.value for p in source.metadata_props}
+    _, preprocess, _ = _photocal_metadata(meta, model)
     batches = []
     for image in photos:
-        x = pre(image)
+        x = preprocess(image)
         batches.append(np.stack([x, x[..., ::-1]]).astype(np.float32))
     if not batches:
         raise ValueError("no photos to calibrate the int8 quantization on")
@@ -277,22 +282,21 @@ def quantize_onnx(
             batch = next(self.left, None)
             return None if batch is None else {"image": batch}
 
-    source = onnx.load(str(model))
     with tempfile.TemporaryDirectory() as tmp:
-        pre, quantized = Path(tmp) / "pre.onnx", Path(tmp) / "int8.onnx"
+        prepared, quantized = Path(tmp) / "prepared.onnx", Path(tmp) / "int8.onnx"
         # shapes inferred and the graph optimised first (the half-precision weights' casts
         # folded), as ONNX Runtime's quantizer expects
         with warnings.catch_warnings(), _quiet_loggers("root"):
             warnings.simplefilter("ignore")
-            quant_pre_process(str(model), str(pre))
-            keep = _float_nodes(onnx.load(str(pre), load_external_data=False).graph, float_convs)
-            quantize_static(str(pre), str(quantized), Reader(), quant_format=QuantFormat.QDQ,
+            quant_pre_process(str(model), str(prepared))
+            graph = onnx.load(str(prepared), load_external_data=False).graph
+            keep = _float_nodes(graph, float_convs)
+            quantize_static(str(prepared), str(quantized), Reader(), quant_format=QuantFormat.QDQ,
                             per_channel=True, weight_type=QuantType.QInt8,
                             activation_type=QuantType.QUInt8,
                             calibrate_method=CalibrationMethod.MinMax,
                             nodes_to_exclude=keep)  # fmt: skip
         proto = onnx.load(str(quantized))
-    meta = {p.key: p.value for p in source.metadata_props}
     meta["photocal_quantization"] = json.dumps(
         {"scheme": "int8 QDQ, weights per channel, activations uint8 (min-max)",
          "float": f"heads and each network's first {float_convs} convolutions",

@@ -20,13 +20,15 @@ def _cmd_model_info(args) -> int:
     path = Path(args.model) if args.model else default_model_path()
     if not path.exists():
         raise ValueError(f"{path}: no such checkpoint")
-    info = read_checkpoint_info(path)
     quantized = None
-    if path.suffix == ".onnx":
+    if path.suffix == ".onnx":  # one session for its metadata and its info
         from ..runtime import load_onnx
 
-        meta = load_onnx(path, threads=1)[0].session.get_modelmeta().custom_metadata_map
+        net, _, _, info = load_onnx(path, threads=1)
+        meta = net.session.get_modelmeta().custom_metadata_map
         quantized = json.loads(meta.get("photocal_quantization", "null"))
+    else:
+        info = read_checkpoint_info(path)
     print(json.dumps(info if quantized is None else {**info, "quantization": quantized}, indent=1))
     if quantized is not None:
         print(f"{path.name}: quantized, {quantized['scheme']}; float: {quantized['float']}; "
@@ -116,11 +118,11 @@ def _calibration_photos(folder: Path, n: int) -> list:
     """Up to ``n`` photos for an int8 calibration, drawn at random (seed 0): a dataset build's
     training crops, or photos of a folder, each decoded at most 480 px tall (the network sees
     48); an unreadable photo is reported and another drawn."""
-    import cv2
     import numpy as np
 
     from ..data.build import list_shards, sample_crops
     from ..imageio import find_images, open_photo
+    from ..preprocess import to_effective_resolution
 
     if not folder.exists():
         raise ValueError(f"--int8 {folder}: no such folder")
@@ -143,12 +145,7 @@ def _calibration_photos(folder: Path, n: int) -> list:
         except ValueError as exc:
             print(f"photocal: warning: skipped {exc}", file=sys.stderr)
             continue
-        h, w = image.shape[:2]
-        if h > 480:
-            image = cv2.resize(
-                image, (max(1, round(w * 480 / h)), 480), interpolation=cv2.INTER_AREA
-            )
-        photos.append(image)
+        photos.append(to_effective_resolution(image, 480))
     if not photos:
         raise ValueError(f"--int8 {folder}: none of its photos could be read")
     return photos
