@@ -90,6 +90,8 @@ MAX_STEP = 0.25  # radians (and log focal) per iteration at most
 _PROPOSE_DEG = 2.0  # RANSAC inlier angle for proposing vanishing points (proposals only)
 _LOG_UNIFORM = -math.log(math.pi)  # density of an outlier's angle on (-pi/2, pi/2)
 _EXP_FLOOR = -60.0  # log of a share of a sum below which a term counts as none
+# the damping of the fit's Gauss-Newton steps (times its ridge), tried from the first: tenfold
+_DAMPINGS = np.cumprod([1e-3, 10, 10, 10, 10, 10])
 
 
 def _vfov_of(logf: float, h_norm: float) -> float:
@@ -515,31 +517,32 @@ class _Fits:
             weights[a] = w = w / w.sum(1, keepdims=True)
             h, g, log_prior = self._normal_equations(th, a, resp, scale, ra)
             before = -(self.log_likelihood(th, a, w, scale, ra)[0] + log_prior)
-            lam = np.full(len(a), 1e-3)
+            # damped Gauss-Newton steps, the damping tenfold until one helps: every damping
+            # tried at once (one NumPy pass for all; the first that helps is taken, as it would
+            # be trying them in turn)
+            diag = np.diagonal(h, axis1=1, axis2=2)
+            hp = np.repeat(h[:, None], len(_DAMPINGS), axis=1)
+            top = diag.max(1)[:, None, None]
+            hp[..., np.arange(n), np.arange(n)] = diag[:, None] + (
+                ridge * _DAMPINGS[:, None] + 1e-9 * top
+            )
+            s = np.linalg.solve(hp, -g[:, None, :, None])[..., 0]
+            s *= np.minimum(1.0, MAX_STEP / np.maximum(np.abs(s).max(-1), 1e-12))[..., None]
+            trial = (th[:, None] + s).reshape(-1, n)
+            tried = np.repeat(a, len(_DAMPINGS))
+            r_trial = self.residuals(trial, tried)
+            after = -(
+                self.log_likelihood(trial, tried, np.repeat(w, len(_DAMPINGS), 0), scale, r_trial)[
+                    0
+                ]
+                + self.log_prior(trial)
+            ).reshape(len(a), -1)
+            better = after < before[:, None]
+            took = np.flatnonzero(better.any(1))
+            row = took * len(_DAMPINGS) + better[took].argmax(1)
             step = np.zeros_like(th)
-            pending = np.ones(len(a), bool)
-            top = np.diagonal(h, axis1=1, axis2=2).max(1)
-            for _ in range(6):  # damped Gauss-Newton steps, halved until they help
-                p = np.flatnonzero(pending)
-                damp = np.diagonal(h[p], axis1=1, axis2=2).copy()
-                damp += ridge * lam[p, None] + 1e-9 * top[p, None]
-                hp = h[p].copy()
-                hp[:, np.arange(n), np.arange(n)] = damp
-                s = np.linalg.solve(hp, -g[p][..., None])[..., 0]
-                s *= np.minimum(1.0, MAX_STEP / np.maximum(np.abs(s).max(1), 1e-12))[:, None]
-                trial = th[p] + s
-                r_trial = self.residuals(trial, a[p])
-                after = -(
-                    self.log_likelihood(trial, a[p], w[p], scale, r_trial)[0]
-                    + self.log_prior(trial)
-                )
-                better = after < before[p]
-                took = p[better]
-                step[took], ra[took], th[took] = s[better], r_trial[better], trial[better]
-                pending[took] = False
-                lam[p[~better]] *= 10
-                if not pending.any():
-                    break
+            step[took] = s.reshape(-1, n)[row]
+            th[took], ra[took] = trial[row], r_trial[row]
             theta[a], r[a] = th, ra
             if scale == 1.0:
                 active[a[np.abs(step).max(1) < 1e-6]] = False
