@@ -575,11 +575,9 @@ def _focal_marginal(fits: _Fits, c: int, theta: np.ndarray, cov: np.ndarray):
     and the field of view's standard deviation."""
     k = fits.n_cam - 1  # log f is the last free camera parameter
     lo, hi = max(fits.belief.vfov.lo, 0.05), min(fits.belief.vfov.hi, 3.0)
-    logf_of = lambda v: math.log(float(vfov_to_focal(v, fits.h_norm)))  # noqa: E731
     sd = math.sqrt(cov[k, k])
-    grid = np.unique(
-        np.r_[[logf_of(v) for v in np.linspace(lo, hi, 41)], theta[k] + sd * np.linspace(-3, 3, 13)]
-    )
+    across = np.log(vfov_to_focal(np.linspace(lo, hi, 41), fits.h_norm))
+    grid = np.unique(np.r_[across, theta[k] + sd * np.linspace(-3, 3, 13)])
     along = cov[:, k] / cov[k, k]  # the other parameters' conditional optimum moves so
     thetas = theta + np.outer(grid - theta[k], along)
     rows = np.zeros((len(grid), fits.n_cam + fits.n_az))
