@@ -1,11 +1,12 @@
 import math
+import threading
 
 import numpy as np
 import pytest
 from manhattan import manhattan_image
 
 from photocal.camera import Camera
-from photocal.lines import calibrate_from_lines, detect_segments
+from photocal.lines import DETECTORS, calibrate_from_lines, detect_segments, homogeneous_lines
 
 
 @pytest.mark.parametrize(
@@ -38,7 +39,36 @@ def test_no_lines_is_a_failure_not_a_guess():
     for img in (blank, noise):
         res = calibrate_from_lines(img)
         assert res.vfov is None and res.pitch is None and res.reason
-    assert len(detect_segments(blank)[0]) == 0
+    for detector in DETECTORS:
+        assert len(detect_segments(blank, detector=detector)[0]) == 0
+
+
+@pytest.mark.parametrize("detector", DETECTORS)
+def test_each_detector_finds_the_edges_drawn_and_no_others(detector):
+    """Both detectors give segments lying on the drawn edges, to a fraction of a pixel."""
+    import cv2
+
+    img = np.full((480, 640, 3), 190, np.uint8)
+    drawn = [((40, 60), (600, 110)), ((100, 420), (520, 300)), ((320, 40), (340, 440))]
+    for p1, p2 in drawn:
+        cv2.line(img, p1, p2, (40, 40, 40), 3, cv2.LINE_AA)
+    seg, scale = detect_segments(img, detector=detector)
+    assert scale == 1.0 and len(seg) >= len(drawn)
+    truth = homogeneous_lines(np.array([[*p1, *p2] for p1, p2 in drawn], float))
+    # px from each segment's two ends to each drawn edge's line: (N, edges)
+    dist = np.maximum(
+        *(np.abs(np.c_[e, np.ones(len(e))] @ truth.T) for e in (seg[:, :2], seg[:, 2:]))
+    )
+    assert np.all(dist.min(1) < 3.0)  # every segment lies on a drawn edge (its half-width)
+    length = np.hypot(seg[:, 2] - seg[:, 0], seg[:, 3] - seg[:, 1])
+    assert np.all(np.diff(length) <= 0)  # longest first
+    for i, (p1, p2) in enumerate(drawn):  # and every edge is found along most of its length
+        assert length[dist.argmin(1) == i].sum() > 0.8 * math.dist(p1, p2)
+
+
+def test_an_unknown_detector_is_named():
+    with pytest.raises(ValueError, match="'hough'"):
+        detect_segments(np.zeros((8, 8), np.uint8), detector="hough")
 
 
 def test_verticals_alone_give_roll_but_no_focal_length():
@@ -54,3 +84,20 @@ def test_verticals_alone_give_roll_but_no_focal_length():
     res = calibrate_from_lines(img)
     assert res.roll is not None and math.degrees(res.roll) == pytest.approx(7, abs=0.3)
     assert res.pitch is None and res.vfov is None and "focal" in res.reason
+
+
+def test_an_opencv_without_contrib_is_named_with_its_mend(monkeypatch, capsys):
+    """Another OpenCV wheel can hide the contrib modules: one line says so, and how to mend it."""
+    import cv2
+
+    from photocal import lines
+    from photocal.calibrator import example_photo_path
+    from photocal.cli import main
+
+    monkeypatch.delattr(cv2, "ximgproc")
+    monkeypatch.setattr(lines, "_DETECTORS", threading.local())
+    with pytest.raises(RuntimeError, match="pip install opencv-contrib-python-headless"):
+        detect_segments(np.zeros((8, 8), np.uint8), detector="fld")
+    assert main(["calibrate", str(example_photo_path())]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "cv2.ximgproc" in err

@@ -37,30 +37,61 @@ __all__ = [
 ]
 
 MAX_SIDE = 1024  # LSD runs on at most this long side; angles do not change with the scale
-_LSD = threading.local()  # one detector a thread: its first detection allocates what it keeps
+DETECTORS = ("lsd", "fld")
+# The Canny thresholds of the fast line detector's edges (on 0-255 grey levels; OpenCV's
+# default is 50, which misses the edges of soft photos): chosen on validation scenes
+# (docs/BENCHMARKS.md, "Which detector").
+FLD_CANNY = 30
+_DETECTORS = threading.local()  # one detector of each kind a thread: each keeps its buffers
 
 
-def _detector():
-    if not hasattr(_LSD, "detector"):
-        _LSD.detector = cv2.createLineSegmentDetector(cv2.LSD_REFINE_STD)
-    return _LSD.detector
+def _detector(kind: str):
+    """A function of a grey uint8 image giving its segments ``(N, 4)`` (float32), or None."""
+    found = getattr(_DETECTORS, kind, None)
+    if found is not None:
+        return found
+    if kind == "lsd":
+        lsd = cv2.createLineSegmentDetector(cv2.LSD_REFINE_STD)
+        found = lambda gray: lsd.detect(gray)[0]  # noqa: E731
+    elif kind == "fld":
+        if not hasattr(cv2, "ximgproc"):
+            raise RuntimeError(
+                "the fast line detector needs OpenCV's contrib modules (cv2.ximgproc), which "
+                "another OpenCV wheel has hidden: pip uninstall -y opencv-python "
+                "opencv-python-headless opencv-contrib-python-headless && pip install "
+                "opencv-contrib-python-headless"
+            )
+        found = cv2.ximgproc.createFastLineDetector(canny_th1=FLD_CANNY, canny_th2=FLD_CANNY).detect
+    else:
+        raise ValueError(f"unknown line detector {kind!r} (one of {', '.join(DETECTORS)})")
+    setattr(_DETECTORS, kind, found)
+    return found
 
 
 def detect_segments(
-    image: np.ndarray, min_length: float = 0.03, max_segments: int = 500, max_side: int = MAX_SIDE
+    image: np.ndarray,
+    min_length: float = 0.03,
+    max_segments: int = 500,
+    max_side: int = MAX_SIDE,
+    detector: str = "lsd",
 ) -> tuple[np.ndarray, float]:
-    """LSD segments ``(N, 4)`` as ``x1, y1, x2, y2`` in pixels of ``image``, longest first.
+    """Line segments ``(N, 4)`` as ``x1, y1, x2, y2`` in pixels of ``image``, longest first.
 
-    Keeps segments at least ``min_length`` of the image diagonal long. Returns the segments and
-    the scale at which they were detected (1 unless the image's long side exceeds ``max_side``).
+    ``detector``: ``"lsd"`` (OpenCV's LSD, von Gioi et al.: each segment validated against
+    chance, the classical reference) or ``"fld"`` (OpenCV's fast line detector, Lee et al.
+    2014: straight runs of Canny edges, several times faster, and it finds the edges of soft
+    photos that LSD rejects). Keeps segments at least ``min_length`` of the image diagonal
+    long. Returns the segments and the scale at which they were detected (1 unless the
+    image's long side exceeds ``max_side``).
     """
+    detect = _detector(detector)
     gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
     h, w = gray.shape
     scale = min(1.0, max_side / max(h, w))
     if scale < 1.0:
         gray = cv2.resize(gray, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA)
-    found = _detector().detect(gray)[0]
-    if found is None:
+    found = detect(gray)
+    if found is None or not len(found):
         return np.zeros((0, 4)), scale
     seg = found.reshape(-1, 4).astype(float) / scale
     length = np.hypot(seg[:, 2] - seg[:, 0], seg[:, 3] - seg[:, 1])

@@ -24,10 +24,11 @@ each bin) with a small uniform share (its tails are never exactly zero), carried
 pitch, log focal) with the Jacobian of that change of variables. A flat or two-peaked
 field-of-view belief lets the lines decide; a sharp one holds them.
 
-**Likelihood.** Each LSD segment is explained by one of the model's vanishing points or is an
-outlier: a mixture of a Gaussian in the angle between the segment and the ray from its midpoint
-to the vanishing point (sigma ``hypot(NOISE_DEG, NOISE_PX / length)``: long segments are
-precise) and a uniform angle (mixing weights fitted per image, EM). The maximum a posteriori
+**Likelihood.** Each line segment (OpenCV's fast line detector, ``DETECTOR``) is explained by
+one of the model's vanishing points or is an outlier: a mixture of a Gaussian in the angle
+between the segment and the ray from its midpoint to the vanishing point (sigma
+``hypot(NOISE_DEG, NOISE_PX / length)``: long segments are precise) and a uniform angle
+(mixing weights fitted per image, EM). The maximum a posteriori
 camera is found by iteratively reweighted Gauss-Newton from several starts (the network's own
 camera, RANSAC vanishing points, the closed-form focal length of an orthogonal pair: the
 posterior is multimodal), with the noise annealed from four times its size so that a prior a
@@ -71,6 +72,7 @@ __all__ = ["Belief", "Refinement", "refine_camera", "MODELS", "WORK_SIDE"]
 
 MODELS = ("manhattan", "atlanta", "horizon", "network")
 WORK_SIDE = 512  # long side, pixels, at which segments are detected
+DETECTOR = "fld"  # photocal.lines.DETECTORS: chosen on validation scenes (docs/BENCHMARKS.md)
 MAX_SEGMENTS = 150  # the longest segments are kept; more add time and little information
 NOISE_DEG = 0.5  # angular noise of a long segment (edges, blur, lens), degrees
 NOISE_PX = 1.0  # endpoint noise, pixels of the working image: sigma of a short one ~ 1 / length
@@ -646,7 +648,9 @@ def refine_camera(
     h, w = image.shape[:2]
     s = max(w, h) / 2.0
     h_norm = h / s
-    seg_px, _ = detect_segments(image, max_side=work_side, max_segments=MAX_SEGMENTS)
+    seg_px, _ = detect_segments(
+        image, max_side=work_side, max_segments=MAX_SEGMENTS, detector=DETECTOR
+    )
     n = len(seg_px)
     network_evidence = LINE_WEIGHT * n * _LOG_UNIFORM
 
