@@ -1,7 +1,7 @@
 """At what resolution should the fusion look for lines? Sharp rendered photos, several caps.
 
     python benchmarks/line_resolution.py --render sharp/ --panoramas panoramas/ --n 40 \
-        [--side 1600] [--caps 384,512,768,1024,1600] [--json OUT]
+        [--side 1600] [--caps 384,512,768,1024,1600] [--detectors fld,lsd] [--json OUT]
 
 The held-out crops of the real panoramas are 640 px wide at most and soft (the panoramas are
 small), so they cannot say whether lines found at a photo's full resolution help. Here the
@@ -10,7 +10,8 @@ training split) are path traced straight through a Table 1 camera at ``--side`` 
 side — sharp edges at any size — tone-mapped like training crops and written as JPEGs with their
 labels (``--render`` is a labelled folder; a rerun renders only what is missing). Then, for
 every photo decoded at full size, the network once and the fusion with its segments found at
-each long side of ``--caps``, against the network alone: median absolute errors (roll / pitch /
+each long side of ``--caps`` by each line detector of ``--detectors``, against the network
+alone: median absolute errors (roll / pitch /
 vFoV, degrees), the share of photos the lines decide, and the fusion's median time (resizing and
 detection included, one thread). Photos are decoded whole here; ``photocal calibrate`` decodes a
 JPEG at a 480-px draft first, which at 512 px and below gives the same segments' resolution.
@@ -31,8 +32,9 @@ from tqdm import tqdm
 from photocal import Calibrator
 from photocal.data.labels import load_labels
 from photocal.imageio import read_rgb, write_image
+from photocal.lines import DETECTORS
 from photocal.metrics import angle_errors
-from photocal.refine import Belief, refine_camera
+from photocal.refine import DETECTOR, Belief, refine_camera
 
 SEED0 = 8_000_000  # scene seeds: training sets render below 100000 * their --seed
 
@@ -93,8 +95,12 @@ def main() -> None:
     ap.add_argument("--side", type=int, default=1600)
     ap.add_argument("--spp", type=int, default=32)
     ap.add_argument("--caps", default="384,512,768,1024,1600")
+    ap.add_argument("--detectors", default=DETECTOR, help=f"of {', '.join(DETECTORS)} ({DETECTOR})")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
+    detectors = args.detectors.split(",")
+    if not set(detectors) <= set(DETECTORS):
+        ap.error(f"--detectors: each one of {', '.join(DETECTORS)}, got {args.detectors!r}")
     try:
         caps = [int(c) for c in args.caps.split(",")]
     except ValueError:
@@ -105,9 +111,10 @@ def main() -> None:
         render_photos(args.render, args.panoramas, args.n, args.side, args.spp)
     cv2.setNumThreads(1)
     calib = Calibrator.load()
-    errors = {c: [] for c in caps}
-    times = {c: [] for c in caps}
-    lines = {c: 0 for c in caps}
+    runs = [(d, c) for d in detectors for c in caps]
+    errors = {run: [] for run in runs}
+    times = {run: [] for run in runs}
+    lines = {run: 0 for run in runs}
     network = []
     for lab in tqdm(load_labels(args.render), desc="calibrating", unit="photo"):
         img = read_rgb(args.render / lab["file"])
@@ -117,30 +124,34 @@ def main() -> None:
             continue
         network.append(angle_errors(np.degrees([net.roll, net.pitch, net.vfov]), truth))
         belief = Belief.from_distributions(net.distributions, calib.bins)
-        for c in caps:
+        for d, c in runs:
             t0 = time.perf_counter()
-            r = refine_camera(img, belief, net.roll, net.pitch, net.vfov, work_side=c)
-            times[c].append(time.perf_counter() - t0)
-            errors[c].append(angle_errors(np.degrees([r.roll, r.pitch, r.vfov]), truth))
-            lines[c] += r.model != "network"
+            r = refine_camera(img, belief, net.roll, net.pitch, net.vfov, work_side=c, detector=d)
+            times[d, c].append(time.perf_counter() - t0)
+            errors[d, c].append(angle_errors(np.degrees([r.roll, r.pitch, r.vfov]), truth))
+            lines[d, c] += r.model != "network"
     med = np.median(network, 0)
     rows = {"network": {"n": len(network), "median_deg": med.tolist()}}
     print(
-        "| lines found at (long side) | photos | roll / pitch / vFoV | lines decide | fusion ms |"
+        "| detector | lines found at (long side) | photos | roll / pitch / vFoV | lines decide "
+        "| fusion ms |"
     )
-    print("|---|---|---|---|---|")
-    print(f"| (network alone) | {len(network)} | {med[0]:.2f} / {med[1]:.2f} / {med[2]:.2f} | | |")
-    for c in caps:
-        med = np.median(errors[c], 0)
-        rows[c] = {
-            "n": len(errors[c]),
+    print("|---|---|---|---|---|---|")
+    print(
+        f"| | (network alone) | {len(network)} | {med[0]:.2f} / {med[1]:.2f} / {med[2]:.2f} | | |"
+    )
+    for d, c in runs:
+        med = np.median(errors[d, c], 0)
+        r = rows[f"{d}@{c}"] = {
+            "detector": d,
+            "side": c,
+            "n": len(errors[d, c]),
             "median_deg": med.tolist(),
-            "lines_share": lines[c] / max(len(errors[c]), 1),
-            "fusion_ms_median": 1000 * float(np.median(times[c])),
+            "lines_share": lines[d, c] / max(len(errors[d, c]), 1),
+            "fusion_ms_median": 1000 * float(np.median(times[d, c])),
         }
-        r = rows[c]
         print(
-            f"| {c} px | {r['n']} | {med[0]:.2f} / {med[1]:.2f} / {med[2]:.2f} | "
+            f"| {d} | {c} px | {r['n']} | {med[0]:.2f} / {med[1]:.2f} / {med[2]:.2f} | "
             f"{100 * r['lines_share']:.0f} % | {r['fusion_ms_median']:.1f} |"
         )
     if args.json:

@@ -85,7 +85,7 @@ KERNEL_WIDTH = 1.5  # the belief's smoothing kernel, in bin widths (docs/EXPERIM
 # furrows, shadows: nearly horizontal, never vertical) look like horizontal vanishing points,
 # and the search over many proposals finds the best of them; man-made structure almost always
 # shows its verticals. Fitted on the validation scenes.
-STRUCTURE_LOG_PRIOR = {True: -5.0, False: -40.0}
+STRUCTURE_LOG_PRIOR = {True: -5.0, False: -80.0}
 ANNEAL = (4.0, 2.0, 1.4, 1.0)  # noise multipliers of the first iterations, then 1
 ITERATIONS = 10
 MAX_STEP = 0.25  # radians (and log focal) per iteration at most
@@ -627,13 +627,14 @@ def refine_camera(
     fix_pitch: bool = False,
     seed: int = 0,
     work_side: int = WORK_SIDE,
+    detector: str = DETECTOR,
 ) -> Refinement:
     """Fuse the network's ``belief`` with the lines of an RGB uint8 ``image``.
 
     ``roll``, ``pitch``, ``vfov`` (radians) are the network's answer, returned unchanged when no
     model of the lines beats it; ``fix_*`` hold a parameter at its given value (EXIF, the user,
     an IMU's gravity), so the lines improve only the rest. Segments are detected with the
-    photo's long side at ``work_side`` pixels.
+    photo's long side at ``work_side`` pixels, by ``detector`` (``photocal.lines.DETECTORS``).
     """
     # Lines are found at one working resolution, so the answer does not depend on the size of
     # the file (a small photo is upsampled, a large one area-averaged).
@@ -649,7 +650,7 @@ def refine_camera(
     s = max(w, h) / 2.0
     h_norm = h / s
     seg_px, _ = detect_segments(
-        image, max_side=work_side, max_segments=MAX_SEGMENTS, detector=DETECTOR
+        image, max_side=work_side, max_segments=MAX_SEGMENTS, detector=detector
     )
     n = len(seg_px)
     network_evidence = LINE_WEIGHT * n * _LOG_UNIFORM
