@@ -46,7 +46,8 @@ _DETECTORS = threading.local()  # one detector of each kind a thread: each keeps
 
 
 def _detector(kind: str):
-    """A function of a grey uint8 image giving its segments ``(N, 4)`` (float32), or None."""
+    """A function of a grey uint8 image giving its segments as float32 rows of ``x1, y1, x2,
+    y2`` (``(N, 1, 4)``, as OpenCV gives them), or None when there are none."""
     found = getattr(_DETECTORS, kind, None)
     if found is not None:
         return found

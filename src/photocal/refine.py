@@ -522,26 +522,22 @@ class _Fits:
             # damped Gauss-Newton steps, the damping tenfold until one helps: every damping
             # tried at once (one NumPy pass for all; the first that helps is taken, as it would
             # be trying them in turn)
+            n_damp = len(_DAMPINGS)
             diag = np.diagonal(h, axis1=1, axis2=2)
-            hp = np.repeat(h[:, None], len(_DAMPINGS), axis=1)
+            hp = np.repeat(h[:, None], n_damp, axis=1)
             top = diag.max(1)[:, None, None]
             hp[..., np.arange(n), np.arange(n)] = diag[:, None] + (
                 ridge * _DAMPINGS[:, None] + 1e-9 * top
             )
             s = np.linalg.solve(hp, -g[:, None, :, None])[..., 0]
             s *= np.minimum(1.0, MAX_STEP / np.maximum(np.abs(s).max(-1), 1e-12))[..., None]
-            trial = (th[:, None] + s).reshape(-1, n)
-            tried = np.repeat(a, len(_DAMPINGS))
+            trial, tried = (th[:, None] + s).reshape(-1, n), np.repeat(a, n_damp)
             r_trial = self.residuals(trial, tried)
-            after = -(
-                self.log_likelihood(trial, tried, np.repeat(w, len(_DAMPINGS), 0), scale, r_trial)[
-                    0
-                ]
-                + self.log_prior(trial)
-            ).reshape(len(a), -1)
+            loglik, _ = self.log_likelihood(trial, tried, np.repeat(w, n_damp, 0), scale, r_trial)
+            after = -(loglik + self.log_prior(trial)).reshape(len(a), n_damp)
             better = after < before[:, None]
             took = np.flatnonzero(better.any(1))
-            row = took * len(_DAMPINGS) + better[took].argmax(1)
+            row = took * n_damp + better[took].argmax(1)
             step = np.zeros_like(th)
             step[took] = s.reshape(-1, n)[row]
             th[took], ra[took] = trial[row], r_trial[row]

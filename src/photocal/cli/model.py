@@ -141,7 +141,7 @@ def _calibration_photos(folder: Path, n: int) -> list:
         if len(photos) >= n:
             break
         try:
-            image = np.asarray(open_photo(files[j], draft_height=480, with_exif=True)[0])
+            image = np.asarray(open_photo(files[j], draft_height=480)[0])
         except ValueError as exc:
             print(f"photocal: warning: skipped {exc}", file=sys.stderr)
             continue
