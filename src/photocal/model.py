@@ -24,6 +24,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from .atomic import atomic_path
 from .bins import Bins
 from .preprocess import Preprocess
 
@@ -262,9 +263,9 @@ def save_checkpoint(
     if isinstance(model, PairedNet):
         meta["vfov_backbone"] = model.vfov_net.backbone_name
         meta["vfov_head"] = model.vfov_net.head_type
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    save_file(tensors, str(path), metadata=meta)
-    os.chmod(path, 0o644)  # safetensors creates it owner-only (0600); a model is for sharing
+    with atomic_path(path) as partial:  # training overwrites its best checkpoint in place
+        save_file(tensors, str(partial), metadata=meta)
+        os.chmod(partial, 0o644)  # safetensors creates it owner-only (0600); a model is shared
 
 
 def update_checkpoint_info(src: str | Path, dst: str | Path, updates: dict) -> None:

@@ -17,7 +17,6 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-import os
 import tempfile
 import warnings
 from collections.abc import Iterable
@@ -25,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_path
 from .bins import Bins
 from .preprocess import Preprocess
 
@@ -220,7 +220,8 @@ def export_onnx(checkpoint: str | Path, out: str | Path) -> Path:
     for k, v in meta.items():
         proto.metadata_props.add(key=k, value=v)
     onnx.checker.check_model(proto)
-    onnx.save(proto, str(out))
+    with atomic_path(out) as partial:
+        onnx.save(proto, str(partial))
     return out
 
 
@@ -305,8 +306,6 @@ def quantize_onnx(
     del proto.metadata_props[:]
     for k, v in meta.items():
         proto.metadata_props.add(key=k, value=v)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    partial = out.with_name(f".{out.name}.partial")  # whole, or not there at all
-    onnx.save(proto, str(partial))
-    os.replace(partial, out)
+    with atomic_path(out) as partial:
+        onnx.save(proto, str(partial))
     return out

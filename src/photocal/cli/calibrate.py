@@ -16,6 +16,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from ..atomic import atomic_path
 from ..export import FORMATS
 from .common import UsageError, check_camera_flags, flag_error, set_threads, threads
 
@@ -359,9 +360,8 @@ class _ParquetSink:
             cols[c] = [r.get(c) for r in self.rows]
         cols["json"] = [json.dumps(r) for r in self.rows]
         target = self.folder / f"part-{self.stamp}-{self.part:05d}.parquet"
-        tmp = target.with_suffix(".tmp")
-        pq.write_table(pa.table(cols), tmp)
-        os.replace(tmp, target)  # a killed run leaves whole parts only
+        with atomic_path(target) as partial:  # a killed run leaves whole parts only
+            pq.write_table(pa.table(cols), partial)
         self.part += 1
         self.rows = []
 

@@ -23,7 +23,6 @@ from __future__ import annotations
 import io
 import json
 import math
-import os
 import sys
 import tarfile
 import time
@@ -33,6 +32,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..atomic import atomic_path
 from ..camera import Camera, pitch_to_rho, vfov_to_focal
 from ..panorama import Panorama, crop_from_panorama, load_panorama
 from .augment import tonemap
@@ -247,8 +247,7 @@ def _write_shard(
     # comparable across builds.
     sampler = cfg.sampler if train else replace(cfg.sampler, extreme_pitch_prob=0.0)
     cameras = iter_cameras(rng, sampler)
-    tmp = path.with_suffix(".tmp")
-    with tarfile.open(tmp, "w") as tar:
+    with atomic_path(path) as partial, tarfile.open(partial, "w") as tar:
         for n, (ri, k) in enumerate(items):
             rec = records[ri]
             image, label = _make_crop(panos(rec["file"]), rng, cfg, cameras, stats)
@@ -256,7 +255,6 @@ def _write_shard(
             key = f"{n:07d}"
             _add_member(tar, key + ".png", _png_bytes(image))
             _add_member(tar, key + ".json", json.dumps(label).encode())
-    os.replace(tmp, path)
     return len(items)
 
 

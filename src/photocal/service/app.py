@@ -20,6 +20,7 @@ from importlib.resources import files
 from pathlib import Path, PurePosixPath
 
 from ..apps.meshes import available_meshes
+from ..atomic import write_atomic
 from ..extras import require
 from ..imageio import IMAGE_SUFFIXES
 from ..jsonl import append_jsonl, read_jsonl, repair_jsonl
@@ -34,7 +35,7 @@ from ..web import (
     sniff_image,
     strip_gps,
 )
-from .store import Store, write_atomic
+from .store import Store
 from .workers import calibrate_upload, insert_job, make_pool
 
 __all__ = ["ServiceConfig", "create_app", "default_data_dir"]

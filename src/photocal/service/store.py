@@ -9,7 +9,6 @@ never block the HTTP process's reads for long.
 from __future__ import annotations
 
 import json
-import os
 import re
 import secrets
 import shutil
@@ -18,7 +17,9 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
-__all__ = ["Store", "ID_PATTERN", "new_id", "write_atomic"]
+from ..atomic import write_atomic
+
+__all__ = ["Store", "ID_PATTERN", "new_id"]
 
 ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{16,32}$")
 
@@ -168,10 +169,3 @@ class Store:
         for j in jobs:
             shutil.rmtree(self.job_dir(j["id"]), ignore_errors=True)
         return len(old) + len(jobs)
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    """Written whole or not at all (a killed process leaves no half file under the name)."""
-    tmp = path.with_name(path.name + ".part")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)

@@ -32,6 +32,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from ..atomic import atomic_path
 from ..bins import default_bins
 from ..data.dataset import ShardStream, collate, encode_targets
 from ..decode import decode_distributions
@@ -479,17 +480,15 @@ class _Run:
         extra = {"ema": self.ema.state_dict()} if self.ema is not None else {}
         if self.field_head is not None:
             extra["field_head"] = self.field_head.state_dict()
-        torch.save(
-            {
-                "model": self.model.state_dict(),
-                "optimizer": self.opt.state_dict(),
-                "scheduler": self.sched.state_dict(),
-                "state": self.state,
-                **extra,
-            },
-            self.out / "last.tmp",
-        )
-        (self.out / "last.tmp").replace(self.out / "last.pt")
+        state = {
+            "model": self.model.state_dict(),
+            "optimizer": self.opt.state_dict(),
+            "scheduler": self.sched.state_dict(),
+            "state": self.state,
+            **extra,
+        }
+        with atomic_path(self.out / "last.pt") as partial:
+            torch.save(state, partial)
 
     def validate(self, loader, bins, pre, cfg: TrainConfig, train_mean_camera) -> bool:
         """Score the saved weights (the EMA's, if any) on validation; keep them if better."""

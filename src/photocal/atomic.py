@@ -1,0 +1,31 @@
+"""Files written whole or not at all: a killed process leaves the old file, or none, under the
+name, never half a one (a write to a hidden name beside it, then ``os.replace``)."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+__all__ = ["atomic_path", "write_atomic"]
+
+
+@contextmanager
+def atomic_path(target: str | Path) -> Iterator[Path]:
+    """A path beside ``target`` to write to; it becomes ``target`` when the block ends, and is
+    removed if the block raises."""
+    target = Path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    partial = target.with_name(f".{target.name}.partial")
+    try:
+        yield partial
+        os.replace(partial, target)
+    finally:
+        partial.unlink(missing_ok=True)
+
+
+def write_atomic(path: str | Path, data: bytes) -> None:
+    """``data`` written to ``path`` whole or not at all."""
+    with atomic_path(path) as partial:
+        partial.write_bytes(data)
