@@ -2,6 +2,7 @@
 
     python benchmarks/cameras.py --panoramas panoramas/ --wide valset-wide/   # build the crops once
     python benchmarks/cameras.py --panoramas panoramas/ --wide testset-wide/ --split test
+    python benchmarks/cameras.py --panoramas panoramas/ --wide valset-wide-s1/ --seed 1  # fold 2
     python benchmarks/cameras.py --wide valset-wide/ --table1 valset/ \\
         --run shipped=src/photocal/models/default.safetensors --run mix=runs/mix/best.safetensors \\
         [--json OUT]
@@ -32,13 +33,15 @@ BANDS = ((25, 40), (40, 55), (55, 70), (70, 85), (85, 100))
 WIDE = {"wide_prob": 1.0, "wide_vfov_deg": (25.0, 100.0), "wide_angles": False}
 
 
-def build_wide(panoramas: Path, out: Path, split: str = "val") -> None:
+def build_wide(panoramas: Path, out: Path, split: str = "val", seed: int = 0) -> None:
     from photocal.data.build import BuildConfig, build_dataset, export_labelled_folder
     from photocal.data.sampling import SamplerConfig
 
     shards = out.with_name(out.name + "-shards")
     cfg = BuildConfig(
-        sampler=SamplerConfig(**WIDE), crops_per_panorama={"train": 1, "val": 100, "test": 100}
+        seed=seed,
+        sampler=SamplerConfig(**WIDE),
+        crops_per_panorama={"train": 1, "val": 100, "test": 100},
     )
     build_dataset(panoramas, shards, cfg)
     export_labelled_folder(panoramas, shards, out, split=split)
@@ -96,12 +99,18 @@ def main() -> None:
         choices=("val", "test"),
         help="the split --panoramas cuts into --wide",
     )
+    ap.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="the build's seed, which also draws its scene split (1, 12: folds 2 and 3)",
+    )
     ap.add_argument("--table1", type=Path)
     ap.add_argument("--run", action="append", default=[], metavar="NAME=PATH")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     if args.panoramas:
-        build_wide(args.panoramas, args.wide, args.split)
+        build_wide(args.panoramas, args.wide, args.split, args.seed)
     result = {}
     for spec in args.run:
         name, _, path = spec.partition("=")
