@@ -191,23 +191,24 @@ def export_onnx(checkpoint: str | Path, out: str | Path) -> Path:
             return o["psi"], o["rho"], o["vfov"]
 
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     batch = torch.export.Dim("batch", min=1, max=4096)
     example = torch.zeros(2, 3, pre.input_size, pre.input_size)
-    tmp = out.with_suffix(".tmp.onnx")
     # Batch norm unfolded, so that the checkpoint's half-precision weights stay exact in half
     # precision: exported unoptimised, stored half, then optimised (a weight behind a Cast is
     # not folded into its convolution; ONNX Runtime folds both when it loads the file).
-    with warnings.catch_warnings(), _quiet_loggers("torch.onnx", "torch._dynamo", "torch.export"):
+    with (
+        tempfile.TemporaryDirectory() as tmp,  # the exporter's file and its weights' side file
+        warnings.catch_warnings(),
+        _quiet_loggers("torch.onnx", "torch._dynamo", "torch.export"),
+    ):
         # the exporter's own chatter (deprecations, torchvision's absent ops): not the user's
         warnings.simplefilter("ignore")
-        torch.onnx.export(Heads(model.eval()).eval(), (example,), str(tmp),
+        exported = Path(tmp) / "exported.onnx"
+        torch.onnx.export(Heads(model.eval()).eval(), (example,), str(exported),
                           input_names=["image"], output_names=list(HEADS),
                           dynamic_shapes={"image": {0: batch}}, opset_version=OPSET, dynamo=True,
                           verbose=False, optimize=False)  # fmt: skip
-    proto = onnx.load(str(tmp))  # weights and all, from the exporter's side file
-    for f in tmp.parent.glob(tmp.name + "*"):
-        f.unlink()
+        proto = onnx.load(str(exported))  # weights and all, from the side file
     _store_half(proto)
     proto = onnxscript.optimizer.optimize(proto)
     meta = {
