@@ -3,12 +3,13 @@
     python benchmarks/uncertainty.py --fit valset/ [--fit valset-wide/] --test testset/ \
         [--test testset-wide/] [--steep panoramas/VAL_SCENE.exr ...] [--plot P] [--json J]
 
-Fits the network's sigma scales, the per-model floors of the line fusion and (with ``--steep``)
-the low-confidence threshold on the validation folders exactly as ``photocal model
-fit-uncertainty`` does (``photocal.eval.uncertainty``), then reports the coverage of +-1 sigma
-before and after on each test folder (the test scenes, which neither training nor early
-stopping saw): per source (the images each answers in the default pipeline), for the pipeline
-over all images, and per quartile of the reported sigma. The plot shows the first test folder.
+Fits each source's sigma scale and floor (the network alone, each model of the line fusion)
+and (with ``--steep``) the low-confidence threshold on the validation folders exactly as
+``photocal model fit-uncertainty`` does (``photocal.eval.uncertainty``), then reports the
+coverage of +-1 sigma before and after on each test folder (the test scenes, which neither
+training nor early stopping saw): per source (the images each answers in the default
+pipeline), for the pipeline over all images, and per quartile of the reported sigma. The plot
+shows the first test folder.
 To write the fitted values into a checkpoint, use ``photocal model fit-uncertainty``.
 """
 
@@ -16,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -34,38 +34,30 @@ from photocal.eval.uncertainty import (
 
 
 def _report(calib, folder: Path, scales: dict, floors: dict) -> tuple[dict, dict]:
-    """Coverage of +-1 sigma on a labelled test folder, before and after the calibration; and
-    the calibrated |error| / sigma of each source's images (for the plot)."""
-    calib.std_floor = {}  # test coverage before (the refinement's raw sigma) and after
-    pipe = collect(calib, folder)  # the default pipeline: refined where lines allow
-    test = {s: dict(pipe[s]) for s in ("network", *REFINED)}  # a copy: rewritten below
-    # Over all images as the pipeline reports them: the network's (already scaled) sigma where
-    # it was not refined, the refined sigma with its floor where it was.
-    overall = {
-        k: coverage(
-            np.concatenate(
-                [zs(pipe["network"][k])] + [zs(pipe[s][k], floors[s][k]) for s in REFINED]
-            )
-        )
-        for k in KEYS
-    }
+    """Coverage of +-1 sigma on a labelled test folder, before (raw sigmas) and after the
+    calibration; and the calibrated |error| / sigma of each source's images (for the plot)."""
+    fitted = calib.std_scale, calib.std_floor
+    calib.std_scale, calib.std_floor = {}, {}  # raw sigmas, calibrated below
+    pipe = collect(calib, folder)  # the default pipeline: fused with the lines where they allow
+    calib.std_scale, calib.std_floor = fitted
+    sources = ("network", *REFINED)
+
+    def values(s, k):  # a model without its own fit takes the pooled one, as the calibrator does
+        key = s if s in scales else "refined"
+        return floors[key][k], scales[key][k]
+
+    after = {s: {k: zs(pipe[s][k], *values(s, k)) for k in KEYS} for s in sources}
     result = {"sources": {}}
     print(f"{folder}:")
     print("| source | parameter | n (test) | ±1σ coverage before | after |")
     print("|---|---|---|---|---|")
-    for s in scales:
+    for s in sources:
         for k in KEYS:
-            if s == "network":  # reported already scaled: undo it for "before"
-                z = zs(test[s][k]) * scales[s][k]
-                after_z = z / scales[s][k]
-            else:
-                z = zs(test[s][k])
-                after_z = zs(test[s][k], floors[s][k])
-            before, after = coverage(z), coverage(after_z)
-            test[s][k] = after_z  # for the plot: after calibration
-            result["sources"][f"{s}_{k}"] = {"n": len(test[s][k]), "before": before, "after": after}
-            print(f"| {s} | {k} | {len(test[s][k])} | {before:.1f} % | {after:.1f} % |")
-    n_all = len(pipe["network"]["roll"]) + sum(len(pipe[s]["roll"]) for s in REFINED)
+            before, cov = coverage(zs(pipe[s][k])), coverage(after[s][k])
+            result["sources"][f"{s}_{k}"] = {"n": len(after[s][k]), "before": before, "after": cov}
+            print(f"| {s} | {k} | {len(after[s][k])} | {before:.1f} % | {cov:.1f} % |")
+    overall = {k: coverage(np.concatenate([after[s][k] for s in sources])) for k in KEYS}
+    n_all = sum(len(pipe[s]["roll"]) for s in sources)
     print(
         f"default pipeline, all {n_all} images of {folder.name}: ±1σ holds "
         + ", ".join(f"{k} {overall[k]:.1f} %" for k in KEYS)
@@ -78,8 +70,8 @@ def _report(calib, folder: Path, scales: dict, floors: dict) -> tuple[dict, dict
     print("|---|---|")
     for k in KEYS:
         pairs = [
-            (e, math.hypot(sd, floors[s][k]) if s != "network" else sd)
-            for s in ("network", *REFINED)
+            (e, float(np.hypot(sd * values(s, k)[1], values(s, k)[0])))
+            for s in sources
             for e, sd in pipe[s][k]
         ]
         a = np.asarray(pairs, float).reshape(-1, 2)
@@ -94,7 +86,7 @@ def _report(calib, folder: Path, scales: dict, floors: dict) -> tuple[dict, dict
             )
             + " |"
         )
-    return result, test
+    return result, after
 
 
 def main() -> None:
@@ -124,15 +116,15 @@ def main() -> None:
             f"{100 * STEEP_FLAGGED:.0f} % of {fitted['n_steep']} steep validation crops"
         )
     fit = ", ".join(map(str, args.fit))
-    for s in REFINED:
+    for s in ("network", *REFINED):
+        n = fitted["n_network"] if s == "network" else fitted["n_fit"][s]
         print(
-            f"fitted on {fit}: {fitted['n_fit'][s]} images {s}; floors (deg) "
-            + ", ".join(f"{k} {v:.2f}" for k, v in floors[s].items())
+            f"fitted on {fit}: {n} images {s}; "
+            + ", ".join(f"{k} {scales[s][k]:.3f} x sigma (+) {floors[s][k]:.2f} deg" for k in KEYS)
         )
-    print("network scales: " + ", ".join(f"{k} {v:.3f}" for k, v in scales["network"].items()))
     result = {
         "scales": scales,
-        "refined_floor_deg": floors,
+        "floor_deg": floors,
         "low_confidence_pitch_std_deg": threshold,
         "n_fit": fitted["n_fit"],
         "n_network": fitted["n_network"],
@@ -152,7 +144,7 @@ def main() -> None:
         grid = np.linspace(0.1, 3, 30)
         fig, ax = plt.subplots(figsize=(5, 5))
         ax.plot(2 * norm.cdf(grid) - 1, 2 * norm.cdf(grid) - 1, "k--", lw=0.8, label="ideal")
-        for s in scales:
+        for s in plotted:
             for k in KEYS:
                 z = np.abs(plotted[s][k])
                 if len(z):

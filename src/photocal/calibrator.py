@@ -272,11 +272,11 @@ class Calibrator:
         self.bins, self.preprocess = bins, preprocess
         self.info, self.flip_tta = info or {}, flip_tta
         self.refine = refine
-        # Per-source, per-parameter factors making +-1 sigma hold the truth 68 % of the time
-        # (fitted on validation scenes by benchmarks/uncertainty.py, stored in the checkpoint).
+        # The sigma calibration making +-1 sigma hold the truth 68 % of the time, per source of
+        # the answer ("network" or a model of the lines; "refined": the pooled fit a model
+        # without its own falls back to) and parameter: a scale on the raw sigma and degrees
+        # added in quadrature (photocal.eval.uncertainty, stored in the checkpoint).
         self.std_scale = (info or {}).get("uncertainty_scale", {})
-        # Degrees added in quadrature to the refinement's posterior sigma, per kind of
-        # refinement (same benchmark; a checkpoint with one kind uses it for both).
         self.std_floor = (info or {}).get("uncertainty_floor_deg", {})
         # A calibrated pitch sigma above this (radians) earns the "low confidence" warning.
         self.low_confidence_pitch_std = math.radians(
@@ -499,11 +499,23 @@ class Calibrator:
         # sigma of the focal length 2 %: d vfov = sin(vfov) d log f
         return exif_v, EXIF_FOCAL_REL_STD * math.sin(exif_v), "exif", notes
 
-    def _scaled_std(self, source: str, **stds) -> dict:
-        """``{name_std: sigma}`` scaled by the checkpoint's factors for ``source``."""
-        scale = self.std_scale.get(source, {})
+    def _calibrated_std(self, source: str, **stds) -> dict:
+        """``{name_std: sigma}`` as reported: each raw sigma times the checkpoint's scale for
+        ``source``, widened by its floor in quadrature. A model of the lines without its own
+        values takes the pooled "refined" ones; None (no pitch) and 0 (a given parameter)
+        stay as they are."""
+
+        def values(table: dict) -> dict:
+            if source in table or source == "network":
+                return table.get(source, {})
+            return table.get("refined", {})
+
+        scale, floor = values(self.std_scale), values(self.std_floor)
         return {
-            f"{k}_std": None if sd is None else sd * scale.get(k, 1.0) for k, sd in stds.items()
+            f"{k}_std": math.hypot(sd * scale.get(k, 1.0), math.radians(floor.get(k, 0.0)))
+            if sd
+            else sd
+            for k, sd in stds.items()
         }
 
     def _refined(
@@ -533,14 +545,9 @@ class Calibrator:
         fusion = {"model": r.model, "inliers": r.inliers}
         if not r.refined:
             return est.replace(fusion=fusion)
-        stds = self._scaled_std("refined", roll=r.roll_std, pitch=r.pitch_std, vfov=r.vfov_std)
-        floors = self.std_floor.get(r.model, self.std_floor.get("refined", {}))
-        for k, floor in floors.items():
-            sd = stds[f"{k}_std"]
-            if k == "vfov" and est.vfov_source == "exif":
-                continue  # the floor is the lines' focal error; this focal length is EXIF's
-            if sd:  # a given (fixed) parameter keeps its zero
-                stds[f"{k}_std"] = math.hypot(sd, math.radians(floor))
+        stds = self._calibrated_std(r.model, roll=r.roll_std, pitch=r.pitch_std, vfov=r.vfov_std)
+        if est.vfov_source == "exif":  # the calibration is the lines' focal error; this is EXIF's
+            stds["vfov_std"] = r.vfov_std
         source = est.vfov_source
         if r.focal_from_lines and source == "network":
             source = "lines"
@@ -594,7 +601,7 @@ class Calibrator:
                 f"unusual aspect ratio {aspect:.2f}: the photo looks cropped or "
                 "stitched, so its principal point may not be at the centre"
             )
-        stds = self._scaled_std(
+        stds = self._calibrated_std(
             "network",
             roll=float(d["roll_std"][0]),
             pitch=pitch_std,

@@ -226,6 +226,23 @@ def export_onnx(checkpoint: str | Path, out: str | Path) -> Path:
     return out
 
 
+def update_onnx_info(src: str | Path, dst: str | Path, updates: dict) -> Path:
+    """Copy an ONNX export to ``dst`` with ``updates`` merged into its photocal ``info``
+    metadata; the graph and its weights (float or int8) are kept byte for byte."""
+    import onnx
+
+    proto = onnx.load(str(src))
+    meta = {p.key: p.value for p in proto.metadata_props}
+    _photocal_metadata(meta, src)  # not a photocal export: a one-line error
+    meta["photocal_info"] = json.dumps({**json.loads(meta.get("photocal_info", "{}")), **updates})
+    del proto.metadata_props[:]
+    for k, v in meta.items():
+        proto.metadata_props.add(key=k, value=v)
+    with atomic_path(dst) as partial:
+        onnx.save(proto, str(partial))
+    return Path(dst)
+
+
 def _float_nodes(graph, float_convs: int) -> list[str]:
     """Names of the nodes an int8 export keeps float: the heads (``Gemm``) and each
     convolution within the first ``float_convs`` of any path from the input."""

@@ -6,62 +6,40 @@ import numpy as np
 import pytest
 
 from photocal.cli import main
-from photocal.eval.uncertainty import (
-    KEYS,
-    MIN_FIT,
-    MIN_FIT_FLOOR,
-    REFINED,
-    fit_floor,
-    fit_network_scales,
-    fit_scales,
-    zs,
-)
+from photocal.eval.uncertainty import PARTS, fit_sigma, zs
 
 
-def _pairs(n, true_sd, reported_sd, seed=0):
-    err = np.random.default_rng(seed).normal(0, true_sd, n)
-    return list(zip(err, np.full(n, reported_sd)))
+def _pairs(n, scale, floor, seed=0):
+    """Raw sigmas spread over 0.3-10 degrees and errors drawn with the true sigma
+    hypot(scale * sigma, floor)."""
+    rng = np.random.default_rng(seed)
+    sd = np.exp(rng.uniform(np.log(0.3), np.log(10.0), n))
+    return list(zip(rng.normal(0, np.hypot(scale * sd, floor)), sd))
 
 
-def test_a_scale_makes_one_sigma_hold_68_percent():
-    pairs = {k: _pairs(4000, 2.0, 1.0, i) for i, k in enumerate(KEYS)}
-    scales = fit_scales(pairs)
-    for k in KEYS:
-        assert scales[k] == pytest.approx(2.0, rel=0.06)  # twice overconfident
-        assert (zs(pairs[k]) / scales[k] <= 1).mean() == pytest.approx(0.683, abs=0.01)
-    assert fit_scales({k: _pairs(MIN_FIT - 1, 2.0, 1.0) for k in KEYS}) == dict.fromkeys(KEYS, 1.0)
+def _thirds(pairs, floor, scale):
+    z = zs(sorted(pairs, key=lambda p: p[1]), floor, scale)
+    return [(part <= 1).mean() for part in np.array_split(z, PARTS)]
 
 
-def _folder(network, fused=()):
-    out = {s: dict.fromkeys(KEYS, []) for s in REFINED}
-    out["network"] = dict.fromkeys(KEYS, network)
-    out[REFINED[0]] = dict.fromkeys(KEYS, list(fused))
-    return out
+def test_a_scale_and_a_floor_are_recovered_together():
+    pairs = _pairs(6000, 1.5, 4.0)  # overconfident by half, and 4 degrees it cannot see
+    floor, scale = fit_sigma(pairs)
+    assert scale == pytest.approx(1.5, rel=0.1) and floor == pytest.approx(4.0, rel=0.15)
+    assert _thirds(pairs, floor, scale) == pytest.approx([0.6827] * PARTS, abs=0.02)
+    # A sigma that is right as it is stays as it is.
+    floor, scale = fit_sigma(_pairs(6000, 1.0, 0.0, seed=1))
+    assert scale == pytest.approx(1.0, rel=0.06) and floor < 0.3
 
 
-def test_the_network_scale_holds_the_worst_folder_on_the_photos_it_answers():
-    one = fit_network_scales([_folder(_pairs(4000, 2.0, 1.0))])
-    assert one == pytest.approx(dict.fromkeys(KEYS, 2.0), rel=0.06)
-    # Two kinds of camera, the network twice and three times overconfident: neither folder's
-    # coverage can be 68 %; the scale puts both equally far from it, between the two.
-    kinds = ((3000, 2.0, 0), (1000, 3.0, 1))
-    two = fit_network_scales([_folder(_pairs(n, sd, 1.0, i)) for n, sd, i in kinds])
-    for k in KEYS:
-        low, high = ((zs(_pairs(n, sd, 1.0, i)) <= two[k]).mean() for n, sd, i in kinds)
-        assert 2.0 < two[k] < 3.0 and low - 0.6827 == pytest.approx(0.6827 - high, abs=0.01)
-    # The photos the lines answer have sigmas of their own (their floors): they do not count.
-    fused = [(5.0, 1.0)] * 1000
-    assert fit_network_scales([_folder(_pairs(4000, 2.0, 1.0), fused)]) == one
-    assert fit_network_scales([_folder(_pairs(MIN_FIT - 1, 2.0, 1.0))]) is None
-
-
-def test_a_floor_covers_what_the_sigma_misses():
-    pairs = _pairs(4000, 3.0, 0.5)  # a tiny posterior sigma, errors of 3 degrees
-    floor = fit_floor(pairs)
-    assert floor == pytest.approx(np.sqrt(3.0**2 - 0.5**2), rel=0.08)
-    assert (zs(pairs, floor) <= 1).mean() == pytest.approx(0.683, abs=0.01)
-    assert fit_floor(_pairs(4000, 0.5, 1.0)) == 0.0  # already covered
-    assert fit_floor(_pairs(MIN_FIT_FLOOR - 1, 3.0, 0.5)) == 0.0  # too few to fit
+def test_one_scale_alone_would_miss_the_ends_that_the_pair_holds():
+    pairs = _pairs(6000, 1.0, 3.0, seed=2)
+    # The one scale holding 68 % over all: the smallest sigmas (where the floor dominates) are
+    # under-covered and the largest over-covered.
+    one = float(np.quantile(zs(pairs), 0.6827))
+    low, *_, high = _thirds(pairs, 0.0, one)
+    assert low < 0.55 and high > 0.8
+    assert max(abs(c - 0.6827) for c in _thirds(pairs, *fit_sigma(pairs))) < 0.02
 
 
 def test_fit_uncertainty_writes_a_checkpoint_the_calibrator_reads(folder, tmp_path, capsys):
@@ -76,10 +54,11 @@ def test_fit_uncertainty_writes_a_checkpoint_the_calibrator_reads(folder, tmp_pa
     assert info["uncertainty_scale"] == fitted["uncertainty_scale"]
     assert info["uncertainty_floor_deg"] == fitted["uncertainty_floor_deg"]
     assert sum(fitted["n_fit"].values()) + fitted["n_network"] == 6  # every image counted
-    # Six images fit no scale: the checkpoint's own are kept, and the output says so.
+    # Six images fit nothing: the checkpoint's own values for the network are kept, and the
+    # output says so.
     shipped = Calibrator.load(backend="torch")
     assert fitted["uncertainty_scale"]["network"] == pytest.approx(shipped.std_scale["network"])
-    assert "scales not fitted" in said.err
+    assert "calibration not fitted" in said.err
     assert info["low_confidence_pitch_std_deg"] == pytest.approx(
         shipped.info["low_confidence_pitch_std_deg"]
     )  # the same pitch scale: the same threshold
@@ -93,4 +72,26 @@ def test_fit_uncertainty_writes_a_checkpoint_the_calibrator_reads(folder, tmp_pa
     assert main(["model", "fit-uncertainty", "--fit", str(tmp_path), "-o", str(out)]) == 1
     assert "labels.json" in capsys.readouterr().err
     assert main(["model", "fit-uncertainty", "--fit", str(folder), "-o", "x.onnx"]) == 2
-    assert "a .safetensors checkpoint is needed" in capsys.readouterr().err
+    assert "must be a .safetensors file" in capsys.readouterr().err
+
+
+def test_fit_uncertainty_calibrates_an_onnx_export_in_place_of_its_metadata(
+    folder, tmp_path, capsys
+):
+    import onnx
+
+    from photocal import Calibrator
+    from photocal.calibrator import default_model_path
+
+    src = default_model_path("onnx")
+    out = tmp_path / "calibrated.onnx"
+    args = ["model", "fit-uncertainty", "--model", str(src), "--fit", str(folder), "-q"]
+    assert main([*args, "-o", str(out)]) == 0
+    fitted = json.loads(capsys.readouterr().out)
+    calib = Calibrator.load(out)
+    assert calib.std_scale == fitted["uncertainty_scale"]
+    assert calib.std_floor == fitted["uncertainty_floor_deg"]
+    # The graph and its int8 weights are the shipped export's, byte for byte.
+    assert onnx.load(str(out)).graph == onnx.load(str(src)).graph
+    assert main([*args, "-o", str(tmp_path / "x.safetensors")]) == 2
+    assert "must be a .onnx file" in capsys.readouterr().err

@@ -51,10 +51,16 @@ def _cmd_model_fit_uncertainty(args) -> int:
     from ..model import update_checkpoint_info
 
     src = Path(args.model) if args.model else default_model_path()
-    for name, path in (("--model", src), ("-o", Path(args.out))):
-        if path.suffix != ".safetensors":
-            raise UsageError(f"{name} {path}: a .safetensors checkpoint is needed (ONNX files "
-                             "are made from one by 'photocal model export-onnx')")  # fmt: skip
+    out = Path(args.out)
+    if src.suffix not in (".safetensors", ".onnx"):
+        raise UsageError(f"--model {src}: a .safetensors checkpoint or an .onnx export is needed")
+    if out.suffix != src.suffix:
+        raise UsageError(f"-o {out}: must be a {src.suffix} file like --model {src.name} "
+                         "(an ONNX file is made by 'photocal model export-onnx')")  # fmt: skip
+    if not src.exists():
+        raise ValueError(f"{src}: no such model")
+    if src.suffix == ".onnx":
+        require("export", "writing the calibration into an ONNX file")
     for folder in args.fit:
         load_labels(folder)  # a bad folder fails before the model loads
     if args.steep:
@@ -62,7 +68,13 @@ def _cmd_model_fit_uncertainty(args) -> int:
     calib = Calibrator.load(src)
     fitted = fit_uncertainty(calib, args.fit, args.steep or [], progress=not args.quiet)
     keys = ("uncertainty_scale", "uncertainty_floor_deg", "low_confidence_pitch_std_deg")
-    update_checkpoint_info(src, args.out, {k: fitted[k] for k in keys if k in fitted})
+    updates = {k: fitted[k] for k in keys if k in fitted}
+    if src.suffix == ".onnx":
+        from ..runtime import update_onnx_info
+
+        update_onnx_info(src, out, updates)
+    else:
+        update_checkpoint_info(src, out, updates)
     print(json.dumps(fitted, indent=1))
     for w in fitted["warnings"]:
         print(f"photocal: warning: {w}", file=sys.stderr)
@@ -181,22 +193,27 @@ def register(sub) -> None:
     mf = msub.add_parser(
         "fit-uncertainty",
         help="fit the sigma scales, floors and low-confidence threshold on validation images",
-        description="Fit the factors that make +-1 sigma hold the truth for 68 % of images "
-        "(network scales, per-model floors of the line fusion, and with --steep the low-"
-        "confidence pitch threshold; without it the threshold follows the pitch scale) on "
-        "labelled validation folders, and write a checkpoint carrying them. The network's "
-        "scales need 200 images, a floor 50 images of its model of the lines; where there are "
+        description="Fit what makes +-1 sigma hold the truth for 68 %% of images, in each third "
+        "of them by sigma: per source of the answer (the network alone, each model of the line "
+        "fusion) and parameter a scale on the sigma and a floor added in quadrature; with "
+        "--steep also the low-confidence pitch threshold (without it the threshold follows the "
+        "pitch scale). Fitted on labelled validation folders, pooled; written into a copy of "
+        "the model (a .safetensors checkpoint, or an .onnx export, fitted on that export's own "
+        "answers). The network needs 200 images, a model of the lines 50; where there are "
         "fewer, a warning says what was kept instead.",
     )
     mf.add_argument(
         "--fit",
         required=True,
         action="append",
-        help="a labelled validation folder (data export); repeatable: one per kind of camera, the "
-        "scales then hold the worst folder nearest 68 %%",
+        help="a labelled validation folder (data export); repeatable (pooled)",
     )
-    mf.add_argument("--model", help="checkpoint to calibrate (default: the shipped one)")
-    mf.add_argument("-o", "--out", required=True, help="the calibrated checkpoint to write")
+    mf.add_argument(
+        "--model", help="checkpoint or ONNX export to calibrate (default: the shipped checkpoint)"
+    )
+    mf.add_argument(
+        "-o", "--out", required=True, help="the calibrated copy to write (same kind as --model)"
+    )
     mf.add_argument(
         "--steep",
         action="append",
