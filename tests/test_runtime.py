@@ -47,6 +47,20 @@ def test_the_shipped_onnx_model_is_the_checkpoint_in_int8():
     ]
     assert sorted(float_ops) == ["Conv"] * 6 + ["Gemm"] * 3
     assert sum(n.op_type == "Conv" for n in graph.node) == 130  # the rest quantized
+    assert _int8_weight_range(graph) <= 64  # see _int8_weight_range
+
+
+def _int8_weight_range(graph) -> int:
+    """The largest |weight| of an int8 graph. Within 64 (7 bits), ONNX Runtime's uint8 x int8
+    products cannot saturate in the 16-bit pairwise sums of CPUs without VNNI (AVX2), which
+    would make their answers differ from other CPUs' (2 x 255 x 64 <= 32767)."""
+    from onnx import numpy_helper
+
+    weights = [
+        numpy_helper.to_array(t) for t in graph.initializer if t.data_type == onnx.TensorProto.INT8
+    ]
+    assert weights
+    return int(max(np.abs(w.astype(int)).max() for w in weights))
 
 
 def test_the_onnx_backend_calibrates_without_importing_torch():
@@ -90,6 +104,7 @@ def test_export_onnx_writes_a_complete_model(tmp_path, capsys):
         for k, tol in INT8_AGREEMENT_DEG.items():
             assert math.degrees(abs(getattr(a, k) - getattr(b, k))) < tol, (photo, k)
     assert read_checkpoint_info(small) == read_checkpoint_info(out)
+    assert _int8_weight_range(onnx.load(small).graph) <= 64
     meta = load_onnx(small)[0].session.get_modelmeta().custom_metadata_map
     assert json.loads(meta["photocal_quantization"])["calibration_photos"] == len(PHOTOS)
     assert main(["model", "info", str(small)]) == 0

@@ -262,11 +262,14 @@ def quantize_onnx(
     out: str | Path,
     float_convs: int = INT8_FLOAT_CONVS,
 ) -> Path:
-    """Static int8 quantization of an exported model (QDQ: weights int8 per output channel,
-    activations uint8 with ranges calibrated on ``photos`` — uint8 RGB, each also mirrored, as
-    the calibrator preprocesses them); the heads and each network's first ``float_convs``
-    convolutions stay float. One self-contained ``.onnx`` with the model's metadata and a
-    ``photocal_quantization`` record; it runs where the float export does."""
+    """Static int8 quantization of an exported model (QDQ: weights int8 per output channel in
+    7 bits, activations uint8 with ranges calibrated on ``photos`` — uint8 RGB, each also
+    mirrored, as the calibrator preprocesses them); the heads and each network's first
+    ``float_convs`` convolutions stay float. Seven-bit weights keep ONNX Runtime's uint8 x int8
+    products from saturating on x86 CPUs without VNNI (AVX2, AVX-512F), whose 16-bit pairwise
+    sums would otherwise clamp, so every CPU computes the same answers. One self-contained
+    ``.onnx`` with the model's metadata and a ``photocal_quantization`` record; it runs where
+    the float export does."""
     from .extras import require
 
     require("export", "quantizing an ONNX model")
@@ -311,13 +314,13 @@ def quantize_onnx(
             graph = onnx.load(str(prepared), load_external_data=False).graph
             keep = _float_nodes(graph, float_convs)
             quantize_static(str(prepared), str(quantized), Reader(), quant_format=QuantFormat.QDQ,
-                            per_channel=True, weight_type=QuantType.QInt8,
+                            per_channel=True, reduce_range=True, weight_type=QuantType.QInt8,
                             activation_type=QuantType.QUInt8,
                             calibrate_method=CalibrationMethod.MinMax,
                             nodes_to_exclude=keep)  # fmt: skip
         proto = onnx.load(str(quantized))
     meta["photocal_quantization"] = json.dumps(
-        {"scheme": "int8 QDQ, weights per channel, activations uint8 (min-max)",
+        {"scheme": "int8 QDQ, weights per channel in 7 bits, activations uint8 (min-max)",
          "float": f"heads and each network's first {float_convs} convolutions",
          "calibration_photos": len(batches)}
     )  # fmt: skip
