@@ -109,12 +109,14 @@ def main() -> None:
 
     fitted = fit_uncertainty(calib, args.fit, args.steep)
     scales, floors = fitted["uncertainty_scale"], fitted["uncertainty_floor_deg"]
-    threshold = fitted.get("low_confidence_pitch_std_deg")
-    if threshold is not None:
+    threshold = fitted["low_confidence_pitch_std_deg"]
+    if "n_steep" in fitted:
         print(
             f"low-confidence threshold: pitch sigma {threshold:.2f} deg flags "
             f"{100 * STEEP_FLAGGED:.0f} % of {fitted['n_steep']} steep validation crops"
         )
+    else:  # without --steep it follows the pitch scale
+        print(f"low-confidence threshold: pitch sigma {threshold:.2f} deg (no --steep: rescaled)")
     fit = ", ".join(map(str, args.fit))
     for s in ("network", *REFINED):
         n = fitted["n_network"] if s == "network" else fitted["n_fit"][s]
