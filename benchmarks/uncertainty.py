@@ -33,20 +33,24 @@ from photocal.eval.uncertainty import (
 )
 
 
-def _report(calib, folder: Path, scales: dict, floors: dict) -> tuple[dict, dict]:
+def _report(calib, folder: Path) -> tuple[dict, dict]:
     """Coverage of +-1 sigma on a labelled test folder, before (raw sigmas) and after the
-    calibration; and the calibrated |error| / sigma of each source's images (for the plot)."""
+    calibration ``calib`` carries; and the calibrated |error| / sigma of each source's images
+    (for the plot)."""
     fitted = calib.std_scale, calib.std_floor
     calib.std_scale, calib.std_floor = {}, {}  # raw sigmas, calibrated below
     pipe = collect(calib, folder)  # the default pipeline: fused with the lines where they allow
     calib.std_scale, calib.std_floor = fitted
     sources = ("network", *REFINED)
-
-    def values(s, k):  # a model without its own fit takes the pooled one, as the calibrator does
-        key = s if s in scales else "refined"
-        return floors[key][k], scales[key][k]
-
-    after = {s: {k: zs(pipe[s][k], *values(s, k)) for k in KEYS} for s in sources}
+    # (|error|, reported sigma) per source and parameter, as the calibrator would report them
+    reported = {}
+    for s in sources:
+        scale, floor = calib.sigma_calibration(s)
+        for k in KEYS:
+            a = np.asarray(pipe[s][k], float).reshape(-1, 2)
+            sd = np.hypot(scale.get(k, 1.0) * a[:, 1], floor.get(k, 0.0))
+            reported[s, k] = np.stack([np.abs(a[:, 0]), sd], 1)
+    after = {s: {k: reported[s, k][:, 0] / reported[s, k][:, 1] for k in KEYS} for s in sources}
     result = {"sources": {}}
     print(f"{folder}:")
     print("| source | parameter | n (test) | ±1σ coverage before | after |")
@@ -69,12 +73,7 @@ def _report(calib, folder: Path, scales: dict, floors: dict) -> tuple[dict, dict
     print("| parameter | ±1σ coverage in each quartile of the reported σ (σ ranges, deg) |")
     print("|---|---|")
     for k in KEYS:
-        pairs = [
-            (e, float(np.hypot(sd * values(s, k)[1], values(s, k)[0])))
-            for s in sources
-            for e, sd in pipe[s][k]
-        ]
-        a = np.asarray(pairs, float).reshape(-1, 2)
+        a = np.concatenate([reported[s, k] for s in sources])
         edges = np.quantile(a[:, 1], [0, 0.25, 0.5, 0.75, 1])
         q = np.clip(np.searchsorted(edges[1:-1], a[:, 1], side="right"), 0, 3)
         cov_q = [coverage(a[q == i, 0] / a[q == i, 1]) for i in range(4)]
@@ -134,7 +133,7 @@ def main() -> None:
     }
     plotted = None  # the first test folder's
     for folder in args.test:
-        result["test"][str(folder)], after = _report(calib, folder, scales, floors)
+        result["test"][str(folder)], after = _report(calib, folder)
         plotted = after if plotted is None else plotted
     if args.plot:
         import matplotlib

@@ -499,18 +499,23 @@ class Calibrator:
         # sigma of the focal length 2 %: d vfov = sin(vfov) d log f
         return exif_v, EXIF_FOCAL_REL_STD * math.sin(exif_v), "exif", notes
 
-    def _calibrated_std(self, source: str, **stds) -> dict:
-        """``{name_std: sigma}`` as reported: each raw sigma times the checkpoint's scale for
-        ``source``, widened by its floor in quadrature. A model of the lines without its own
-        values takes the pooled "refined" ones; None (no pitch) and 0 (a given parameter)
-        stay as they are."""
+    def sigma_calibration(self, source: str) -> tuple[dict, dict]:
+        """The checkpoint's sigma calibration for a source of the answer ("network" or a model
+        of the lines): ``({parameter: scale}, {parameter: floor_deg})``, the reported sigma
+        being ``hypot(scale * raw, floor)``. A model of the lines without its own values takes
+        the pooled "refined" ones; a parameter missing from either keeps its raw sigma."""
 
         def values(table: dict) -> dict:
             if source in table or source == "network":
                 return table.get(source, {})
             return table.get("refined", {})
 
-        scale, floor = values(self.std_scale), values(self.std_floor)
+        return values(self.std_scale), values(self.std_floor)
+
+    def _calibrated_std(self, source: str, **stds) -> dict:
+        """``{name_std: sigma}`` as reported (:meth:`sigma_calibration`); None (no pitch) and 0
+        (a given parameter) stay as they are."""
+        scale, floor = self.sigma_calibration(source)
         return {
             f"{k}_std": math.hypot(sd * scale.get(k, 1.0), math.radians(floor.get(k, 0.0)))
             if sd

@@ -217,13 +217,20 @@ def export_onnx(checkpoint: str | Path, out: str | Path) -> Path:
         "photocal_info": json.dumps(info),
         "photocal_source": Path(checkpoint).name,
     }
+    onnx.checker.check_model(proto)
+    return _save_onnx(proto, meta, out)
+
+
+def _save_onnx(proto, meta: dict, out: str | Path) -> Path:
+    """Write ``proto`` to ``out`` (atomically) with ``meta`` as its whole metadata."""
+    import onnx
+
     del proto.metadata_props[:]
     for k, v in meta.items():
         proto.metadata_props.add(key=k, value=v)
-    onnx.checker.check_model(proto)
     with atomic_path(out) as partial:
         onnx.save(proto, str(partial))
-    return out
+    return Path(out)
 
 
 def update_onnx_info(src: str | Path, dst: str | Path, updates: dict) -> Path:
@@ -235,12 +242,7 @@ def update_onnx_info(src: str | Path, dst: str | Path, updates: dict) -> Path:
     meta = {p.key: p.value for p in proto.metadata_props}
     _photocal_metadata(meta, src)  # not a photocal export: a one-line error
     meta["photocal_info"] = json.dumps({**json.loads(meta.get("photocal_info", "{}")), **updates})
-    del proto.metadata_props[:]
-    for k, v in meta.items():
-        proto.metadata_props.add(key=k, value=v)
-    with atomic_path(dst) as partial:
-        onnx.save(proto, str(partial))
-    return Path(dst)
+    return _save_onnx(proto, meta, dst)
 
 
 def _float_nodes(graph, float_convs: int) -> list[str]:
@@ -324,9 +326,4 @@ def quantize_onnx(
          "float": f"heads and each network's first {float_convs} convolutions",
          "calibration_photos": len(batches)}
     )  # fmt: skip
-    del proto.metadata_props[:]
-    for k, v in meta.items():
-        proto.metadata_props.add(key=k, value=v)
-    with atomic_path(out) as partial:
-        onnx.save(proto, str(partial))
-    return out
+    return _save_onnx(proto, meta, out)

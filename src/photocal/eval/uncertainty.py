@@ -40,7 +40,7 @@ __all__ = [
 
 KEYS = ("roll", "pitch", "vfov")
 MIN_FIT = 200  # images the network must answer for its own fit
-MIN_FIT_FLOOR = 50  # images a model of the lines must answer for its own fit (else pooled)
+MIN_FIT_MODEL = 50  # images a model of the lines must answer for its own fit (else pooled)
 PARTS = 3  # parts of a source's images, by raw sigma, each fitted to hold 68 %
 TARGET = 0.6827
 # The fusion's models of the lines (the network alone is the "network" source).
@@ -87,10 +87,11 @@ def fit_sigma(pairs, parts: int = PARTS) -> tuple[float, float]:
     err, sd = np.abs(a[order, 0]), a[order, 1]
     part = np.minimum(np.arange(len(sd)) * parts // max(len(sd), 1), parts - 1)
     counts = np.bincount(part, minlength=parts)
+    starts = np.searchsorted(part, np.arange(parts))  # the parts are contiguous: sorted
     best, arg = math.inf, (0.0, 1.0)
     for floor in _FLOORS:
         covered = err[None] <= np.hypot(_SCALES[:, None] * sd[None], floor)  # (scales, n)
-        share = np.stack([covered[:, part == i].sum(1) for i in range(parts)], 1) / counts
+        share = np.add.reduceat(covered, starts, axis=1) / counts
         dev = np.abs(share - TARGET)
         score = dev.max(1) + 1e-3 * dev.mean(1)
         i = int(np.argmin(score))
@@ -114,9 +115,9 @@ def fit_low_confidence(calib, panoramas: list[Path], progress: bool = True) -> t
     return float(np.quantile(sigmas, 1 - STEEP_FLAGGED)), len(sigmas)
 
 
-def coverage(z, scale=1.0) -> float:
-    """Percent of ``|z| / scale`` within 1."""
-    z = np.abs(np.asarray(z)) / scale
+def coverage(z) -> float:
+    """Percent of ``|z|`` within 1."""
+    z = np.abs(np.asarray(z))
     return float((z <= 1.0).mean() * 100) if len(z) else float("nan")
 
 
@@ -137,19 +138,19 @@ def fit_uncertainty(calib, folder, steep: list[Path] = (), progress: bool = True
     raw = collect(calib, folders, progress=progress)
     warnings = []
     fits = {}
-    # A model of the lines with fewer than MIN_FIT_FLOOR images takes the fit of all fused
+    # A model of the lines with fewer than MIN_FIT_MODEL images takes the fit of all fused
     # images pooled (stored as "refined", which the calibrator falls back to).
     pooled = {k: sum((raw[s][k] for s in REFINED), []) for k in KEYS}
-    if len(pooled["roll"]) < MIN_FIT_FLOOR:
+    if len(pooled["roll"]) < MIN_FIT_MODEL:
         warnings.append(
             f"only {len(pooled['roll'])} images fused with their lines (fewer than "
-            f"{MIN_FIT_FLOOR}): nothing fitted for them, the fusion's own sigmas stand"
+            f"{MIN_FIT_MODEL}): nothing fitted for them, the fusion's own sigmas stand"
         )
         fits["refined"] = dict.fromkeys(KEYS, (0.0, 1.0))
     else:
         fits["refined"] = {k: fit_sigma(pooled[k]) for k in KEYS}
     for s in REFINED:
-        own = len(raw[s]["roll"]) >= MIN_FIT_FLOOR
+        own = len(raw[s]["roll"]) >= MIN_FIT_MODEL
         fits[s] = {k: fit_sigma(raw[s][k]) for k in KEYS} if own else dict(fits["refined"])
     n_network, n_all = (
         len(raw["network"]["roll"]),
