@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from photocal.cli import main
-from photocal.eval.uncertainty import PARTS, fit_sigma, zs
+from photocal.eval.uncertainty import PARTS, _same_raw_threshold, fit_sigma, zs
 
 
 def _pairs(n, scale, floor, seed=0):
@@ -40,6 +40,17 @@ def test_one_scale_alone_would_miss_the_ends_that_the_pair_holds():
     low, *_, high = _thirds(pairs, 0.0, one)
     assert low < 0.55 and high > 0.8
     assert max(abs(c - 0.6827) for c in _thirds(pairs, *fit_sigma(pairs))) < 0.02
+
+
+def test_without_steep_crops_the_threshold_keeps_flagging_the_same_raw_sigma():
+    # A floor and a scale before, another pair after: the raw pitch sigma that sat on the
+    # threshold before sits on the new one (a ratio of scales would ignore the floors).
+    before, after = (5.0, 1.0), (0.0, 1.2)
+    raw = 9.0
+    threshold = float(np.hypot(before[1] * raw, before[0]))
+    new = _same_raw_threshold(threshold, before, after)
+    assert new == pytest.approx(np.hypot(after[1] * raw, after[0]), rel=1e-9)
+    assert abs(new - threshold * after[1] / before[1]) > 1.0
 
 
 def test_fit_uncertainty_writes_a_checkpoint_the_calibrator_reads(folder, tmp_path, capsys):

@@ -121,6 +121,14 @@ def coverage(z) -> float:
     return float((z <= 1.0).mean() * 100) if len(z) else float("nan")
 
 
+def _same_raw_threshold(threshold: float, before: tuple, after: tuple) -> float:
+    """The calibrated sigma (degrees) that flags the raw sigma ``threshold`` flagged under the
+    network's calibration ``before``, under ``after`` (each ``(floor_deg, scale)``)."""
+    (f0, s0), (f1, s1) = before, after
+    raw = math.sqrt(max(threshold**2 - f0**2, 0.0)) / s0
+    return math.hypot(s1 * raw, f1)
+
+
 def fit_uncertainty(calib, folder, steep: list[Path] = (), progress: bool = True) -> dict:
     """Fit the scales and floors of every source and (with ``steep`` panoramas) the
     low-confidence threshold on a labelled validation folder, or several (Table 1's cameras and
@@ -184,9 +192,10 @@ def fit_uncertainty(calib, folder, steep: list[Path] = (), progress: bool = True
             calib, list(steep), progress
         )
     else:  # the same raw sigma as before keeps being flagged
-        ratio = scales["network"]["pitch"] / before["scale"].get("pitch", 1.0)
-        fitted["low_confidence_pitch_std_deg"] = (
-            math.degrees(calib.low_confidence_pitch_std) * ratio
+        fitted["low_confidence_pitch_std_deg"] = _same_raw_threshold(
+            math.degrees(calib.low_confidence_pitch_std),
+            (before["floor"].get("pitch", 0.0), before["scale"].get("pitch", 1.0)),
+            fits["network"]["pitch"],
         )
     calib.low_confidence_pitch_std = math.radians(fitted["low_confidence_pitch_std_deg"])
     return {
