@@ -226,3 +226,24 @@ def test_an_estimate_is_a_value(calib):
     assert est.warned("x").warnings == (*est.warnings, "x") and "x" not in est.warnings
     cam = est.camera
     assert cam.focal_px == est.focal_px and cam.horizon_offset == est.horizon_offset
+
+
+def test_a_16_bit_grey_photo_is_the_same_photo_in_8_bits(calib, tmp_path):
+    from PIL import Image
+
+    from photocal.calibrator import example_photo_path
+
+    grey = np.asarray(Image.open(example_photo_path()).convert("L")).astype(np.uint16)
+    Image.fromarray(grey * 257).save(tmp_path / "g16.png")  # mode I;16
+    Image.fromarray(grey.astype(np.uint8)).save(tmp_path / "g8.png")
+    assert Image.open(tmp_path / "g16.png").mode.startswith("I")
+    a, b = (calib.calibrate(tmp_path / n, refine=False) for n in ("g16.png", "g8.png"))
+    assert (a.vfov, a.pitch, a.roll) == pytest.approx((b.vfov, b.pitch, b.roll), abs=1e-6)
+
+
+def test_the_network_alone_reads_a_file_alike_however_it_is_asked(calib):
+    from photocal.calibrator import example_photo_path
+
+    alone = Calibrator.load(refine=False).calibrate(example_photo_path())
+    per_call = calib.calibrate(example_photo_path(), refine=False)
+    assert (per_call.vfov, per_call.pitch, per_call.roll) == (alone.vfov, alone.pitch, alone.roll)

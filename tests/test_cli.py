@@ -336,6 +336,20 @@ def test_overlays_of_same_named_inputs_are_all_kept(tmp_path, capsys):
     assert made == ["day/x.jpeg.jpg", "day/x.jpg.jpg", "night/x.jpg", "night/x.png.jpg"]
 
 
+def test_an_overlay_never_overwrites_a_photo(tmp_path, capsys):
+    photo = _photo(tmp_path / "x.jpg")
+    before = photo.read_bytes()
+    for folder in (tmp_path, tmp_path / "."):
+        code, _, err = _run(["calibrate", str(photo), "-q", "--overlay", str(folder)], capsys)
+        assert code == 2 and "would overwrite that photo" in err and err.count("\n") == 1
+    assert photo.read_bytes() == before
+    # In a batch one such photo refuses the run before any overlay is written.
+    png = _photo(tmp_path / "y.png", seed=3)
+    code, _, _ = _run(["calibrate", str(png), str(photo), "--overlay", str(tmp_path)], capsys)
+    assert code == 2 and photo.read_bytes() == before
+    assert not (tmp_path / "y.png.jpg").exists()
+
+
 def test_output_file_drops_a_partial_last_line_on_resume(tmp_path, capsys):
     (tmp_path / "in").mkdir()
     for i in range(3):

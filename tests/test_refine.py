@@ -239,6 +239,11 @@ def test_calibrator_fuses_by_default_explains_and_takes_gravity(tmp_path, capsys
     assert main(["calibrate", str(path), "--json", "--roll-deg", "5", "--pitch-deg", "-10"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["refined"] is True and out["roll_deg"] == 5 and out["pitch_deg"] == -10
+    every = ["--json", "--roll-deg", "5", "--pitch-deg", "-10", "--vfov-deg", "60"]
+    assert main(["calibrate", str(path), *every]) == 0  # nothing is left for the lines
+    out = json.loads(capsys.readouterr().out)
+    assert out["refined"] is False and out["fusion"] == {"model": "network", "inliers": 0}
+    assert (out["vfov_deg"], out["pitch_deg"], out["roll_deg"]) == (60, -10, 5)
     assert main(["calibrate", str(path), "--pitch-deg", "95"]) == 2
     assert "--pitch-deg 95 is impossible" in capsys.readouterr().err
 

@@ -327,20 +327,25 @@ class Calibrator:
             return cls(net, bins, pre, info, device, flip_tta, refine)
         from .extras import require
 
-        require("torch", "running a .safetensors checkpoint (or its ONNX export: --backend onnx)")
+        require(
+            "torch",
+            "running on PyTorch (a .safetensors checkpoint, or --backend torch; an ONNX export "
+            "runs without it: --backend onnx)",
+        )
         from .model import load_checkpoint
 
         model, bins, pre, info = load_checkpoint(path or default_model_path(), device)
         return cls(model, bins, pre, info, device, flip_tta, refine)
 
     # ------------------------------------------------------------------ inputs
-    def _load(self, image) -> LoadedImage:
-        """A path, PIL image or uint8 RGB array -> :class:`LoadedImage` (too small: ValueError)."""
-        loaded = self._read(image)
+    def _load(self, image, refine: bool | None = None) -> LoadedImage:
+        """A path, PIL image or uint8 RGB array -> :class:`LoadedImage` (too small: ValueError),
+        a file decoded at the resolution ``refine`` (default: the calibrator's) needs."""
+        loaded = self._read(image, self.refine if refine is None else refine)
         check_min_side(loaded.width, loaded.height, loaded.path or "image")
         return loaded
 
-    def _read(self, image) -> LoadedImage:
+    def _read(self, image, refine: bool) -> LoadedImage:
         if isinstance(image, np.ndarray):
             if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
                 raise ValueError(
@@ -352,7 +357,7 @@ class Calibrator:
             return LoadedImage(arr, arr.shape[1], arr.shape[0])
         path = image if isinstance(image, (bytes, bytearray)) else Path(image)
         # The network needs little resolution; line refinement wants a few hundred pixels.
-        target = REFINE_HEIGHT if self.refine else 4 * self.preprocess.effective_height
+        target = REFINE_HEIGHT if refine else 4 * self.preprocess.effective_height
         pil, (w, h), exif = open_photo(path, draft_height=target, with_exif=True)
         exif_v, note = exif_prior(exif, w, h)
         name = None if isinstance(path, (bytes, bytearray)) else str(path)
@@ -451,7 +456,7 @@ class Calibrator:
     ) -> list[CameraEstimate]:
         refine = self.refine if refine is None else refine
         check_given(vfov=vfov, focal_px=focal_px, roll=roll, pitch=pitch)
-        loaded = [self._load(im) for im in images]
+        loaded = [self._load(im, refine) for im in images]
         if not loaded:
             return []
         probs = self.predict_distributions([x.pixels for x in loaded])
@@ -469,7 +474,8 @@ class Calibrator:
                 est = est.replace(roll=float(roll), roll_std=0.0)
             if pitch is not None:  # a given pitch stands even where the horizon cannot
                 est = est.replace(pitch=float(pitch), pitch_std=0.0)
-            if refine and est.pitch is not None:
+            all_given = est.vfov_source == "given" and roll is not None and pitch is not None
+            if refine and est.pitch is not None and not all_given:  # nothing left to refine
                 est = self._refined(
                     est,
                     image.pixels,

@@ -122,12 +122,29 @@ def open_photo(path: str | Path | bytes, draft_height: int | None = None, with_e
     orientation = img.getexif().get(0x0112, 1)
     img = ImageOps.exif_transpose(img)
     if img.mode != "RGB":
-        img = img.convert("RGB")
+        img = _to_8bit(img).convert("RGB")
     if draft_height is None and not with_exif:
         return img
     if orientation in (5, 6, 7, 8):
         size = (size[1], size[0])
     return img, size, exif
+
+
+def _to_8bit(img: Image.Image) -> Image.Image:
+    """A 16-bit or 32-bit grey image scaled to 8 bits (Pillow's own conversion clips it:
+    a 16-bit photo would turn white). 16-bit modes, and 32-bit integers beyond 255, span
+    0-65535; floats 0-1 where they stay within it, else 0-65535 too."""
+    if not (img.mode.startswith("I") or img.mode == "F"):
+        return img
+    a = np.asarray(img, dtype=np.float64)
+    top = a.max(initial=0.0)
+    if img.mode == "F" and top <= 1.0:
+        full = 1.0
+    elif img.mode in ("I", "F") and top <= 255:
+        full = 255.0
+    else:
+        full = 65535.0
+    return Image.fromarray(np.clip(np.rint(a * (255.0 / full)), 0, 255).astype(np.uint8))
 
 
 def _unreadable(path, exc: Exception) -> ValueError:

@@ -212,3 +212,8 @@ def test_cli_insert_and_its_errors(tmp_path, capsys):
     bad.write_bytes(b"\xff\xd8\xff\xe0 not really")
     assert main(["insert", str(bad), "--at", "1,1", "--mesh", "cone", "-o", str(out)]) == 1
     assert "bad.jpg" in capsys.readouterr().err
+    # A point outside the photo is refused before its camera is estimated.
+    assert main(["insert", str(src), "--at", "5000,10", "--mesh", "cone", "-o", str(out)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "lies outside the" in err and "estimated camera" not in err
+    assert len(err.splitlines()) == 1

@@ -50,13 +50,16 @@ DEFAULT_SPP = 32
 MASK_SPP = 128  # the object's coverage inside its box (cheap: one bounce, a few pixels)
 
 
+def check_inside(x: float, y: float, width: int, height: int) -> None:
+    """``ValueError`` where pixel ``(x, y)`` lies outside a ``width`` x ``height`` image."""
+    if not (0 <= x <= width and 0 <= y <= height):
+        raise ValueError(f"point ({x:g}, {y:g}) lies outside the {width}x{height} image")
+
+
 def ground_point(camera: Camera, x: float, y: float, camera_height: float) -> np.ndarray:
     """The world point on the ground (y = 0) seen at pixel ``(x, y)``; ``ValueError`` above the
     horizon."""
-    if not (0 <= x <= camera.width and 0 <= y <= camera.height):
-        raise ValueError(
-            f"point ({x:g}, {y:g}) lies outside the {camera.width}x{camera.height} image"
-        )
+    check_inside(x, y, camera.width, camera.height)
     if not camera_height > 0:
         raise ValueError(f"camera height must be positive, got {camera_height}")
     ray = camera.pixels_to_world(np.array([[x, y]], float))[0]

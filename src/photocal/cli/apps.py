@@ -54,6 +54,9 @@ def _cmd_insert(args) -> int:
     mesh = load_mesh(args.mesh, up=args.up, height=args.object_height)
     image = read_rgb(args.image)
     h, w = image.shape[:2]
+    from ..apps.insert import check_inside, ground_point
+
+    check_inside(float(args.at[0]), float(args.at[1]), w, h)  # before the camera is estimated
     if angles[0] is None:
         from ..calibrator import Calibrator
 
@@ -71,8 +74,6 @@ def _cmd_insert(args) -> int:
             file=sys.stderr,
         )
     cam = Camera.from_vfov(w, h, *(math.radians(a) for a in angles))
-    from ..apps.insert import ground_point
-
     ground_point(cam, float(args.at[0]), float(args.at[1]), args.camera_height)  # fails first
     envmap, envmap_yaw, match = None, math.radians(args.envmap_yaw_deg), True
     if light == "photo":

@@ -196,6 +196,13 @@ def _cmd_calibrate(args) -> int:
     overlays = (
         dict(zip(files, overlay_paths(Path(args.overlay), files, example))) if args.overlay else {}
     )
+    inputs = {Path(f).resolve(): f for f in files}
+    for target in overlays.values():
+        if target.resolve() in inputs:  # never write over a photo
+            raise UsageError(
+                f"--overlay {args.overlay}: the overlay of {inputs[target.resolve()]} would "
+                "overwrite that photo: give another folder"
+            )
     failed = done_before = 0
     record = None
     if args.parquet:
@@ -539,6 +546,6 @@ def register(sub) -> None:
         metavar="DIR",
         help="also write the results as Parquet files in DIR; a rerun skips inputs done",
     )
-    c.add_argument("--threads", type=threads, default=0, help="CPU threads (default: all)")
+    c.add_argument("--threads", type=threads, default=0, help="CPU threads (0, the default: all)")
     c.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=_cmd_calibrate)

@@ -45,7 +45,8 @@ def _cmd_index(args) -> int:
         raise
     print(
         f"photocal: {r.added} added, {r.updated} updated, {r.unchanged} unchanged, "
-        f"{r.removed} removed, {len(r.failed)} failed; {n} photos in {args.db}",
+        f"{r.removed} removed, {len(r.failed)} failed; {n} photo{'' if n == 1 else 's'} "
+        f"in {args.db}",
         file=sys.stderr,
     )
     return 1 if r.failed else 0

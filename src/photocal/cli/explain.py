@@ -89,6 +89,6 @@ def register(sub) -> None:
     e.add_argument("--npy", help="also save the map(s) as a NumPy array: (H, W) for one head, "
                    "(3, H, W) for all")  # fmt: skip
     e.add_argument("--model", help="a .safetensors checkpoint (default: the shipped model)")
-    e.add_argument("--threads", type=threads, default=0, help="CPU threads (default: all)")
+    e.add_argument("--threads", type=threads, default=0, help="CPU threads (0, the default: all)")
     e.set_defaults(func=_cmd_explain)
     needs(e, "torch")
