@@ -357,7 +357,17 @@ def _signed_residuals(vps: np.ndarray, mid: np.ndarray, d: np.ndarray) -> np.nda
     ``mid``) and the ray from its midpoint to each vanishing point."""
     dx = vps[:, None, 0] - vps[:, None, 2] * mid[:, 0]
     dy = vps[:, None, 1] - vps[:, None, 2] * mid[:, 1]
-    return (dx * d[:, 1] - dy * d[:, 0]) / np.maximum(np.hypot(dx, dy), 1e-12)
+    # in place: the fit calls this on (candidates x points x probes, segments) arrays dozens
+    # of times a photo, where every temporary array costs as much as the arithmetic
+    out = dx * d[:, 1]
+    out -= dy * d[:, 0]
+    dx *= dx
+    dy *= dy
+    dx += dy
+    np.sqrt(dx, out=dx)
+    np.maximum(dx, 1e-12, out=dx)
+    out /= dx
+    return out
 
 
 class _Lines:
@@ -450,16 +460,21 @@ class _Fits:
         """``(M, K + 1, N)`` log of weight times density (the outlier last) and ``(M, N)``
         each segment's log-likelihood, for residuals ``r`` ``(M, K, N)`` and log mixing weights
         ``(M, K + 1)`` (minus infinity for a padded point)."""
-        z = r / (self.lines.sigma * scale)
-        comp = np.empty((len(r), self.k + 1, self.lines.n))
-        comp[:, :-1] = -0.5 * z * z - (self.lines.log_norm + math.log(scale))
-        comp[:, :-1] += log_w[:, :-1, None]
+        inliers = r / (self.lines.sigma * scale)  # then in place (see _signed_residuals)
+        inliers *= inliers
+        inliers *= -0.5
+        inliers -= self.lines.log_norm + math.log(scale)
+        inliers += log_w[:, :-1, None]
         out = (_LOG_UNIFORM + log_w[:, -1])[:, None]
-        comp[:, -1] = out
+        comp = np.concatenate(
+            [inliers, np.broadcast_to(out[:, :, None], (len(r), 1, r.shape[2]))], 1
+        )
         # the outlier's constant term is a safe shift: an inlier's is bounded above by its
         # density's peak (a few nats), and one far below it only underflows to nothing
-        rel = np.maximum(comp[:, :-1] - out[:, None], _EXP_FLOOR)  # see _Densities
-        return comp, out + np.log1p(np.exp(rel).sum(1))
+        inliers -= out[:, None]
+        np.maximum(inliers, _EXP_FLOOR, out=inliers)  # see _Densities
+        np.exp(inliers, out=inliers)
+        return comp, out + np.log1p(inliers.sum(1))
 
     def _log_weights(self, weights, cand):
         return np.log(np.maximum(weights, 1e-300)) + self.no_point[cand]
