@@ -196,7 +196,7 @@ def _cmd_calibrate(args) -> int:
     overlays = (
         dict(zip(files, overlay_paths(Path(args.overlay), files, example))) if args.overlay else {}
     )
-    inputs = {Path(f).resolve(): f for f in files}
+    inputs = {Path(f).resolve(): f for f in files} if overlays else {}
     for target in overlays.values():
         if target.resolve() in inputs:  # never write over a photo
             raise UsageError(
