@@ -555,3 +555,18 @@ def test_data_export_refuses_a_long_side_it_cannot_render(tmp_path, capsys):
     assert code == 2 and err.strip() == (
         "photocal data export: error: --long-side 0 is impossible: give 8 pixels or more"
     )
+
+
+def test_files_that_are_not_what_a_command_needs_are_said_in_one_line(tmp_path, capsys):
+    a_file = tmp_path / "afile"
+    a_file.write_text("x")
+    junk_db = tmp_path / "study.sqlite"
+    junk_db.write_bytes(b"not a database at all" * 100)
+    cases = [
+        (["data", "fetch", str(a_file)], f"{a_file}: already exists, and is not a folder"),
+        (["study", "analyse", "--db", str(junk_db), "--pairs", str(tmp_path), "--out",
+          str(tmp_path / "an")], f"{junk_db}: not a study database"),
+    ]  # fmt: skip
+    for args, says in cases:
+        code, _, err = _run(args, capsys)
+        assert code == 1 and err.strip().count("\n") == 0 and says in err, (args, err)

@@ -54,9 +54,16 @@ def test_train_writes_a_run_and_resumes(tiny_dataset, tmp_path):
     assert [m["step"] for m in lines] == [3, 6, 9, 12]
     assert all(m["score"] == m["vfov_median_deg"] for m in lines)  # score=vfov: its median alone
     with pytest.raises(ValueError, match="holds a run with other score"):  # resumed, summed anew
-        train(
-            resolve_config(overrides[:-1] + ["epochs=3"], data=data, out=str(run)), progress=False
-        )
+        other = overrides[:-1] + ["score=roll,pitch,vfov", "epochs=3"]
+        train(resolve_config(other, data=data, out=str(run)), progress=False)
+    with pytest.raises(ValueError, match="holds a run with other batch_size, lr"):
+        train(resolve_config(["lr=0.01", "batch_size=8"], out=str(run)), progress=False)
+    # A rerun that names nothing goes on with the run's own settings, not the defaults.
+    again = resolve_config(["epochs=3"], out=str(run))
+    assert (again.batch_size, again.score, again.input_size) == (4, "vfov", 64)
+    train(again, progress=False)
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [m["step"] for m in lines] == [3, 6, 9, 12, 15, 18]
 
     from photocal.calibrator import Calibrator
 
@@ -389,7 +396,10 @@ def test_loader_workers_share_an_epoch_without_overlap(tiny_dataset, workers):
     assert keys(workers) == keys(0) and len(keys(0)) == 24
 
 
-def test_ctrl_c_saves_the_run_at_the_end_of_its_step(tiny_dataset, tmp_path, monkeypatch, request):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])  # Ctrl-C; schedulers, docker
+def test_ctrl_c_saves_the_run_at_the_end_of_its_step(
+    tiny_dataset, tmp_path, monkeypatch, request, sig
+):
     import importlib
 
     import torch
@@ -400,7 +410,7 @@ def test_ctrl_c_saves_the_run_at_the_end_of_its_step(tiny_dataset, tmp_path, mon
     def interrupted_at_the_third(*args, **kwargs):
         calls.append(1)
         if len(calls) == 3:
-            signal.raise_signal(signal.SIGINT)  # as Ctrl-C: mid-step
+            signal.raise_signal(sig)  # as Ctrl-C: mid-step
         return step_loss(*args, **kwargs)
 
     monkeypatch.setattr(T, "_step_loss", interrupted_at_the_third)
@@ -414,8 +424,29 @@ def test_ctrl_c_saves_the_run_at_the_end_of_its_step(tiny_dataset, tmp_path, mon
     with pytest.raises(KeyboardInterrupt):
         train(cfg, progress=False)
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # given back
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
     state = torch.load(run / "last.pt", weights_only=False)
     assert state["state"]["step"] == 3  # the step under way when it came was finished, saved
     monkeypatch.setattr(T, "_step_loss", step_loss)
     train(cfg, progress=False)  # resumes there and ends
     assert torch.load(run / "last.pt", weights_only=False)["state"]["step"] == 12
+
+
+def test_a_damaged_run_or_dataset_is_named_before_any_step(tiny_dataset, tmp_path):
+    import shutil
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "last.pt").write_bytes(b"\x80\x04 not a training state")
+    cfg = resolve_config(["pretrained=false", "input_size=64", "workers=0"],
+                         data=str(tiny_dataset), out=str(run))  # fmt: skip
+    with pytest.raises(ValueError, match="last.pt: not a readable training state"):
+        train(cfg, progress=False)
+    data = tmp_path / "ds"
+    shutil.copytree(tiny_dataset, data)
+    (data / "val-00000.tar").write_bytes(b"junk")
+    cfg = resolve_config(["pretrained=false", "input_size=64", "workers=0"],
+                         data=str(data), out=str(tmp_path / "run2"))  # fmt: skip
+    with pytest.raises(ValueError, match="val-00000.tar: damaged"):
+        train(cfg, progress=False)
+    assert not (tmp_path / "run2").exists()  # refused before the run folder is made

@@ -9,6 +9,7 @@ from photocal.data.build import (
     BuildConfig,
     assign_splits,
     build_dataset,
+    check_dataset,
     export_labelled_folder,
     iter_shard,
     list_shards,
@@ -83,6 +84,61 @@ def test_export_labelled_folder(pano_folder, tmp_path):
         assert {"file", "vfov_deg", "pitch_deg", "roll_deg", "scene"} <= set(lab)
         with Image.open(tmp_path / "test" / lab["file"]) as im:
             assert max(im.size) == 200
+
+
+def test_a_damaged_shard_is_found_and_rebuilt(pano_folder, tmp_path):
+    out = tmp_path / "ds"
+    build_dataset(pano_folder, out, _cfg(), progress=False)
+    before = _digest(out)
+    check_dataset(out)  # whole: nothing to say
+    victim = out / sorted(before)[0]
+    victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])  # cut short
+    with pytest.raises(ValueError, match=f"{victim.name}: damaged"):
+        check_dataset(out)
+    build_dataset(pano_folder, out, _cfg(), progress=False)  # the rerun makes it again
+    assert _digest(out) == before
+    check_dataset(out)
+
+
+def test_a_panorama_changed_since_its_fetch_is_refused(pano_folder, tmp_path):
+    import shutil
+
+    from photocal.registry import sha256_file
+
+    panos = tmp_path / "panos"
+    shutil.copytree(pano_folder, panos)
+    manifest = json.loads((panos / "manifest.json").read_text())
+    for r in manifest["panoramas"]:
+        r["sha256"] = sha256_file(panos / r["file"])
+    (panos / "manifest.json").write_text(json.dumps(manifest))
+    build_dataset(panos, tmp_path / "ok", _cfg(), progress=False)  # as fetched: built
+    first, second = (panos / r["file"] for r in manifest["panoramas"][:2])
+    first.write_bytes(second.read_bytes())  # another valid panorama under its name
+    with pytest.raises(ValueError, match=f"{first.name}: not the file its manifest lists"):
+        build_dataset(panos, tmp_path / "bad", _cfg(), progress=False)
+
+
+def test_an_export_never_mixes_with_another(pano_folder, tmp_path):
+    build_dataset(pano_folder, tmp_path / "a", _cfg(), progress=False)
+    other = _cfg()
+    other.seed = 4
+    build_dataset(pano_folder, tmp_path / "b", other, progress=False)
+    out = tmp_path / "photos"
+    export_labelled_folder(pano_folder, tmp_path / "a", out, long_side=200, progress=False)
+    labels = (out / "labels.json").read_text()
+    # the same export again: finished, nothing changed
+    export_labelled_folder(pano_folder, tmp_path / "a", out, long_side=200, progress=False)
+    assert (out / "labels.json").read_text() == labels
+    for dataset, long_side in ((tmp_path / "b", 200), (tmp_path / "a", 120)):
+        with pytest.raises(ValueError, match="holds an export of another dataset"):
+            export_labelled_folder(pano_folder, dataset, out, long_side=long_side, progress=False)
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "holiday.jpg").write_bytes(b"x")
+    with pytest.raises(ValueError, match="not empty and not an export"):
+        export_labelled_folder(pano_folder, tmp_path / "a", tmp_path / "mine", progress=False)
+    with pytest.raises(ValueError, match="no such dataset folder"):
+        export_labelled_folder(pano_folder, tmp_path / "none", tmp_path / "new", progress=False)
+    assert not (tmp_path / "new").exists()
 
 
 def test_splits_keep_duplicate_files_of_a_scene_together():

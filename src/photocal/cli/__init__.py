@@ -9,6 +9,7 @@ before it does any work.
 from __future__ import annotations
 
 import argparse
+import errno
 import sys
 
 from ..extras import check_needs
@@ -36,6 +37,24 @@ def _version() -> str:
     return f"photocal {__version__}"
 
 
+# An operating system's error on a path, as what to fix there
+_OS_ERRORS = {
+    errno.EEXIST: "already exists, and is not a folder",
+    errno.ENOTDIR: "a file stands where a folder is needed",
+    errno.ENOENT: "no such file or folder",
+    errno.EACCES: "permission denied",
+    errno.ENOSPC: "no space left on the device",
+    errno.EROFS: "on a read-only file system",
+}
+
+
+def _said(exc: Exception) -> str:
+    """One line for an error: an ``OSError`` on a path names the path and the problem."""
+    if isinstance(exc, OSError) and exc.filename is not None and exc.errno in _OS_ERRORS:
+        return f"{exc.filename}: {_OS_ERRORS[exc.errno]}"
+    return str(exc)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     given = list(sys.argv[1:] if argv is None else argv)
@@ -53,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{getattr(args, 'command_prog', 'photocal')}: error: {exc}", file=sys.stderr)
         return 2
     except (ValueError, RuntimeError, OSError) as exc:
-        print(f"photocal: error: {exc}", file=sys.stderr)
+        print(f"photocal: error: {_said(exc)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("photocal: interrupted", file=sys.stderr)

@@ -35,6 +35,7 @@ import numpy as np
 from ..atomic import atomic_path
 from ..camera import Camera, pitch_to_rho, vfov_to_focal
 from ..panorama import Panorama, crop_from_panorama, load_panorama
+from ..registry import sha256_file
 from .augment import tonemap
 from .sampling import SamplerConfig, iter_cameras, sample_cameras
 from .sources import read_manifest
@@ -197,13 +198,58 @@ def _add_member(tar: tarfile.TarFile, name: str, data: bytes) -> None:
 
 
 class _PanoramaCache:
-    def __init__(self, folder: Path):
+    """Panoramas loaded once each, first checked against the checksum their manifest recorded:
+    a file changed since it was fetched would give crops of other pixels under its name."""
+
+    def __init__(self, folder: Path, records=()):
         self.folder, self.cache = folder, {}
+        self.sha256 = {r["file"]: r["sha256"] for r in records if r.get("sha256")}
 
     def __call__(self, file: str) -> Panorama:
         if file not in self.cache:
-            self.cache[file] = load_panorama(self.folder / file)
+            path = self.folder / file
+            want = self.sha256.get(file)
+            if want and path.is_file() and sha256_file(path) != want:
+                raise ValueError(
+                    f"{path}: not the file its manifest lists (another checksum): fetch it again"
+                )
+            self.cache[file] = load_panorama(path)
         return self.cache[file]
+
+
+def shard_crops(path: Path) -> int | None:
+    """The number of complete crops (image and label) in a shard; None where it cannot be read
+    (cut short, or not a shard)."""
+    try:
+        with tarfile.open(path) as tar:
+            names = [m.name for m in tar]
+    except (tarfile.TarError, OSError, EOFError):
+        return None
+    keys = [n.rsplit(".", 1)[0] for n in names]
+    return len(set(keys)) if len(keys) == 2 * len(set(keys)) else None
+
+
+def check_dataset(folder: str | Path, splits=SPLITS) -> None:
+    """``ValueError`` naming the first shard of ``splits`` that is damaged, or a split whose
+    shards hold other than the crops ``summary.json`` counts (a shard lost or cut short)."""
+    folder = Path(folder)
+    summary = json.loads((folder / "summary.json").read_text())
+    for split in splits:
+        total = 0
+        for path in list_shards(folder, split):
+            n = shard_crops(path)
+            if n is None:
+                raise ValueError(
+                    f"{path}: damaged (not a complete shard): rerun 'photocal data build' with "
+                    "the same settings to rebuild it"
+                )
+            total += n
+        want = summary["splits"][split]["crops"]
+        if total != want:
+            raise ValueError(
+                f"{folder}: its {split} shards hold {total} crops where its summary.json counts "
+                f"{want}: rerun 'photocal data build' with the same settings"
+            )
 
 
 def _shard_plan(records, split_of, cfg: BuildConfig) -> dict[str, list[list[tuple[int, int]]]]:
@@ -312,7 +358,7 @@ def build_dataset(
     (out / "splits.json").write_text(json.dumps(split_of, indent=1, sort_keys=True) + "\n")
 
     plan = _shard_plan(records, split_of, cfg)
-    panos = _PanoramaCache(panoramas)
+    panos = _PanoramaCache(panoramas, records)
     stats = {"drawn": 0, "rejected_vfov_range": 0, "rejected_roll": 0, "rejected_resolution": 0}
     total = sum(len(s) for shards in plan.values() for s in shards)
     bar = tqdm(
@@ -327,9 +373,11 @@ def build_dataset(
     for split, shards in plan.items():
         for k, items in enumerate(shards):
             path = out / f"{split}-{k:05d}.tar"
-            if path.exists():
+            if path.exists() and shard_crops(path) == len(items):
                 bar.update(len(items))
                 continue
+            if path.exists():  # cut short or damaged since: made again, byte for byte
+                tqdm.write(f"{path}: damaged, rebuilding it", file=sys.stderr)
             made += _write_shard(
                 path,
                 items,
@@ -488,12 +536,32 @@ def export_labelled_folder(
     if long_side < 8:
         raise ValueError(f"the long side must be 8 pixels or more, got {long_side}")
     panoramas, dataset, out = Path(panoramas), Path(dataset), Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    panos = _PanoramaCache(panoramas)
-    labels = []
+    if not dataset.is_dir():
+        raise ValueError(f"{dataset}: no such dataset folder")
     shards = list_shards(dataset, split)
     if not shards:
         raise ValueError(f"{dataset}: no {split} shards (build the dataset first)")
+    config_path = dataset / "config.json"
+    config = json.loads(config_path.read_text()) if config_path.exists() else {}
+    # What the folder holds, so that a rerun finishes this export and never mixes in another's
+    record = {
+        "dataset": sha256_file(config_path) if config_path.exists() else None,
+        "split": split,
+        "long_side": long_side,
+    }
+    record_path = out / "export.json"
+    if record_path.exists():
+        if json.loads(record_path.read_text()) != record:
+            raise ValueError(
+                f"{out}: holds an export of another dataset, split or --long-side; "
+                "choose a new --out folder"
+            )
+    elif out.is_dir() and any(out.iterdir()):
+        raise ValueError(f"{out}: not empty and not an export of this dataset; choose a new folder")
+    out.mkdir(parents=True, exist_ok=True)
+    record_path.write_text(json.dumps(record, indent=1) + "\n")
+    panos = _PanoramaCache(panoramas, config.get("panoramas", ()))
+    labels = []
     items = [lab for path in shards for lab in _shard_labels(path)]
     for n, lab in enumerate(
         tqdm(items, desc="export", unit="crop", disable=not progress, file=sys.stderr)

@@ -123,7 +123,12 @@ def read_manifest(folder: str | Path) -> list[dict]:
     path = Path(folder) / MANIFEST
     if not path.exists():
         raise ValueError(f"{folder}: no {MANIFEST} (run 'photocal data fetch {folder}' first)")
-    return json.loads(path.read_text())["panoramas"]
+    try:
+        return json.loads(path.read_text())["panoramas"]
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ValueError(
+            f"{path}: not a readable manifest ({exc}): fetch the folder again"
+        ) from None
 
 
 # --------------------------------------------------------------------------- KTX cubemaps

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import sqlite3
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +35,18 @@ PARAMS = {
     "roll": (1, 4, "roll error (°)", "true roll (°)"),
     "vfov": (2, 5, "vFoV error (°)", "true vFoV (°)"),
 }
+
+
+@contextmanager
+def _study_db(db: str | Path):
+    """The study's database, its errors said as one line naming the file."""
+    if not Path(db).is_file():
+        raise ValueError(f"{db}: no such study database")
+    try:
+        with sqlite3.connect(str(db)) as c:
+            yield c
+    except sqlite3.DatabaseError as exc:
+        raise ValueError(f"{db}: not a study database ({exc})") from None
 
 
 def pair_records(db: str | Path, pairs: list[dict], exclude: set[str] = frozenset()) -> list[dict]:
@@ -88,7 +101,7 @@ def participant_screening(db: str | Path) -> list[dict]:
     0.8 s). Reported, not removed: ``--exclude-flagged`` leaves their votes out."""
     from scipy.stats import binomtest
 
-    with sqlite3.connect(str(db)) as c:
+    with _study_db(db) as c:
         people = c.execute(
             "SELECT id, blocked, failed_sentinels, sentinels, source FROM participants"
         ).fetchall()
@@ -125,7 +138,7 @@ def participant_screening(db: str | Path) -> list[dict]:
 def study_votes(db: str | Path, exclude: set[str] = frozenset()) -> list[tuple[str, int, int]]:
     """Accepted votes on regular pairs: ``(participant, pair_id, chose_truth)``, without the
     participants in ``exclude``."""
-    with sqlite3.connect(str(db)) as c:
+    with _study_db(db) as c:
         rows = c.execute(
             "SELECT participant, pair_id, chose_truth FROM votes WHERE rejected = 0 AND "
             "sentinel = 0"

@@ -34,6 +34,7 @@ from torch.nn import functional as F
 
 from ..atomic import atomic_path
 from ..bins import default_bins
+from ..data.build import check_dataset
 from ..data.dataset import ShardStream, collate, encode_targets
 from ..decode import decode_distributions
 from ..model import (
@@ -151,11 +152,38 @@ def _parse_value(item: str, raw: str, kind: str):
     return float(value) if kind == "float" else value
 
 
+# What a resumed run may change: how long it goes on, how often it looks, where it runs.
+RESUMABLE_KEYS = (
+    "out",
+    "data",  # the same folder however it is spelt (checked as such)
+    "epochs",
+    "max_steps",
+    "max_minutes",
+    "patience",
+    "val_every",
+    "checkpoint_every",
+    "workers",
+    "threads",
+    "device",
+    "amp",
+)
+
+
+def _read_json(path: Path, what: str) -> dict:
+    try:
+        return json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such {what}") from None
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{path}: not a readable {what} ({exc})") from None
+
+
 def resolve_config(overrides: list[str], config_file: str | None = None, **given) -> TrainConfig:
-    """Defaults, then a JSON config file, then keyword arguments, then ``key=value`` strings."""
+    """Defaults, then a run folder's own config where ``out`` holds a run (a rerun resumes it
+    as it was), then a JSON config file, then keyword arguments, then ``key=value`` strings."""
     values = {}
     if config_file:
-        values.update(json.loads(Path(config_file).read_text()))
+        values.update(_read_json(config_file, "config file"))
     values.update({k: v for k, v in given.items() if v is not None})
     types = {f.name: f.type for f in fields(TrainConfig)}
     for item in overrides:
@@ -168,6 +196,10 @@ def resolve_config(overrides: list[str], config_file: str | None = None, **given
     unknown = set(values) - set(types)
     if unknown:
         raise ValueError(f"unknown config keys: {', '.join(sorted(unknown))}")
+    run_config = Path(values["out"]) / "config.json" if values.get("out") else None
+    if run_config is not None and run_config.exists():
+        saved = _read_json(run_config, "run config")
+        values = {**{k: v for k, v in saved.items() if k in types}, **values}
     return TrainConfig(**values)
 
 
@@ -322,22 +354,24 @@ def _run_folders(cfg: TrainConfig, write: bool = True) -> tuple[Path, Path]:
         raise ValueError(
             f"{data}: not a photocal dataset (no config.json; run 'photocal data build' first)"
         )
+    # a shard cut short would only show as fewer crops, a junk one at the first validation
+    check_dataset(data, ("train",) if cfg.val_photos else ("train", "val"))
     if write:
         out.mkdir(parents=True, exist_ok=True)
     cfg_path = out / "config.json"
     if cfg_path.exists():
-        saved = json.loads(cfg_path.read_text())
-        changed = {k for k in ("backbone", "head", "input_size") if saved.get(k) != getattr(cfg, k)}
+        saved = _read_json(cfg_path, "run config")
+        # a run goes on as it began (its optimiser, schedule and data order are in last.pt);
         # the best checkpoint's score is kept in the run: another sum would compare unlike numbers
-        if tuple(saved.get("score", "roll,pitch,vfov").split(",")) != cfg.score_params:
-            changed.add("score")
+        now = asdict(cfg)
+        changed = {k for k in now if k not in RESUMABLE_KEYS and k in saved and saved[k] != now[k]}
         # the same folder however it is spelt (kept absolute since; relative: from here)
         if not saved.get("data") or Path(saved["data"]).resolve() != data.resolve():
             changed.add("data")
         if changed:
             raise ValueError(
                 f"{out}: holds a run with other {', '.join(sorted(changed))}; "
-                "choose a new --out folder"
+                "choose a new --out folder (a rerun without them resumes it)"
             )
     if write:
         kept = {**asdict(cfg), "data": str(data.resolve())}
@@ -459,7 +493,13 @@ class _Run:
         """Load ``last.pt`` if the run folder holds one; returns the run's state."""
         last = self.out / "last.pt"
         if last.exists():
-            ck = torch.load(last, map_location="cpu", weights_only=False)
+            try:
+                ck = torch.load(last, map_location="cpu", weights_only=False)
+            except Exception as exc:  # noqa: BLE001 - pickle's and zip's errors alike: one line
+                raise ValueError(
+                    f"{last}: not a readable training state ({type(exc).__name__}); delete it "
+                    "to start the run afresh, or choose a new --out folder"
+                ) from None
             self.model.load_state_dict(ck["model"])
             self.opt.load_state_dict(ck["optimizer"])
             self.sched.load_state_dict(ck["scheduler"])
@@ -630,10 +670,12 @@ def _train(cfg: TrainConfig, procs: Processes, progress: bool) -> dict:
             raise KeyboardInterrupt
         interrupted.append(True)
 
-    # (not where Ctrl-C is ignored, as in a background job, nor off the main thread)
+    # (not where Ctrl-C is ignored, as in a background job, nor off the main thread); SIGTERM,
+    # what schedulers and `docker stop` send, ends the run the same way
     main_thread = threading.current_thread() is threading.main_thread()
     ignored = main_thread and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
     previous = signal.signal(signal.SIGINT, on_interrupt) if main_thread and not ignored else None
+    previous_term = signal.signal(signal.SIGTERM, on_interrupt) if main_thread else None
     try:
         t_start = time.perf_counter()
         seconds_at_start = state["seconds"]
@@ -735,3 +777,5 @@ def _train(cfg: TrainConfig, procs: Processes, progress: bool) -> dict:
     finally:
         if previous is not None:
             signal.signal(signal.SIGINT, previous)
+        if previous_term is not None:
+            signal.signal(signal.SIGTERM, previous_term)
