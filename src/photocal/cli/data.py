@@ -200,9 +200,13 @@ def register(sub) -> None:
         default=100,
         help="validation and test crops per panorama (100)",
     )
-    b.add_argument("--val-scenes", type=int, default=4)
-    b.add_argument("--test-scenes", type=int, default=4)
-    b.add_argument("--shard-size", type=int, default=1000)
+    b.add_argument(
+        "--val-scenes", type=int, default=4, help="how many scenes the validation split holds (4)"
+    )
+    b.add_argument(
+        "--test-scenes", type=int, default=4, help="how many scenes the test split holds (4)"
+    )
+    b.add_argument("--shard-size", type=int, default=1000, help="crops per shard file (1000)")
     b.add_argument(
         "--effective-heights",
         type=int,
@@ -211,7 +215,12 @@ def register(sub) -> None:
         metavar=("MIN", "MAX"),
         help="effective crop heights in pixels (24 56)",
     )
-    b.add_argument("--seed", type=int, default=0)
+    b.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="draws the scene split and the cameras (0)",
+    )
     b.add_argument(
         "--extra",
         action="append",

@@ -79,7 +79,7 @@ def _cmd_evaluate(args) -> int:
         )
         print(f"{name:<12} {s['n']:>5} {s['failures']:>5} {cells} {s['horizon']['auc'][0]:>12.1f}")
     for bad in summary["skipped"]:
-        print(f"photocal: error: {bad['error']} (skipped)", file=sys.stderr)
+        print(f"photocal: error: {bad['error']}; skipped", file=sys.stderr)
     print(f"report: {Path(args.out) / 'report.md'}", file=sys.stderr)
     return 1 if summary["skipped"] else 0
 

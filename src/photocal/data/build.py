@@ -538,6 +538,8 @@ def export_labelled_folder(
     panoramas, dataset, out = Path(panoramas), Path(dataset), Path(out)
     if not dataset.is_dir():
         raise ValueError(f"{dataset}: no such dataset folder")
+    if not panoramas.is_dir():
+        raise ValueError(f"{panoramas}: no such panorama folder")
     shards = list_shards(dataset, split)
     if not shards:
         raise ValueError(f"{dataset}: no {split} shards (build the dataset first)")
