@@ -68,7 +68,7 @@ def test_build_refuses_other_config_in_same_folder(pano_folder, tmp_path):
     build_dataset(pano_folder, out, _cfg(), progress=False)
     other = _cfg()
     other.seed = 4
-    with pytest.raises(ValueError, match="another config"):
+    with pytest.raises(ValueError, match=r"another config or panorama set \(seed\)"):
         build_dataset(pano_folder, out, other, progress=False)
 
 

@@ -99,3 +99,33 @@ def test_a_debian_package_unpacks_into_a_relative_cache(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     root, version = debian_package("panos/.downloads", "tiny")
     assert version == "1.2-3" and (root / "usr" / "share" / "f.txt").read_text() == "hello"
+
+
+def test_an_interrupted_fetch_resumes_where_it_stopped(tmp_path, monkeypatch):
+    from photocal.data import sources
+    from photocal.data.sources import read_manifest
+
+    decoded, stop_at = [], [2]
+
+    def fake(cache):
+        for i in range(3):
+
+            def load(i=i):
+                if len(decoded) == stop_at[0]:
+                    raise KeyboardInterrupt  # as Ctrl-C while the third is decoded
+                decoded.append(i)
+                return np.full((16, 32, 3), 0.1 * (i + 1), np.float32)
+
+            yield f"fake-{i}", "test:fake", "1", "CC0-1.0", f"fake/{i}.exr", load
+
+    monkeypatch.setitem(sources.SOURCES, "fake", fake)
+    monkeypatch.setitem(sources.SOURCE_FILES, "fake", [f"fake-{i}" for i in range(3)])
+    with pytest.raises(KeyboardInterrupt):
+        fetch_panoramas(tmp_path, sources=("fake",), progress=False)
+    with pytest.raises(ValueError, match="its fetch was interrupted: rerun"):
+        read_manifest(tmp_path)  # a build refuses the unfinished folder
+    stop_at[0] = None
+    records = fetch_panoramas(tmp_path, sources=("fake",), progress=False)
+    assert decoded == [0, 1, 2]  # the two done before were not decoded again
+    assert [r["file"] for r in read_manifest(tmp_path)] == [r["file"] for r in records]
+    assert len(records) == 3

@@ -86,6 +86,23 @@ def test_pairs_with_objects_too_small_to_judge_are_not_made(pairs_dir, tmp_path,
     assert "skipped pair 0" in err and "no ground visible" in err
 
 
+def test_a_pair_set_grows_in_n_and_refuses_other_settings(pairs_dir, tmp_path):
+    import shutil
+
+    out = tmp_path / "pairs"
+    shutil.copytree(pairs_dir, out)
+    before = {p.name: p.read_bytes() for p in (out / "images").iterdir()}
+    made = make_pairs(pairs_dir.parent / "photos", out, _pair_config(n=24), progress=False)
+    assert [d["pair_id"] for d in made] == list(range(24))
+    after = {p.name: p.read_bytes() for p in (out / "images").iterdir()}
+    assert {k: v for k, v in after.items() if k in before} == before
+    assert len(after) == len(before) * 24 // 22  # the two new pairs' images alone were made
+    for cfg, says in ((_pair_config(n=22), "(n; a set may only grow"),
+                      (_pair_config(n=24, spp=4), "(spp; a set")):  # fmt: skip
+        with pytest.raises(ValueError, match=re.escape(says)):
+            make_pairs(pairs_dir.parent / "photos", out, cfg, progress=False)
+
+
 TOKEN = "s3cret-admin-token"
 
 

@@ -349,11 +349,17 @@ def build_dataset(
     out.mkdir(parents=True, exist_ok=True)
     config = {"build": cfg.to_json(), "panoramas": records}
     cfg_path = out / "config.json"
-    if cfg_path.exists() and json.loads(cfg_path.read_text()) != json.loads(json.dumps(config)):
-        raise ValueError(
-            f"{out}: holds a dataset built with another config or panorama set; "
-            "choose a new --out folder"
-        )
+    if cfg_path.exists():
+        saved, now = json.loads(cfg_path.read_text()), json.loads(json.dumps(config))
+        if saved != now:
+            build, was = now["build"], saved.get("build", {})
+            differ = sorted(k for k in build.keys() | was.keys() if build.get(k) != was.get(k))
+            if saved.get("panoramas") != now["panoramas"]:
+                differ.append("the panorama set")
+            raise ValueError(
+                f"{out}: holds a dataset built with another config or panorama set "
+                f"({', '.join(differ)}); choose a new --out folder"
+            )
     cfg_path.write_text(json.dumps(config, indent=1) + "\n")
     (out / "splits.json").write_text(json.dumps(split_of, indent=1, sort_keys=True) + "\n")
 

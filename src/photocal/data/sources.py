@@ -124,11 +124,17 @@ def read_manifest(folder: str | Path) -> list[dict]:
     if not path.exists():
         raise ValueError(f"{folder}: no {MANIFEST} (run 'photocal data fetch {folder}' first)")
     try:
-        return json.loads(path.read_text())["panoramas"]
+        manifest = json.loads(path.read_text())
+        records = manifest["panoramas"]
     except (ValueError, KeyError, TypeError) as exc:
         raise ValueError(
             f"{path}: not a readable manifest ({exc}): fetch the folder again"
         ) from None
+    if manifest.get("complete") is False:
+        raise ValueError(
+            f"{folder}: its fetch was interrupted: rerun 'photocal data fetch {folder}'"
+        )
+    return records
 
 
 # --------------------------------------------------------------------------- KTX cubemaps
@@ -373,11 +379,24 @@ def fetch_panoramas(
                 )
             )
             bar.update(1)
+            # what is done so far, so that an interrupted fetch resumes here (marked unfinished:
+            # a build refuses it)
+            done_now = {r["file"] for r in records}
+            interim = records + [r for f, r in old.items() if f not in done_now]
+            _write_manifest(manifest_path, interim, complete=False)
     bar.close()
     # Files of sources not asked for this time stay listed (file names start with the source).
     records += [
         r for f, r in old.items() if f.split("-", 1)[0] not in sources and (folder / f).exists()
     ]
     records = [r | _lit_by(Path(r["file"]).stem) for r in records]
-    manifest_path.write_text(json.dumps({"panoramas": records}, indent=1) + "\n")
+    _write_manifest(manifest_path, records)
     return records
+
+
+def _write_manifest(path: Path, records: list[dict], complete: bool = True) -> None:
+    from ..atomic import atomic_path
+
+    body = {"panoramas": records} | ({} if complete else {"complete": False})
+    with atomic_path(path) as partial:
+        Path(partial).write_text(json.dumps(body, indent=1) + "\n")

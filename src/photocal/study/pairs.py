@@ -345,8 +345,17 @@ def make_pairs(
     meshes_by_name = {name: load_mesh(name) for name in cfg.objects}
     out.mkdir(parents=True, exist_ok=True)
     cfg_path = out / "config.json"
-    if cfg_path.exists() and json.loads(cfg_path.read_text()) != cfg.to_json():
-        raise ValueError(f"{out}: holds pairs made with another configuration; choose a new folder")
+    if cfg_path.exists():
+        # pair i depends on the seed and i alone, so a set may grow; anything else is another set
+        saved, now = json.loads(cfg_path.read_text()), cfg.to_json()
+        differ = sorted(k for k in saved.keys() | now.keys() if saved.get(k) != now.get(k))
+        if differ == ["n"] and now["n"] > saved["n"]:
+            differ = []
+        if differ:
+            raise ValueError(
+                f"{out}: holds pairs made with another configuration ({', '.join(differ)}; a "
+                "set may only grow in n); choose a new folder"
+            )
     cfg_path.write_text(json.dumps(cfg.to_json(), indent=1) + "\n")
     manifest = out / "manifest.jsonl"
     done = {}
