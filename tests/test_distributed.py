@@ -63,7 +63,9 @@ def test_two_processes_resume_and_learn_as_one_does(dataset, tmp_path):
     first, last_two, last_one = _metrics(one)[0], _metrics(two)[-1], _metrics(one)[-1]
     assert _error(last_one) < 0.95 * _error(first)  # the comparison is between runs that learn
     assert abs(_error(last_two) - _error(last_one)) <= 0.05 * _error(last_one)
-    assert abs(last_two["loss"] - last_one["loss"]) <= 0.05 * last_one["loss"]
+    # the validation loss moves more with the seed: 14.8-15.1 over three one-process seeds,
+    # 14.4-15.6 over two two-process ones (docs/SCALING.md)
+    assert abs(last_two["loss"] - last_one["loss"]) <= 0.10 * last_one["loss"]
 
 
 def test_a_global_batch_that_does_not_split_is_refused(dataset, tmp_path):

@@ -429,6 +429,14 @@ def test_ctrl_c_saves_the_run_at_the_end_of_its_step(
     assert state["state"]["step"] == 3  # the step under way when it came was finished, saved
     monkeypatch.setattr(T, "_step_loss", step_loss)
     train(cfg, progress=False)  # resumes there and ends
+    # ... where the same run without the interruption ends, to the bit: the resumed epoch
+    # replays the shuffle over what it had seen and draws the same augmentations and dropout
+    whole = resolve_config(overrides, data=str(tiny_dataset), out=str(tmp_path / "whole"))
+    train(whole, progress=False)
+    resumed, uninterrupted = (
+        torch.load(r / "last.pt", weights_only=False)["model"] for r in (run, tmp_path / "whole")
+    )
+    assert all(torch.equal(resumed[k], uninterrupted[k]) for k in uninterrupted)
     assert torch.load(run / "last.pt", weights_only=False)["state"]["step"] == 12
 
 

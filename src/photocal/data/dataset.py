@@ -122,7 +122,11 @@ class ShardStream(IterableDataset):
         n = len(self.shards)
         order = order_rng.permutation(n) if self.shuffle else np.arange(n)
         mine = [self.shards[i] for i in order[wid::nw]]
-        rng = np.random.default_rng([self.seed, self.epoch, self.rank * nw + wid])
+        stream = [self.seed, self.epoch, self.rank * nw + wid]
+        # The buffer's draws and each sample's augmentation have generators of their own, so a
+        # resumed epoch replays the buffer over the samples it skips without decoding them and
+        # goes on exactly as the uninterrupted epoch would have.
+        pick = np.random.default_rng(stream + [0])
         skip = int(math.ceil(self.skip / (nw * self.world)))
 
         def raw():
@@ -131,22 +135,23 @@ class ShardStream(IterableDataset):
                     if i % self.world == self.rank:
                         yield sample
 
-        buf = []
-        for png, label in raw():
-            if skip > 0:
-                skip -= 1
-                continue
+        def ordered():
             if not self.shuffle:
-                yield self._prepare(png, label, rng)
-                continue
-            buf.append((png, label))
-            if len(buf) >= self.buffer:
-                j = int(rng.integers(len(buf)))
-                buf[j], buf[-1] = buf[-1], buf[j]
-                yield self._prepare(*buf.pop(), rng)
-        rng.shuffle(buf)
-        for item in buf:
-            yield self._prepare(*item, rng)
+                yield from raw()
+                return
+            buf = []
+            for sample in raw():
+                buf.append(sample)
+                if len(buf) >= self.buffer:
+                    j = int(pick.integers(len(buf)))
+                    buf[j], buf[-1] = buf[-1], buf[j]
+                    yield buf.pop()
+            pick.shuffle(buf)
+            yield from buf
+
+        for k, (png, label) in enumerate(ordered()):
+            if k >= skip:
+                yield self._prepare(png, label, np.random.default_rng(stream + [1, k]))
 
 
 def collate(batch):

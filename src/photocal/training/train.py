@@ -508,6 +508,8 @@ class _Run:
             if self.field_head is not None:
                 self.field_head.load_state_dict(ck["field_head"])
             self.state = ck["state"]
+            if "torch_rng" in ck:  # dropout and the like draw on where they left off
+                torch.set_rng_state(ck["torch_rng"])
             s = self.state
             if announce:
                 print(
@@ -525,6 +527,7 @@ class _Run:
             "optimizer": self.opt.state_dict(),
             "scheduler": self.sched.state_dict(),
             "state": self.state,
+            "torch_rng": torch.get_rng_state(),
             **extra,
         }
         with atomic_path(self.out / "last.pt") as partial:
@@ -698,6 +701,9 @@ def _train(cfg: TrainConfig, procs: Processes, progress: bool) -> dict:
                 num_workers=cfg.workers,
                 persistent_workers=False,
                 pin_memory=device.type == "cuda",
+                # its workers' seeds from a generator of its own: starting an epoch's loader
+                # leaves the global one (dropout's) as it was, resumed or not
+                generator=torch.Generator().manual_seed(cfg.seed * 1000 + state["epoch"]),
             )
             stepper.train()
             _train_mode(model, prefixes)
