@@ -179,6 +179,20 @@ def test_images_without_labels_and_unreadable_images(tmp_path, capsys):
     )
     assert "broken.png" in capsys.readouterr().err
     assert json.loads((out / "summary.json").read_text())["methods"]["constant"]["n"] == 1
+    # A JPEG cut short has a whole header: it is left out as unreadable too, not counted as
+    # the methods' failure.
+    write_image(d / "cut.jpg", np.full((240, 320, 3), 90, np.uint8))
+    (d / "cut.jpg").write_bytes((d / "cut.jpg").read_bytes()[:400])
+    lab.append({"file": "cut.jpg", "vfov_deg": 50, "pitch_deg": 0, "roll_deg": 0})
+    (d / "labels.json").write_text(json.dumps(lab))
+    out = tmp_path / "r3"
+    args = ["evaluate", str(d), "--methods", "constant", "--out", str(out), "-q", "--no-plots"]
+    assert main(args) == 1
+    err = capsys.readouterr().err
+    assert "cut.jpg" in err and "truncated" in err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["methods"]["constant"]["n"] == 1
+    assert summary["methods"]["constant"]["failures"] == 0
 
 
 def test_unknown_method_is_a_usage_error_before_any_work(folder, tmp_path, capsys):

@@ -250,7 +250,7 @@ def evaluate(
 
     ``provenance`` (``photocal``, ``model``, ``model_sha256``, ``date``, ``command``) heads the
     report and is kept in the summary, so that a report says what produced it."""
-    from ..imageio import image_size
+    from ..imageio import open_photo
 
     folder, out = Path(folder), Path(out)
     records = load_labels(folder, ignore=out)
@@ -259,8 +259,8 @@ def evaluate(
         raise ValueError(f"methods named twice: {', '.join(names)}")
     sizes, skipped, kept = [], [], []
     for r in records:  # an unreadable image is reported and left out; the rest go on
-        try:
-            sizes.append(image_size(folder / r["file"]))
+        try:  # decoded (a JPEG at an eighth of its size): a truncated file is unreadable too
+            sizes.append(open_photo(folder / r["file"], draft_height=64)[1])
             kept.append(r)
         except ValueError as exc:
             skipped.append({"file": r["file"], "error": str(exc)})
