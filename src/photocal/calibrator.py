@@ -474,8 +474,7 @@ class Calibrator:
                 est = est.replace(roll=float(roll), roll_std=0.0)
             if pitch is not None:  # a given pitch stands even where the horizon cannot
                 est = est.replace(pitch=float(pitch), pitch_std=0.0)
-            all_given = est.vfov_source == "given" and roll is not None and pitch is not None
-            if refine and est.pitch is not None and not all_given:  # nothing left to refine
+            if refine and est.pitch is not None:
                 est = self._refined(
                     est,
                     image.pixels,

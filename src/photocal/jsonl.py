@@ -17,7 +17,18 @@ import json
 import os
 from pathlib import Path
 
-__all__ = ["read_jsonl", "repair_jsonl", "append_jsonl", "check_jsonl"]
+__all__ = ["read_json", "read_jsonl", "repair_jsonl", "append_jsonl", "check_jsonl"]
+
+
+def read_json(path: str | Path, what: str = "JSON file"):
+    """The JSON value in ``path``; ``ValueError`` naming the file and saying it is missing or
+    not readable as ``what``."""
+    try:
+        return json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such {what}") from None
+    except (OSError, ValueError) as exc:  # UnicodeDecodeError, JSONDecodeError are ValueErrors
+        raise ValueError(f"{path}: not a readable {what} ({exc})") from None
 
 
 def read_jsonl(path: str | Path) -> list:

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from .camera import pitch_to_rho
+from .jsonl import read_json
 
 __all__ = [
     "PerceptualMeasure",
@@ -54,10 +55,7 @@ def load_measure(path) -> PerceptualMeasure:
     """A measure written by :meth:`PerceptualMeasure.save` (``photocal study analyse`` writes
     one fitted to a study's votes); ``ValueError`` naming what is wrong with the file."""
     path = Path(path)
-    try:
-        d = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{path}: not a readable measure file ({exc})") from None
+    d = read_json(path, "measure file")
     if not isinstance(d, dict) or d.get("format") != MEASURE_FORMAT:
         raise ValueError(f"{path}: not a photocal perceptual measure ({MEASURE_FORMAT})")
     if list(d.get("features", [])) != list(FEATURES) or d.get("scales") != SCALES.tolist():

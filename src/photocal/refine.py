@@ -647,6 +647,26 @@ def refine_camera(
     an IMU's gravity), so the lines improve only the rest. Segments are detected with the
     photo's long side at ``work_side`` pixels, by ``detector`` (``photocal.lines.DETECTORS``).
     """
+    n, network_evidence = 0, 0.0  # the segments found, once they are looked for
+
+    def unchanged(reason, evidence=None):
+        roll_sd, pitch_sd, vfov_sd = _belief_spread(belief, pitch, vfov)
+        return Refinement(
+            roll,
+            pitch,
+            vfov,
+            roll_sd,
+            pitch_sd,
+            vfov_sd,
+            "network",
+            0,
+            n,
+            reason=reason,
+            evidence=evidence or {"network": network_evidence},
+        )
+
+    if fix_roll and fix_pitch and fix_vfov:
+        return unchanged("every parameter is given: nothing for the lines to refine")
     # Lines are found at one working resolution, so the answer does not depend on the size of
     # the file (a small photo is upsampled, a large one area-averaged).
     h0, w0 = image.shape[:2]
@@ -665,22 +685,6 @@ def refine_camera(
     )
     n = len(seg_px)
     network_evidence = LINE_WEIGHT * n * _LOG_UNIFORM
-
-    def unchanged(reason, evidence=None):
-        roll_sd, pitch_sd, vfov_sd = _belief_spread(belief, pitch, vfov)
-        return Refinement(
-            roll,
-            pitch,
-            vfov,
-            roll_sd,
-            pitch_sd,
-            vfov_sd,
-            "network",
-            0,
-            n,
-            reason=reason,
-            evidence=evidence or {"network": network_evidence},
-        )
 
     if n < 4:
         return unchanged(f"only {n} line segments")

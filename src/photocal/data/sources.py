@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from ..imageio import write_image
+from ..jsonl import read_json
 from ..registry import debian_package, download, sha256_file
 
 __all__ = ["fetch_panoramas", "decode_ktx_cubemap", "cubemap_to_equirect", "read_manifest"]
@@ -123,13 +124,10 @@ def read_manifest(folder: str | Path) -> list[dict]:
     path = Path(folder) / MANIFEST
     if not path.exists():
         raise ValueError(f"{folder}: no {MANIFEST} (run 'photocal data fetch {folder}' first)")
-    try:
-        manifest = json.loads(path.read_text())
-        records = manifest["panoramas"]
-    except (ValueError, KeyError, TypeError) as exc:
-        raise ValueError(
-            f"{path}: not a readable manifest ({exc}): fetch the folder again"
-        ) from None
+    manifest = read_json(path, "manifest")
+    records = manifest.get("panoramas") if isinstance(manifest, dict) else None
+    if not isinstance(records, list):
+        raise ValueError(f"{path}: not a manifest (no list of panoramas): fetch the folder again")
     if manifest.get("complete") is False:
         raise ValueError(
             f"{folder}: its fetch was interrupted: rerun 'photocal data fetch {folder}'"

@@ -37,6 +37,7 @@ from ..bins import default_bins
 from ..data.build import check_dataset
 from ..data.dataset import ShardStream, collate, encode_targets
 from ..decode import decode_distributions
+from ..jsonl import read_json
 from ..model import (
     HEADS,
     CalibrationNet,
@@ -169,21 +170,12 @@ RESUMABLE_KEYS = (
 )
 
 
-def _read_json(path: Path, what: str) -> dict:
-    try:
-        return json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise ValueError(f"{path}: no such {what}") from None
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"{path}: not a readable {what} ({exc})") from None
-
-
 def resolve_config(overrides: list[str], config_file: str | None = None, **given) -> TrainConfig:
     """Defaults, then a run folder's own config where ``out`` holds a run (a rerun resumes it
     as it was), then a JSON config file, then keyword arguments, then ``key=value`` strings."""
     values = {}
     if config_file:
-        values.update(_read_json(config_file, "config file"))
+        values.update(read_json(config_file, "config file"))
     values.update({k: v for k, v in given.items() if v is not None})
     types = {f.name: f.type for f in fields(TrainConfig)}
     for item in overrides:
@@ -198,7 +190,7 @@ def resolve_config(overrides: list[str], config_file: str | None = None, **given
         raise ValueError(f"unknown config keys: {', '.join(sorted(unknown))}")
     run_config = Path(values["out"]) / "config.json" if values.get("out") else None
     if run_config is not None and run_config.exists():
-        saved = _read_json(run_config, "run config")
+        saved = read_json(run_config, "run config")
         values = {**{k: v for k, v in saved.items() if k in types}, **values}
     return TrainConfig(**values)
 
@@ -360,7 +352,7 @@ def _run_folders(cfg: TrainConfig, write: bool = True) -> tuple[Path, Path]:
         out.mkdir(parents=True, exist_ok=True)
     cfg_path = out / "config.json"
     if cfg_path.exists():
-        saved = _read_json(cfg_path, "run config")
+        saved = read_json(cfg_path, "run config")
         # a run goes on as it began (its optimiser, schedule and data order are in last.pt);
         # the best checkpoint's score is kept in the run: another sum would compare unlike numbers
         now = asdict(cfg)
@@ -677,8 +669,8 @@ def _train(cfg: TrainConfig, procs: Processes, progress: bool) -> dict:
     # what schedulers and `docker stop` send, ends the run the same way
     main_thread = threading.current_thread() is threading.main_thread()
     ignored = main_thread and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
-    previous = signal.signal(signal.SIGINT, on_interrupt) if main_thread and not ignored else None
-    previous_term = signal.signal(signal.SIGTERM, on_interrupt) if main_thread else None
+    handled = ([] if ignored else [signal.SIGINT]) + [signal.SIGTERM] if main_thread else []
+    previous = {sig: signal.signal(sig, on_interrupt) for sig in handled}
     try:
         t_start = time.perf_counter()
         seconds_at_start = state["seconds"]
@@ -781,7 +773,5 @@ def _train(cfg: TrainConfig, procs: Processes, progress: bool) -> dict:
                 save_last()
         return (state["best_metrics"] or {}) if procs.main else {}
     finally:
-        if previous is not None:
-            signal.signal(signal.SIGINT, previous)
-        if previous_term is not None:
-            signal.signal(signal.SIGTERM, previous_term)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
