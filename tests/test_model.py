@@ -157,10 +157,19 @@ def test_a_paired_checkpoint_reads_roll_and_horizon_from_one_network_and_vfov_fr
         unpair_checkpoint(tmp_path / "a.safetensors", "vfov", tmp_path / "x.safetensors")
     with pytest.raises(ValueError, match="no network 'roll'"):
         unpair_checkpoint(out, "roll", tmp_path / "x.safetensors")
-    with pytest.raises(ValueError, match="the pair itself"):
+    with pytest.raises(ValueError, match="the pair checkpoint itself"):
         unpair_checkpoint(out, "vfov", out)
     with pytest.raises(ValueError, match="written as a .safetensors checkpoint"):
         unpair_checkpoint(out, "vfov", tmp_path / "x.onnx")
+    # Nor does a pair overwrite a network it is made of (the network would be lost).
+    before = (tmp_path / "a.safetensors").read_bytes()
+    with pytest.raises(ValueError, match="the angles checkpoint itself"):
+        pair_checkpoints(
+            tmp_path / "a.safetensors", tmp_path / "b.safetensors", tmp_path / "a.safetensors"
+        )
+    assert (tmp_path / "a.safetensors").read_bytes() == before
+    with pytest.raises(ValueError, match="written as a .safetensors checkpoint"):
+        pair_checkpoints(tmp_path / "a.safetensors", tmp_path / "b.safetensors", tmp_path / "p.jpg")
 
 
 def test_cli_model_pair(bins, tmp_path, capsys):

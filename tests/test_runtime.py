@@ -130,6 +130,11 @@ def test_an_int8_export_needs_photos_to_calibrate_on(tmp_path, capsys):
     assert "only with --int8" in capsys.readouterr().err
     assert main(["model", "export-onnx", str(tmp_path), "--int8", str(tmp_path)]) == 2
     assert "is a folder" in capsys.readouterr().err
+    photo = tmp_path / "photo.jpg"  # an export never lands on a file of another kind
+    photo.write_bytes(PHOTOS[0].read_bytes())
+    assert main(["model", "export-onnx", str(photo)]) == 2
+    assert "give a .onnx file" in capsys.readouterr().err
+    assert photo.read_bytes() == PHOTOS[0].read_bytes()
     (tmp_path / "val-00000.tar").write_bytes(b"")
     assert main(["model", "export-onnx", out, "--int8", str(tmp_path)]) == 1
     assert "a dataset build without training shards" in capsys.readouterr().err

@@ -283,6 +283,16 @@ def _stored_half(path: str | Path) -> bool:
         return any(f.get_slice(k).get_dtype() == "F16" for k in f.keys())
 
 
+def _check_written(out: str | Path, what: str, **inputs: str | Path) -> None:
+    """Refuse to write ``out`` (``what``, a checkpoint) other than as ``.safetensors``, or over
+    one of the ``inputs`` it is made from (named by their role)."""
+    if Path(out).suffix != ".safetensors":
+        raise ValueError(f"{out}: {what} is written as a .safetensors checkpoint")
+    for role, path in inputs.items():
+        if Path(out).resolve() == Path(path).resolve():
+            raise ValueError(f"{out}: the {role} checkpoint itself; write {what} to another file")
+
+
 def pair_checkpoints(angles: str | Path, vfov: str | Path, out: str | Path) -> None:
     """Write ``out``: a :class:`PairedNet` of the checkpoint ``angles`` (its roll and horizon)
     and ``vfov`` (its field of view), which must share bins and preprocessing. Its ``info``
@@ -290,6 +300,8 @@ def pair_checkpoints(angles: str | Path, vfov: str | Path, out: str | Path) -> N
     camera (``train_mean_camera``, the constant baseline's); the sigmas' calibration is not
     carried over (a paired network's are fitted again, ``photocal model fit-uncertainty``)."""
     from .registry import sha256_file
+
+    _check_written(out, "the paired checkpoint", angles=angles, vfov=vfov)
 
     loaded, about = [], {}
     for role, path in (("angles", angles), ("vfov", vfov)):
@@ -323,10 +335,7 @@ def unpair_checkpoint(pair: str | Path, role: str, out: str | Path) -> dict:
         raise ValueError(f"no network {role!r} in a pair: 'angles' or 'vfov'")
     if Path(pair).suffix == ".onnx":
         raise ValueError(f"{pair}: an ONNX export; unpair the .safetensors checkpoint")
-    if Path(out).suffix != ".safetensors":
-        raise ValueError(f"{out}: the network is written as a .safetensors checkpoint")
-    if Path(out).resolve() == Path(pair).resolve():
-        raise ValueError(f"{out}: the pair itself; write the network to another file")
+    _check_written(out, "the network", pair=pair)
     model, bins, pre, info = load_checkpoint(pair)
     if not isinstance(model, PairedNet) or role not in info.get("paired", {}):
         raise ValueError(f"{pair}: not a paired checkpoint")

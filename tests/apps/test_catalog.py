@@ -168,7 +168,7 @@ def test_border_points_and_bad_queries(tmp_path, capsys):
         main(["search", "--db", str(tmp_path / "none.sqlite"), "--horizon", "0.5,0.5", *montage])
         == 2
     )
-    assert "the montage is an image" in capsys.readouterr().err
+    assert "unsupported output format '.xyz'" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:
         main(["search", "--db", "x", "--horizon", "0.5"])
     assert exc.value.code == 2

@@ -186,6 +186,8 @@ def test_cli_insert_and_its_errors(tmp_path, capsys):
         (["--at", "100,120", "--object-height", "0"], "--object-height 0 is impossible", 2),
         (["--at", "100,120", "--camera-height", "-1"], "--camera-height -1 is impossible", 2),
         (["--at", "100,120", "--light", str(src)], "twice as wide as it is tall", 1),
+        (["--at", "100,120", "-o", str(src)], "would overwrite the input", 2),
+        (["--at", "100,120", "-o", str(tmp_path / "x.txt")], "unsupported output format", 2),
     ]
     for extra, message, code in cases:
         args = [

@@ -97,6 +97,16 @@ def test_cli_transfer_pastes_and_refuses_a_mismatched_target(tmp_path, capsys):
     with pytest.raises(SystemExit) as stop:  # corners swapped: refused before any work
         main(["transfer", str(photo), "--box", "320,328,212,438", "--to", str(photo)])
     assert stop.value.code == 2 and "is empty: give X0 < X1" in capsys.readouterr().err
+    # An output that would replace a photo it reads, or that no writer knows, is refused
+    # before either photo is calibrated.
+    copy = tmp_path / "target.jpg"
+    copy.write_bytes(photo.read_bytes())
+    for o, message in ((copy, "would overwrite the input"), (tmp_path / "x.txt", "'.txt'")):
+        args = ["transfer", str(photo), "--box", box, "--to", str(copy), "-o", str(o)]
+        assert main(args) == 2
+        err = capsys.readouterr().err.strip()
+        assert message in err and len(err.splitlines()) == 1 and "vfov" not in err
+    assert copy.read_bytes() == photo.read_bytes()
 
 
 def test_cli_transfer_names_a_box_or_mask_it_cannot_cut_from(tmp_path, capsys):

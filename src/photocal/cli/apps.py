@@ -7,7 +7,14 @@ import math
 import sys
 
 from ..extras import needs
-from .common import Parser, UsageError, check_camera_flags, flag_error, output_file
+from .common import (
+    RENDER_OUTPUTS,
+    Parser,
+    UsageError,
+    check_camera_flags,
+    flag_error,
+    output_file,
+)
 
 __all__ = ["register"]
 
@@ -42,7 +49,7 @@ def _cmd_insert(args) -> int:
     if args.envmap and args.light not in (None, args.envmap):
         raise UsageError(f"--light {args.light} and --envmap {args.envmap} conflict: give one")
     light = args.envmap or args.light or "photo"
-    output_file("-o", args.output)
+    output_file("-o", args.output, RENDER_OUTPUTS, inputs=(args.image,))
     pano = None
     if light not in ("photo", "sky"):  # read first: a bad panorama is found before any work
         from ..panorama import load_panorama
@@ -154,7 +161,7 @@ def _cmd_transfer(args) -> int:
         v = getattr(args, name)
         if v is not None and not v > 0:
             raise UsageError(f"--{name.replace('_', '-')} must be positive, got {v:g}")
-    output_file("-o", args.output)
+    output_file("-o", args.output, RENDER_OUTPUTS, inputs=(args.source, args.to, args.mask))
     source, target = read_rgb(args.source), read_rgb(args.to)
     if args.mask:
         mask = read_rgb(args.mask)[..., 0].astype(np.float32) / 255.0

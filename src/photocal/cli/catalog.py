@@ -63,10 +63,8 @@ def _cmd_search(args) -> int:
         raise UsageError(f"--vfov-deg {args.vfov_deg:g} is impossible: give 0-180 degrees")
     if args.vfov_tol is not None and args.vfov_tol < 0:
         raise UsageError(f"--vfov-tol {args.vfov_tol:g} is impossible: give 0 or more")
-    if args.montage and Path(args.montage).suffix.lower() not in IMAGE_OUTPUTS:
-        raise UsageError(f"--montage {args.montage}: the montage is an image: give .jpg or .png")
     if args.montage:
-        output_file("--montage", args.montage)
+        output_file("--montage", args.montage, IMAGE_OUTPUTS, inputs=(args.db, args.like))
     if Path(args.db).is_dir():
         raise ValueError(f"{args.db} is a folder, not a catalogue (make one with 'photocal index')")
     if not Path(args.db).is_file():

@@ -11,6 +11,7 @@ import argparse
 
 __all__ = [
     "IMAGE_OUTPUTS",
+    "RENDER_OUTPUTS",
     "Parser",
     "UsageError",
     "flag_error",
@@ -25,6 +26,7 @@ __all__ = [
 
 # What an image written by a command may be named (PIL's writers; .npy and the like are not).
 IMAGE_OUTPUTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
+RENDER_OUTPUTS = (*IMAGE_OUTPUTS, ".exr")  # a composite may also be kept linear, as EXR
 
 
 class UsageError(Exception):
@@ -69,16 +71,28 @@ def flag_error(flag: str, value, exc: Exception) -> str:
     return f"{flag} {value}: {said}"
 
 
-def output_file(flag: str, path) -> None:
+def output_file(flag: str, path, suffixes=(), inputs=()) -> None:
     """Refuse, before any work, an output ``path`` (given to ``flag``) that cannot be written:
     its folder is made, as the writers would, and a scratch file tried in it (permission bits
-    do not say: root passes them, and /proc or a read-only mount still refuse)."""
+    do not say: root passes them, and /proc or a read-only mount still refuse). With
+    ``suffixes`` its name must end in one of them; it must not be one of the ``inputs`` (the
+    files the command reads: an output never replaces them)."""
     import tempfile
     from pathlib import Path
 
     path = Path(path)
     if path.is_dir():
         raise UsageError(f"{flag} {path}: is a folder: give a file name")
+    if suffixes and path.suffix.lower() not in suffixes:
+        raise UsageError(
+            f"{flag} {path}: unsupported output format '{path.suffix}' (give "
+            f"{', '.join(suffixes[:-1])} or {suffixes[-1]})"
+            if len(suffixes) > 1
+            else f"{flag} {path}: give a {suffixes[0]} file"
+        )
+    for given in inputs:
+        if given is not None and path.resolve() == Path(given).resolve():
+            raise UsageError(f"{flag} {path}: would overwrite the input {given}: give another name")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryFile(dir=path.parent):

@@ -24,7 +24,6 @@ def _labelled(panel, text: str):
 
 
 def _cmd_explain(args) -> int:
-    from pathlib import Path
 
     import numpy as np
 
@@ -38,13 +37,9 @@ def _cmd_explain(args) -> int:
     if args.model and not str(args.model).endswith(".safetensors"):
         raise UsageError(f"--model {args.model}: explain needs a .safetensors checkpoint "
                          "(the gradients come from the PyTorch network)")  # fmt: skip
-    if Path(args.output).suffix.lower() not in IMAGE_OUTPUTS:
-        raise UsageError(f"-o {args.output}: the overlay is an image: give .png or .jpg")
-    if args.npy and Path(args.npy).suffix.lower() != ".npy":
-        raise UsageError(f"--npy {args.npy}: give a .npy file")
-    output_file("-o", args.output)
+    output_file("-o", args.output, IMAGE_OUTPUTS, inputs=(args.photo,))
     if args.npy:
-        output_file("--npy", args.npy)
+        output_file("--npy", args.npy, (".npy",), inputs=(args.photo,))
     image = read_rgb(args.photo)
     check_min_side(image.shape[1], image.shape[0], args.photo, "explain")
     if args.threads:

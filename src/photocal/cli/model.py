@@ -88,8 +88,8 @@ def _cmd_model_export_onnx(args) -> int:
 
     if args.int8 is None and args.int8_photos is not None:
         raise UsageError("--int8-photos: only with --int8 FOLDER")
-    output_file("OUT", args.out)
     src = Path(args.model) if args.model else default_model_path()
+    output_file("OUT", args.out, (".onnx",), inputs=(src,))
     if src.suffix != ".safetensors":
         raise UsageError(f"--model {src}: a .safetensors checkpoint is needed (an ONNX file "
                          "is an export already)")  # fmt: skip
