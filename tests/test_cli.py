@@ -336,6 +336,25 @@ def test_overlays_of_same_named_inputs_are_all_kept(tmp_path, capsys):
     assert made == ["day/x.jpeg.jpg", "day/x.jpg.jpg", "night/x.jpg", "night/x.png.jpg"]
 
 
+def test_links_are_named_as_given_in_overlays_and_exports(tmp_path, capsys):
+    (tmp_path / "lk").mkdir()
+    (tmp_path / "elsewhere").mkdir()
+    _photo(tmp_path / "lk" / "a.jpg")
+    _photo(tmp_path / "elsewhere" / "x.jpg", seed=2)
+    (tmp_path / "lk" / "b.jpg").symlink_to("../elsewhere/x.jpg")
+    (tmp_path / "lk" / "c.jpg").symlink_to("a.jpg")  # the same photo under a second name
+    ov, ex = tmp_path / "ov", tmp_path / "ex"
+    args = ["calibrate", str(tmp_path / "lk"), "-q", "--overlay", str(ov)]
+    code, _, err = _run([*args, "--export", "json", "--export-dir", str(ex)], capsys)
+    assert code == 0 and "3 calibrated, 0 failed" in err
+    assert sorted(p.name for p in ov.iterdir()) == ["a.jpg", "b.jpg", "c.jpg"]
+    assert sorted(p.name for p in ex.iterdir()) == [
+        "a.camera.json",
+        "b.camera.json",
+        "c.camera.json",
+    ]
+
+
 def test_an_overlay_never_overwrites_a_photo(tmp_path, capsys):
     photo = _photo(tmp_path / "x.jpg")
     before = photo.read_bytes()

@@ -123,11 +123,14 @@ def image_names(paths: list[str | None]) -> list[str]:
 
     >>> image_names(["/d/day/x.jpg", "/d/night/x.jpg"])
     ['day/x.jpg', 'night/x.jpg']
+
+    A link is named as it was given, not after the file it points to (two links to one photo
+    keep two names).
     """
-    resolved = [Path(p).resolve() if p else None for p in paths]
-    parents = [str(r.parent) for r in resolved if r is not None]
+    absolute = [Path(os.path.abspath(p)) if p else None for p in paths]
+    parents = [str(r.parent) for r in absolute if r is not None]
     base = Path(os.path.commonpath(parents)) if parents else None
-    return [r.relative_to(base).as_posix() if r is not None else "camera" for r in resolved]
+    return [r.relative_to(base).as_posix() if r is not None else "camera" for r in absolute]
 
 
 def export_paths(folder: Path, paths: list[str | None], suffix: str) -> list[Path]:
@@ -231,7 +234,7 @@ def _write_blender(s: Shot, target: Path, camera_height: float) -> list[Path]:
     c = s.camera
     record = {
         "name": Path(s.name).stem,
-        "image": str(Path(s.path).resolve()) if s.path else None,
+        "image": os.path.abspath(s.path) if s.path else None,
         "width": c.width,
         "height": c.height,
         # Sensor fit VERTICAL: the 24 mm sensor height spans the image height.
@@ -362,7 +365,7 @@ def _write_nerfstudio(shots: list[Shot], folder: Path, camera_height: float) -> 
         c = s.camera
         frames.append(
             {
-                "file_path": os.path.relpath(Path(s.path).resolve(), folder.resolve())
+                "file_path": os.path.relpath(os.path.abspath(s.path), os.path.abspath(folder))
                 if s.path
                 else None,
                 "camera_model": "OPENCV",

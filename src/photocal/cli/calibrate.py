@@ -135,12 +135,12 @@ def overlay_paths(folder: Path, images: list[Path], example: Path | None = None)
     >>> [p.name for p in overlay_paths(Path("out"), three)]
     ['x.jpg.jpg', 'x.jpeg.jpg', 'x.jpg-2.jpg']
     """
-    resolved = [p.resolve() for p in images]
-    others = [r.parent for p, r in zip(images, resolved) if p != example]
+    absolute = [Path(os.path.abspath(p)) for p in images]  # a link keeps its own name
+    others = [r.parent for p, r in zip(images, absolute) if p != example]
     base = Path(os.path.commonpath(others)) if others else None
     rels = [
         Path(p.name) if p == example or base is None else r.relative_to(base)
-        for p, r in zip(images, resolved)
+        for p, r in zip(images, absolute)
     ]
     short = [
         rel.parent / (rel.stem if rel.suffix.lower() in (".jpg", ".jpeg") else rel.name)
