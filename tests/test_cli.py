@@ -589,3 +589,20 @@ def test_files_that_are_not_what_a_command_needs_are_said_in_one_line(tmp_path, 
     for args, says in cases:
         code, _, err = _run(args, capsys)
         assert code == 1 and err.strip().count("\n") == 0 and says in err, (args, err)
+
+
+def test_threads_are_capped_at_the_cores_and_leave_torch_unloaded():
+    import os
+
+    from photocal.cli.common import threads
+
+    cores = len(os.sched_getaffinity(0))
+    assert threads("1000") == cores and threads("1") == 1 and threads("0") == 0
+    # On the default ONNX backend a thread count does not import torch (seconds of start-up).
+    code = (
+        "import sys; from photocal.cli import main; "
+        "rc = main(['calibrate', '--example', '--threads', '1', '-q']); "
+        "print(rc, 'torch' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split()[-2:] == ["0", "False"], out.stderr

@@ -175,8 +175,6 @@ def _cmd_calibrate(args) -> int:
         raise UsageError("give images, folders or globs (or --example)")
     from tqdm import tqdm
 
-    if args.threads:
-        set_threads(args.threads)
     calib = None
     if not args.ray:  # a model that cannot be loaded is a bad flag, said before any work
         from ..calibrator import Calibrator
@@ -192,6 +190,8 @@ def _cmd_calibrate(args) -> int:
             raise UsageError(
                 flag_error("--model", args.model or "the shipped model", exc)
             ) from None
+        if args.threads:
+            set_threads(args.threads)
     files, errors = expand_inputs(paths, allow_uris=args.ray)
     overlays = (
         dict(zip(files, overlay_paths(Path(args.overlay), files, example))) if args.overlay else {}
@@ -546,6 +546,8 @@ def register(sub) -> None:
         metavar="DIR",
         help="also write the results as Parquet files in DIR; a rerun skips inputs done",
     )
-    c.add_argument("--threads", type=threads, default=0, help="CPU threads (0, the default: all)")
+    c.add_argument(
+        "--threads", type=threads, default=0, help="CPU threads (0, the default: all the cores)"
+    )
     c.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=_cmd_calibrate)

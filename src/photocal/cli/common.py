@@ -47,13 +47,13 @@ class Parser(argparse.ArgumentParser):
 
 
 def set_threads(n: int) -> None:
-    """Torch's intra-op threads, where torch is there (ONNX Runtime takes its own default)."""
-    import importlib.util
+    """Torch's intra-op threads, where torch is in use (imported by the model's loading): the
+    ONNX backend takes its count when its session is made, and importing torch for it alone
+    would cost seconds."""
+    import sys
 
-    if importlib.util.find_spec("torch") is not None:
-        import torch
-
-        torch.set_num_threads(n)
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(n)
 
 
 def flag_error(flag: str, value, exc: Exception) -> str:
@@ -102,14 +102,17 @@ def output_file(flag: str, path, suffixes=(), inputs=()) -> None:
 
 
 def threads(text: str) -> int:
-    """``--threads``: 0 for all, or a count."""
+    """``--threads``: 0 for all, or a count (at most the cores this process may use: more only
+    make the threads wait on each other)."""
+    import os
+
     try:
         n = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
     if n < 0:
         raise argparse.ArgumentTypeError(f"{n} is impossible: give 0 (all) or more")
-    return n
+    return min(n, len(os.sched_getaffinity(0)))
 
 
 def size(text: str) -> tuple[int, int]:

@@ -42,9 +42,9 @@ def _cmd_explain(args) -> int:
         output_file("--npy", args.npy, (".npy",), inputs=(args.photo,))
     image = read_rgb(args.photo)
     check_min_side(image.shape[1], image.shape[0], args.photo, "explain")
+    calib = Calibrator.load(args.model, backend="torch")  # gradients: the PyTorch network
     if args.threads:
         set_threads(args.threads)
-    calib = Calibrator.load(args.model, backend="torch")  # gradients: the PyTorch network
     net = guided(calib.model)
     params = list(HEAD_OF) if args.param == "all" else [args.param]
     maps = [focus_map(calib, image, p, samples=args.samples, net=net) for p in params]
@@ -84,6 +84,8 @@ def register(sub) -> None:
     e.add_argument("--npy", help="also save the map(s) as a NumPy array: (H, W) for one head, "
                    "(3, H, W) for all")  # fmt: skip
     e.add_argument("--model", help="a .safetensors checkpoint (default: the shipped model)")
-    e.add_argument("--threads", type=threads, default=0, help="CPU threads (0, the default: all)")
+    e.add_argument(
+        "--threads", type=threads, default=0, help="CPU threads (0, the default: all the cores)"
+    )
     e.set_defaults(func=_cmd_explain)
     needs(e, "torch")
