@@ -606,3 +606,15 @@ def test_threads_are_capped_at_the_cores_and_leave_torch_unloaded():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split()[-2:] == ["0", "False"], out.stderr
+
+
+def test_a_reader_that_goes_away_stops_it_quietly(tmp_path):
+    # `photocal ... | head`: the pipe closes under the writer; no error line, the pipe's status.
+    for k in range(12):
+        _photo(tmp_path / f"{k:02d}.jpg", seed=k)
+    cmd = (
+        f"'{sys.executable}' -m photocal calibrate '{tmp_path}' --json -q --no-refine "
+        "| head -c 10 > /dev/null; echo ${PIPESTATUS[0]}"
+    )
+    out = subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, check=True)
+    assert out.stderr == "" and out.stdout.strip() == "141"

@@ -1,6 +1,7 @@
 """The ``photocal`` command line.
 
-Exit status: 0 success, 1 some input failed, 2 usage error. Errors are one line on stderr.
+Exit status: 0 success, 1 some input failed, 2 usage error (141 when the reader of the output
+went away, as for Unix tools). Errors are one line on stderr.
 Each module of this package registers its subcommands the same way, ``register(sub)``; a
 subcommand that needs an optional side declares it (``photocal.extras.needs``) and is checked
 before it does any work.
@@ -10,6 +11,8 @@ from __future__ import annotations
 
 import argparse
 import errno
+import os
+import signal
 import sys
 
 from ..extras import check_needs
@@ -71,6 +74,9 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as exc:
         print(f"{getattr(args, 'command_prog', 'photocal')}: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the reader went away (``| head``): stop quietly, as Unix tools do
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no error at exit's flush
+        return 128 + signal.SIGPIPE
     except (ValueError, RuntimeError, OSError) as exc:
         print(f"photocal: error: {_said(exc)}", file=sys.stderr)
         return 1
