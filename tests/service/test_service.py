@@ -533,3 +533,87 @@ def test_impossible_limits_are_usage_errors(flags, capsys, tmp_path):
     err = capsys.readouterr().err.strip()
     assert err.startswith(f"photocal serve: error: {flags[0]} {flags[1]} is impossible")
     assert len(err.splitlines()) == 1
+
+
+def _job_state(s, jid) -> str:
+    import sqlite3
+
+    with sqlite3.connect(s.data_dir / "service.sqlite") as db:
+        return db.execute("SELECT state FROM jobs WHERE id = ?", (jid,)).fetchone()[0]
+
+
+def _batch_rows(s, jid):
+    results = s.data_dir / "jobs" / jid / "results.jsonl"
+    lines = results.read_text().splitlines() if results.exists() else []
+    return [json.loads(x) for x in lines if x.endswith("}")]
+
+
+def test_a_sigterm_to_the_process_group_mid_batch_is_no_photos_failure(tmp_path, free_port):
+    """What systemd's stop does: SIGTERM to every process of the service, its workers too.
+    A worker killed by the shutdown fails neither its photo nor the job: stopped before the
+    first photo, then again mid-batch, the batch finishes after the restarts with every photo
+    calibrated once."""
+    s = Server(free_port(), tmp_path / "data", "--workers", "1", "--rate-per-minute", "0")
+    names = [f"p{i:02d}.jpg" for i in range(10)]
+    files = [("image", (n, _photo_bytes(seed=i), "image/jpeg")) for i, n in enumerate(names)]
+    job = _post(s.start(), "/v1/batch", files=files).json()
+    s.stop()  # at once: the worker is still loading the model, or on the first photo
+    assert _batch_rows(s, job["id"]) == [] and _job_state(s, job["id"]) == "running"
+    s.start()
+    deadline = time.time() + 120
+    while len(_batch_rows(s, job["id"])) < 2:
+        assert time.time() < deadline, httpx.get(s.url(job["url"])).json()
+        time.sleep(0.05)
+    s.stop()  # mid-batch, the worker busy on a photo
+    before = _batch_rows(s, job["id"])
+    assert [r for r in before if "error" in r] == [] and len(before) < len(names)
+    assert _job_state(s, job["id"]) == "running"
+    s.start()
+    try:
+        final = _wait_job(s, job["url"])
+        rows = [json.loads(x) for x in httpx.get(s.url(final["result_url"])).text.splitlines()]
+        assert [r for r in rows if "error" in r] == []
+        assert sorted(r["path"] for r in rows) == names  # none lost, none twice
+        assert (final["state"], final["done"], final["failed"]) == ("done", len(names), 0)
+        assert "calibration worker failed" not in s.log.read_text()
+    finally:
+        s.stop()
+
+
+def _workers(server) -> list[int]:
+    """The pids of the server's calibration worker processes (spawned, model loaded)."""
+    pids = []
+    for task in Path(f"/proc/{server.proc.pid}/task").iterdir():
+        pids += [int(p) for p in (task / "children").read_text().split()]
+    return [p for p in pids if b"spawn_main" in Path(f"/proc/{p}/cmdline").read_bytes()]
+
+
+def test_a_worker_killed_outside_a_shutdown_is_replaced_and_its_photo_tried_again(
+    tmp_path, free_port
+):
+    """Pebble leaves a pool whose idle worker died refusing every task: the service replaces
+    it; a photo whose worker dies under it is tried once more on a fresh one."""
+    s = Server(free_port(), tmp_path / "data", "--workers", "1", "--rate-per-minute", "0").start()
+    try:
+        files = {"image": ("e.jpg", EXAMPLE.read_bytes(), "image/jpeg")}
+        assert _post(s, "/v1/calibrate", files=files).status_code == 200
+        (idle,) = _workers(s)
+        os.kill(idle, signal.SIGKILL)
+        time.sleep(0.5)  # the pool has seen it
+        r = _post(s, "/v1/calibrate", files=files)
+        assert r.status_code == 200 and r.json()["width"] == 800, r.text
+        names = [f"p{i}.jpg" for i in range(6)]
+        batch = [("image", (n, _photo_bytes(seed=i), "image/jpeg")) for i, n in enumerate(names)]
+        job = _post(s, "/v1/batch", files=batch).json()
+        deadline = time.time() + 120
+        while not _batch_rows(s, job["id"]):
+            assert time.time() < deadline
+            time.sleep(0.05)
+        for pid in _workers(s):
+            os.kill(pid, signal.SIGKILL)
+        final = _wait_job(s, job["url"])
+        assert (final["state"], final["done"], final["failed"]) == ("done", 6, 0), final
+        assert sorted(r["path"] for r in _batch_rows(s, job["id"])) == names
+        assert "calibration worker failed: " in s.log.read_text()  # and said so
+    finally:
+        s.stop()

@@ -13,6 +13,7 @@ import json
 import logging
 import math
 import os
+import sys
 import zipfile
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
@@ -78,6 +79,19 @@ class ApiError(Exception):
     def __init__(self, status: int, message: str, headers: dict | None = None):
         super().__init__(message)
         self.status, self.headers = status, headers
+
+
+class WorkerLost(ApiError):
+    """A worker process ended under its task, or its pool broke: a crash (500), or the
+    service stopping (503; what was running is left for the restart)."""
+
+    def __init__(self, stopping: bool, what: str):
+        if stopping:
+            super().__init__(
+                503, "the service is stopping: try again shortly", {"Retry-After": "1"}
+            )
+        else:
+            super().__init__(500, f"the {what} worker failed; try again")
 
 
 async def _within(future, seconds: float):
@@ -181,7 +195,9 @@ def create_app(config: ServiceConfig):
     Gauge("photocal_model_info", "the model served", ["sha256"], registry=registry).labels(
         digest
     ).set(1)
-    state = {"in_flight": 0, "pool": None, "job_pool": None, "tasks": set()}
+    # "stopping": set by the signal that stops the server (see run()) or, at the latest, when
+    # the lifespan ends; a worker lost then fails nothing, its work is left for the restart.
+    state = {"in_flight": 0, "pool": None, "job_pool": None, "tasks": set(), "stopping": False}
     job_slots = asyncio.Semaphore(1)
 
     def observe(route, method, status, seconds):
@@ -189,6 +205,43 @@ def create_app(config: ServiceConfig):
         latency.labels(route).observe(seconds)
 
     # ------------------------------------------------------------- calibration
+    async def in_pool(key: str, function, args: tuple, timeout: float, what: str):
+        """``function(*args)`` in the pool ``state[key]``: TimeoutError past ``timeout``,
+        WorkerLost when its worker process ended under it or the pool broke. Pebble leaves a
+        pool refusing every task once a worker died with no task of its own (idle, or still
+        loading): such a pool is replaced, and a task it refused goes to the new one."""
+        from concurrent.futures.process import BrokenProcessPool
+
+        from pebble import ProcessExpired
+
+        pool = state[key]
+        try:
+            try:
+                future = pool.schedule(function, args=args, timeout=timeout)
+            except RuntimeError:  # broken before this task came, or stopping
+                pool = await renew_pool(key, pool)
+                future = pool.schedule(function, args=args, timeout=timeout)
+            return await _within(future, timeout)
+        except (RuntimeError, BrokenProcessPool, ProcessExpired) as exc:
+            if not isinstance(exc, ProcessExpired):
+                await renew_pool(key, pool)
+            if state["stopping"]:
+                LOG.info("a %s worker ended with the shutdown: left for the restart", what)
+            else:
+                LOG.error("%s worker failed: %s", what, type(exc).__name__)
+            raise WorkerLost(state["stopping"], what) from None
+
+    async def renew_pool(key: str, broken):
+        """The pool ``state[key]``, a fresh one in place of ``broken`` (not while stopping:
+        the lifespan stops it)."""
+        if not state["stopping"] and state[key] is broken:
+            state[key] = make_pool(
+                config.workers if key == "pool" else 1, config.model, config.backend
+            )
+            broken.stop()
+            await asyncio.to_thread(broken.join)
+        return state[key]
+
     async def calibrate_bytes(data: bytes, options: dict) -> dict:
         limit = config.workers + config.queue_limit
         if state["in_flight"] >= limit:
@@ -196,17 +249,17 @@ def create_app(config: ServiceConfig):
         state["in_flight"] += 1
         queue_depth.set(state["in_flight"])
         try:
-            future = state["pool"].schedule(
-                calibrate_upload, args=(data, options), timeout=config.calibrate_timeout_s
-            )
+            timeout = config.calibrate_timeout_s
             try:
-                return await _within(future, config.calibrate_timeout_s)
+                return await in_pool(
+                    "pool", calibrate_upload, (data, options), timeout, "calibration"
+                )
             except TimeoutError:
-                raise ApiError(
-                    504, f"calibration took longer than {config.calibrate_timeout_s:g} s"
-                ) from None
-            except Exception as exc:  # a worker that died (ProcessExpired) is replaced
-                LOG.error("calibration worker failed: %s", type(exc).__name__)
+                raise ApiError(504, f"calibration took longer than {timeout:g} s") from None
+            except WorkerLost:
+                raise
+            except Exception as exc:  # an error raised inside the worker
+                LOG.error("calibration failed in the worker: %s", type(exc).__name__)
                 raise ApiError(500, "the calibration worker failed; try again") from None
         finally:
             state["in_flight"] -= 1
@@ -300,13 +353,16 @@ def create_app(config: ServiceConfig):
                     await run_insert(job)
                 else:
                     await run_batch(job)
-            except ApiError as exc:
-                await asyncio.to_thread(store.update_job, jid, state="failed", error=str(exc))
             except Exception as exc:
-                LOG.exception("job %s failed", jid)
-                await asyncio.to_thread(
-                    store.update_job, jid, state="failed", error=f"{type(exc).__name__}: {exc}"
-                )
+                if state["stopping"]:  # not the job's failure: it runs again after the restart
+                    LOG.info("job %s stopped with the service", jid)
+                    return
+                if isinstance(exc, ApiError):
+                    error = str(exc)
+                else:
+                    LOG.exception("job %s failed", jid)
+                    error = f"{type(exc).__name__}: {exc}"
+                await asyncio.to_thread(store.update_job, jid, state="failed", error=error)
 
     async def run_insert(job: dict) -> None:
         params = job["params"]
@@ -316,17 +372,15 @@ def create_app(config: ServiceConfig):
         camera, photo = found
         camera = {**camera, **params.get("camera", {})}
         out = store.job_dir(job["id"]) / "result.png"
-        future = state["job_pool"].schedule(
-            insert_job,
-            args=(str(store.db), job["id"], str(photo), camera, params, str(out)),
-            timeout=config.insert_timeout_s,
-        )
+        args = (str(store.db), job["id"], str(photo), camera, params, str(out))
         try:
-            info = await _within(future, config.insert_timeout_s)
+            info = await in_pool("job_pool", insert_job, args, config.insert_timeout_s, "render")
         except TimeoutError:
             raise ApiError(
                 504, f"the render took longer than {config.insert_timeout_s:g} s"
             ) from None
+        except WorkerLost:
+            raise
         except ValueError as exc:
             raise ApiError(422, str(exc)) from None
         await asyncio.to_thread(
@@ -352,15 +406,12 @@ def create_app(config: ServiceConfig):
 
         async def one(item):
             async with slots:
+                if state["stopping"]:  # this photo, as the one a worker was on, is left for
+                    raise WorkerLost(True, "calibration")  # the restart
                 if item["error"]:
                     row = {"path": item["name"], "error": item["error"]}
                 else:
-                    data = await asyncio.to_thread((jdir / "inputs" / item["file"]).read_bytes)
-                    options = {**job["params"]["options"], "name": item["name"]}
-                    try:
-                        row = await calibrate_bytes_waiting(data, options)
-                    except ApiError as exc:
-                        row = {"path": item["name"], "error": str(exc)}
+                    row = await calibrated_row(item)
                 async with lock:
                     # durable before it counts: an acknowledged line survives a power cut too
                     await asyncio.to_thread(append_jsonl, results, row, True)
@@ -373,6 +424,22 @@ def create_app(config: ServiceConfig):
                         failed=counts["failed"],
                         progress=n / max(1, len(items)),
                     )
+
+        async def calibrated_row(item) -> dict:
+            data = await asyncio.to_thread((jdir / "inputs" / item["file"]).read_bytes)
+            options = {**job["params"]["options"], "name": item["name"]}
+            for attempt in (1, 2):
+                try:
+                    return await calibrate_bytes_waiting(data, options)
+                except WorkerLost as exc:
+                    # The shutdown's: not the photo's failure (it is run after the restart).
+                    # A crash: once more on a fresh worker; twice, the photo's failure.
+                    if state["stopping"]:
+                        raise
+                    if attempt == 2:
+                        return {"path": item["name"], "error": str(exc)}
+                except ApiError as exc:
+                    return {"path": item["name"], "error": str(exc)}
 
         await asyncio.gather(*(one(item) for item in items if item["name"] not in done))
         await asyncio.to_thread(
@@ -390,7 +457,7 @@ def create_app(config: ServiceConfig):
             try:
                 return await calibrate_bytes(data, options)
             except ApiError as exc:
-                if exc.status != 503:
+                if exc.status != 503 or isinstance(exc, WorkerLost):
                     raise
                 await asyncio.sleep(0.2)
 
@@ -413,6 +480,7 @@ def create_app(config: ServiceConfig):
         try:
             yield
         finally:
+            state["stopping"] = True
             sweeper.cancel()
             for task in list(state["tasks"]):
                 task.cancel()
@@ -430,6 +498,7 @@ def create_app(config: ServiceConfig):
     )
     app.state.store = store
     app.state.config = config
+    app.state.stopping = lambda: state.update(stopping=True)  # the server was told to stop
 
     @app.exception_handler(ApiError)
     async def api_error(request, exc: ApiError):
@@ -744,6 +813,7 @@ def _save_items(folder: Path, entries, check) -> list[dict]:
 def run(config: ServiceConfig, host: str, port: int) -> None:
     """Serve until stopped (one HTTP process; the pools are its children)."""
     import uvicorn
+    from uvicorn.main import STARTUP_FAILURE
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     app = create_app(config)
@@ -754,5 +824,21 @@ def run(config: ServiceConfig, host: str, port: int) -> None:
         config.workers,
         config.data_dir,
     )
+
+    class Server(uvicorn.Server):
+        def handle_exit(self, sig, frame) -> None:
+            # A SIGTERM to the whole process group (systemd's stop) ends the workers too, at
+            # once: the app hears of the stop first, so that no work of theirs counts as failed.
+            app.state.stopping()
+            super().handle_exit(sig, frame)
+
     # uvicorn's own access log prints query strings; photocal.web's does not.
-    uvicorn.run(app, host=host, port=port, access_log=False, log_level="warning")
+    server = Server(
+        uvicorn.Config(app, host=host, port=port, access_log=False, log_level="warning")
+    )
+    try:  # as uvicorn.run
+        server.run()
+    except KeyboardInterrupt:
+        pass
+    if not server.started:
+        sys.exit(STARTUP_FAILURE)
