@@ -213,7 +213,64 @@ def test_bad_fields_and_requests_are_json_errors(server):
         assert _is_error(r, 422) and says in r.json()["error"], r.text
     r = _post(server, "/v1/calibrate", content=b"{}", headers={"content-type": "application/json"})
     assert _is_error(r, 415)
-    assert _is_error(_post(server, "/v1/calibrate", data={"x": "1"}), 400)
+    r = _post(server, "/v1/calibrate", data={"refine": "true"})
+    assert _is_error(r, 400) and "no image" in r.json()["error"]
+
+
+def test_options_come_as_fields_or_query_parameters_and_none_is_ignored(server):
+    """A raw image body takes its options in the query; a form may too. A name the route
+    does not take, a second image and an option given twice, differently, are 422s."""
+    jpeg, raw = EXAMPLE.read_bytes(), {"content-type": "image/jpeg"}
+    files = {"image": ("e.jpg", jpeg, "image/jpeg")}
+    net = _post(server, "/v1/calibrate?refine=false", content=jpeg, headers=raw).json()
+    assert net["refined"] is False and net["fusion"]["model"] == "network", net
+    given = _post(server, "/v1/calibrate?vfov_deg=63.5", files=files).json()
+    assert given["vfov_source"] == "given" and math.isclose(given["vfov_deg"], 63.5, abs_tol=1e-3)
+    same = _post(server, "/v1/calibrate?refine=false", files=files, data={"refine": "false"})
+    assert same.status_code == 200 and same.json()["refined"] is False
+    two = [("image", ("a.jpg", jpeg, "image/jpeg")), ("image", ("b.png", _photo_bytes(fmt="PNG")))]
+    for route, kwargs, status, says in (
+        ("/v1/calibrate?vfov_deg=wide", {"content": jpeg, "headers": raw}, 422,
+         "vfov_deg must be a number"),
+        ("/v1/calibrate?refine=true", {"files": files, "data": {"refine": "false"}}, 422,
+         "refine is given more than once, differently: 'false', 'true'"),
+        ("/v1/calibrate", {"files": two}, 422, "one image at a time: 2 'image' fields"),
+        ("/v1/calibrate", {"files": files, "data": {"bogus": "1"}}, 422,
+         "unknown field 'bogus': this route takes image, vfov_deg"),
+        ("/v1/calibrate?bogus=1", {"content": jpeg, "headers": raw}, 422,
+         "unknown query parameter 'bogus': this route takes vfov_deg"),
+        ("/v1/calibrate", {"files": {**files, "refine": ("r.txt", b"false")}}, 422,
+         "refine must be a value, not a file"),
+        ("/v1/calibrate", {"data": {"image": "e.jpg"}}, 422, "'image' must hold a file"),
+        ("/v1/calibrate", {"content": b"", "headers": raw}, 400,
+         "empty upload: the request body holds no image"),
+        ("/v1/batch?bogus=1", {"files": two}, 422, "unknown query parameter 'bogus'"),
+        ("/v1/batch", {"files": two, "data": {"bogus": "1"}}, 422,
+         "unknown field 'bogus': this route takes image, zip, vfov_deg"),
+        ("/v1/batch?pitch_deg=95", {"files": two}, 422, "pitch_deg 95 is out of range"),
+    ):  # fmt: skip
+        r = _post(server, route, **kwargs)
+        assert _is_error(r, status) and says in r.json()["error"], (route, r.text)
+    job = _post(server, "/v1/batch?refine=false", files=two).json()
+    rows = httpx.get(server.url(_wait_job(server, job["url"])["result_url"])).text.splitlines()
+    assert [json.loads(row)["refined"] for row in rows] == [False, False]
+
+
+def test_insert_takes_its_options_as_fields_or_query_parameters_alike(server):
+    pytest.importorskip("mitsuba")
+    files = {"image": ("e.jpg", EXAMPLE.read_bytes(), "image/jpeg")}
+    rid = _post(server, "/v1/calibrate", files=files).json()["id"]
+    at = {"result_id": rid, "x": "400", "y": "550", "mesh": "cone"}
+    for query, kwargs, says in (
+        ("?x=400&y=50&mesh=cone", {"data": {"result_id": rid}}, "horizon"),  # read, and checked
+        ("", {"data": {**at, "refine": "false"}}, "unknown field 'refine'"),
+        ("?bogus=1", {"data": at}, "unknown query parameter 'bogus'"),
+        ("?x=401", {"data": at}, "x is given more than once, differently"),
+        ("", {"data": at, "files": files}, "an image or a result_id, not both"),
+        ("", {"data": {**at, "focal_px": "500"}}, "focal_px and exif are for an uploaded image"),
+    ):
+        r = _post(server, "/v1/insert" + query, **kwargs)
+        assert _is_error(r, 422) and says in r.json()["error"], (query, r.text)
 
 
 def test_no_request_path_reaches_the_file_system(server):

@@ -137,6 +137,48 @@ def _bool(form, key: str, default: bool) -> bool:
     raise ApiError(422, f"{key} must be true or false, got {str(raw)[:40]!r}")
 
 
+CAMERA_OPTIONS = ("vfov_deg", "focal_px", "roll_deg", "pitch_deg", "exif", "refine")
+INSERT_OPTIONS = (
+    *("result_id", "x", "y", "mesh", "camera_height", "vfov_deg", "pitch_deg", "roll_deg"),
+    *("focal_px", "exif", "spp", "light"),
+)
+
+
+def _request_options(form, query, names: tuple[str, ...], files: tuple[str, ...]) -> dict:
+    """A request's options by name, from its form fields and its query parameters alike
+    (a blank value is no value). 422 for a name the route does not take, a file in place of
+    an option, and an option given more than once with different values."""
+    given: dict[str, list[str]] = {}
+    places = (
+        ("field", form.multi_items() if form else ()),
+        ("query parameter", query.multi_items()),
+    )
+    for where, items in places:
+        for key, value in items:
+            if where == "field" and key in files:
+                continue  # the route's uploads
+            if key not in names:
+                takes = ", ".join((*files, *names) if where == "field" else names)
+                raise ApiError(422, f"unknown {where} {key[:40]!r}: this route takes {takes}")
+            if not isinstance(value, str):
+                raise ApiError(422, f"{key} must be a value, not a file")
+            if value.strip():
+                given.setdefault(key, []).append(value.strip())
+    for key, values in given.items():
+        if len(set(values)) > 1:
+            said = ", ".join(repr(v[:40]) for v in dict.fromkeys(values))
+            raise ApiError(422, f"{key} is given more than once, differently: {said}")
+    return {key: values[0] for key, values in given.items()}
+
+
+def _uploads(form, key: str) -> list:
+    """The files of the form's field ``key``; 422 for text there."""
+    values = form.getlist(key)
+    if any(isinstance(v, str) for v in values):
+        raise ApiError(422, f"the field {key!r} must hold a file, not text")
+    return values
+
+
 def _camera_options(form) -> dict:
     options = {
         "vfov_deg": _float(form, "vfov_deg", 0, 180),
@@ -279,9 +321,11 @@ def create_app(config: ServiceConfig):
             raise ApiError(status, str(exc)) from None
         return kind
 
-    async def read_upload(request: Request):
-        """(form fields, image bytes, file name) of a multipart form or a raw image body."""
+    async def read_request(request: Request, names: tuple, files: tuple):
+        """(options, form or None): a multipart or url-encoded form, or another body (an
+        image) left unread; options from form fields and query parameters alike."""
         ctype = request.headers.get("content-type", "")
+        form = None
         if ctype.startswith("multipart/form-data") or ctype.startswith(
             "application/x-www-form-urlencoded"
         ):
@@ -289,8 +333,7 @@ def create_app(config: ServiceConfig):
                 form = await request.form(max_files=config.batch_max_files, max_fields=100)
             except Exception as exc:
                 raise ApiError(400, f"malformed form: {exc}") from None
-            return form
-        return None
+        return _request_options(form, request.query_params, names, files), form
 
     async def calibrated_result(data: bytes, name: str | None, options: dict) -> dict:
         kind = checked_image(data)
@@ -301,20 +344,28 @@ def create_app(config: ServiceConfig):
         rid = await asyncio.to_thread(store.add_result, result, stripped, suffix)
         return {**result, "id": rid, "overlay_url": f"/v1/results/{rid}/overlay.png"}
 
-    async def image_from(request: Request):
-        """(form or None, image bytes or None, name) from either kind of request."""
-        form = await read_upload(request)
+    async def image_from(request: Request, names: tuple):
+        """(options, image bytes or None, name) from a form's one field ``image``, or a raw
+        image body (its options in the query)."""
+        options, form = await read_request(request, names, ("image",))
         if form is None:
             ctype = request.headers.get("content-type", "")
             if not (ctype.startswith("image/") or ctype == "application/octet-stream"):
                 raise ApiError(
                     415, "send a multipart form with the field 'image', or an image body"
                 )
-            return {}, await request.body(), None
-        upload = form.get("image")
-        if upload is None or isinstance(upload, str):
-            return form, None, None
-        return form, await upload.read(), safe_filename(upload.filename)
+            data = await request.body()
+            if not data:
+                raise ApiError(400, "empty upload: the request body holds no image")
+            return options, data, None
+        uploads = _uploads(form, "image")
+        if len(uploads) > 1:
+            raise ApiError(
+                422, f"one image at a time: {len(uploads)} 'image' fields (/v1/batch takes several)"
+            )
+        if not uploads:
+            return options, None, None
+        return options, await uploads[0].read(), safe_filename(uploads[0].filename)
 
     # ------------------------------------------------------------- jobs
     def job_view(job: dict) -> dict:
@@ -538,13 +589,14 @@ def create_app(config: ServiceConfig):
     @app.post("/v1/calibrate")
     async def calibrate(request: Request):
         """Calibrate one photo: multipart field ``image`` (or a raw image body); optional
-        fields ``vfov_deg``, ``focal_px``, ``roll_deg``, ``pitch_deg``, ``exif`` (default
-        true), ``refine`` (default true; false gives the network alone). Answers the JSON
-        object of ``photocal calibrate --json`` with ``id`` and ``overlay_url``."""
-        form, data, name = await image_from(request)
+        ``vfov_deg``, ``focal_px``, ``roll_deg``, ``pitch_deg``, ``exif`` (default true),
+        ``refine`` (default true; false gives the network alone), as form fields or query
+        parameters. Answers the JSON object of ``photocal calibrate --json`` with ``id`` and
+        ``overlay_url``."""
+        options, data, name = await image_from(request, CAMERA_OPTIONS)
         if data is None:
             raise ApiError(400, "no image: send it in the multipart field 'image'")
-        return await calibrated_result(data, name, _camera_options(form))
+        return await calibrated_result(data, name, _camera_options(options))
 
     @app.get("/v1/results/{rid}")
     async def result(rid: str):
@@ -573,30 +625,36 @@ def create_app(config: ServiceConfig):
         """Insert a built-in object standing on the ground at pixel ``x``, ``y``: fields
         ``image`` (or ``result_id`` of an earlier calibration), ``x``, ``y``, ``mesh``,
         ``camera_height`` (1.6 m), optional ``vfov_deg``/``pitch_deg``/``roll_deg`` (else
-        estimated), ``spp`` and ``light`` (``photo``, the default: lit as the photo is;
-        ``sky``: the built-in sky). Answers 202 and a job (``GET /v1/jobs/{id}``)."""
+        estimated), ``focal_px`` and ``exif`` (with an image), ``spp`` and ``light``
+        (``photo``, the default: lit as the photo is; ``sky``: the built-in sky); all but
+        ``image`` as form fields or query parameters. Answers 202 and a job
+        (``GET /v1/jobs/{id}``)."""
         from ..extras import missing_modules
 
         if missing_modules("render"):
             raise ApiError(501, "object insertion needs photocal[render] on the server")
-        form, data, name = await image_from(request)
-        x, y = _float(form, "x"), _float(form, "y")
+        fields, data, name = await image_from(request, INSERT_OPTIONS)
+        x, y = _float(fields, "x"), _float(fields, "y")
         if x is None or y is None:
             raise ApiError(422, "give the pixel x and y where the object stands")
-        mesh, names = form.get("mesh"), available_meshes()
+        mesh, names = fields.get("mesh"), available_meshes()
         if not mesh:  # as the CLI's --mesh: no object is chosen for the user
             raise ApiError(422, f"give the mesh to insert: {', '.join(names)}")
         if mesh not in names:
             raise ApiError(422, f"unknown mesh {mesh!r}: choose from {', '.join(names)}")
-        height = _float(form, "camera_height", 0, 1000) or 1.6
-        spp = int(_float(form, "spp", 0, 4097) or config.insert_spp)
-        light = str(form.get("light") or "photo")
+        height = _float(fields, "camera_height", 0, 1000) or 1.6
+        spp = int(_float(fields, "spp", 0, 4097) or config.insert_spp)
+        light = str(fields.get("light") or "photo")
         if light not in ("photo", "sky"):
             raise ApiError(422, f"light must be photo or sky, got {light[:20]!r}")
-        given = {k: _float(form, k) for k in ("vfov_deg", "pitch_deg", "roll_deg")}
-        rid = form.get("result_id")
+        given = {k: _float(fields, k) for k in ("vfov_deg", "pitch_deg", "roll_deg")}
+        rid = fields.get("result_id")
+        if data is not None and rid is not None:
+            raise ApiError(422, "give an image or a result_id, not both")
+        if data is None and ("focal_px" in fields or "exif" in fields):
+            raise ApiError(422, "focal_px and exif are for an uploaded image, not a result_id")
         if data is not None:
-            options = {**_camera_options(form), "refine": True}
+            options = {**_camera_options(fields), "refine": True}
             result = await calibrated_result(data, name, options)
             rid = result["id"]
         elif rid is None:
@@ -625,14 +683,13 @@ def create_app(config: ServiceConfig):
     @app.post("/v1/batch", status_code=202)
     async def batch(request: Request):
         """Calibrate several photos: repeated ``image`` fields, or one zip (field ``image`` or
-        ``zip``). Answers 202 and a job whose result is the CLI's JSON Lines."""
-        form = await read_upload(request)
+        ``zip``), with ``/v1/calibrate``'s options for all of them. Answers 202 and a job
+        whose result is the CLI's JSON Lines."""
+        given, form = await read_request(request, CAMERA_OPTIONS, ("image", "zip"))
         if form is None:
             raise ApiError(415, "send a multipart form with 'image' fields or a zip")
-        options = _camera_options(form)
-        uploads = [
-            u for key in ("image", "zip") for u in form.getlist(key) if not isinstance(u, str)
-        ]
+        options = _camera_options(given)
+        uploads = [u for key in ("image", "zip") for u in _uploads(form, key)]
         if not uploads:
             raise ApiError(400, "no files: send 'image' fields or a zip")
         entries = []
