@@ -674,3 +674,20 @@ def test_a_worker_killed_outside_a_shutdown_is_replaced_and_its_photo_tried_agai
         assert "calibration worker failed: " in s.log.read_text()  # and said so
     finally:
         s.stop()
+
+
+def test_the_rate_limit_counts_the_api_alone_so_the_page_loads_at_any_rate(tmp_path):
+    from starlette.testclient import TestClient
+
+    from photocal.service.app import ServiceConfig, create_app
+
+    app = create_app(ServiceConfig(data_dir=tmp_path, workers=1, rate_per_minute=12))  # burst 2
+    with TestClient(app) as client:
+        for _ in range(3):
+            for path in ("/", "/static/app.js", "/static/app.css", "/openapi.json", "/metrics"):
+                assert client.get(path).status_code == 200, path
+        codes = [client.get("/v1/meshes").status_code for _ in range(3)]
+        assert codes == [200, 200, 429]
+        r = client.get("/v1/results/nosuchresultatall00")
+        assert _is_error(r, 429) and int(r.headers["retry-after"]) >= 1
+        assert client.get("/").status_code == 200

@@ -115,7 +115,9 @@ def register(sub) -> None:
         help="the network's runtime (default: onnx, or torch for a .safetensors --model)",
     )
     s.add_argument(
-        "--token-file", metavar="F", help="require 'Authorization: Bearer <first line of F>'"
+        "--token-file",
+        metavar="F",
+        help="require 'Authorization: Bearer <first line of F>' (8 characters or more)",
     )
     s.add_argument(
         "--keep-results-s",
