@@ -73,3 +73,17 @@ def test_cli_prints_json(capsys):
     assert "strictly between 0 and 180" in err and len(err.splitlines()) == 1
     assert main(["perceptual", "--truth", "60,0,0", "--estimate", "60,95,0"]) == 2
     assert "--estimate 60,95,0 (VFOV,PITCH,ROLL): the pitch must" in capsys.readouterr().err
+
+
+def test_a_mirror_image_is_judged_alike():
+    # A mirror negates roll and its error; the measure must not tell the two apart, for the
+    # shipped measure and for one fitted to records that are not symmetric themselves.
+    rng = np.random.default_rng(4)
+    truth = np.stack([rng.uniform(30, 90, 50), rng.uniform(-20, 20, 50), rng.uniform(-20, 20, 50)])
+    est = truth + rng.normal(0, [[8], [4], [5]], (3, 50))
+    mirror = np.array([[1], [1], [-1]])
+    lopsided = [r for r in reconstructed_records(3000, seed=5) if r["estimate"][2] > r["truth"][2]]
+    for m in (None, fit_measure(lopsided)):
+        a = perceptual_sensitivity(truth, est, m)
+        assert np.allclose(a, perceptual_sensitivity(truth * mirror, est * mirror, m))
+        assert a.std() > 5  # not one value for everything

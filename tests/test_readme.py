@@ -244,7 +244,11 @@ def test_every_readme_command_runs(workspace, block):
             assert "Traceback" not in out.stderr, cmd
             print(f"{time.monotonic() - t0:6.1f} s  {cmd}")
             if cmd.startswith("photocal perceptual"):  # the README's comment gives the answer
-                assert json.loads(out.stdout)["sensitivity"] == 93.68
+                said = re.search(
+                    r'perceptual --truth 60,0,0 .*"sensitivity": ([\d.]+)',
+                    (ROOT / "README.md").read_text(),
+                )
+                assert json.loads(out.stdout)["sensitivity"] == float(said.group(1))
             if "--json > cams.jsonl" in cmd:
                 rows = [json.loads(x) for x in (workspace / "cams.jsonl").read_text().splitlines()]
                 assert len(rows) == 3 and all("vfov_deg" in r for r in rows)

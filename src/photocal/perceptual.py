@@ -48,6 +48,7 @@ __all__ = [
 K = 15
 SCALES = np.array([0.2, 12.0, 15.0, 0.2, 12.0, 15.0])  # pitch (image units), roll, vfov (deg)
 FEATURES = ("rho", "roll_deg", "vfov_deg", "rho_error", "roll_error_deg", "vfov_error_deg")
+MIRROR = np.array([1.0, -1.0, 1.0, 1.0, -1.0, 1.0])  # the features of the mirror image
 MEASURE_FORMAT = "photocal-perceptual-measure/1"
 
 
@@ -95,7 +96,13 @@ class PerceptualMeasure:
             raise ValueError(
                 f"a perceptual measure needs at least {self.k} records, got {len(self.points)}"
             )
-        self._tree = cKDTree(self.points / SCALES)
+        # A composite and its mirror image are judged alike, and a mirror negates the roll and
+        # its error: each record stands for its mirror too, so that a roll error of +3 deg and
+        # of -3 deg about a level truth score the same (a kNN over a finite set of records is
+        # not symmetric by itself).
+        both = np.concatenate([self.points, self.points * MIRROR])
+        self._shares = np.concatenate([self.share, self.share])
+        self._tree = cKDTree(both / SCALES)
 
     def save(self, path) -> Path:
         """The measure as a JSON file that :func:`load_measure` (and ``photocal perceptual
@@ -121,7 +128,7 @@ class PerceptualMeasure:
         """Percent, 0 (nobody notices) to 100 (everybody does), for ``(..., 6)`` features."""
         f = np.asarray(feats, float)
         _, idx = self._tree.query(f.reshape(-1, 6) / SCALES, k=self.k)
-        share = self.share[idx].mean(-1)
+        share = self._shares[idx].mean(-1)
         return (np.clip((share - 0.5) / 0.5, 0.0, 1.0) * 100.0).reshape(f.shape[:-1])
 
 
