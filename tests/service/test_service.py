@@ -691,3 +691,22 @@ def test_the_rate_limit_counts_the_api_alone_so_the_page_loads_at_any_rate(tmp_p
         r = client.get("/v1/results/nosuchresultatall00")
         assert _is_error(r, 429) and int(r.headers["retry-after"]) >= 1
         assert client.get("/").status_code == 200
+
+
+def test_upload_names_keep_their_letters_in_any_script(server):
+    long = "é" * 300 + ".jpg"
+    files = {"image": (long, EXAMPLE.read_bytes(), "image/jpeg")}
+    row = _post(server, "/v1/calibrate", files=files).json()
+    assert row["path"] == "é" * 96 + ".jpg", row["path"]
+    sent = {
+        ".jpg": ".jpg",
+        "../写真/東京 2.jpg": "東京 2.jpg",
+        "Ünïcödé\u202egpj.exe.jpg": "Ünïcödé_gpj.exe.jpg",  # no right-to-left override
+        "a:b*?c.png": "a_b_c.png",
+        "C:\\Users\\zoë\\Ελλάδα.jpeg": "Ελλάδα.jpeg",
+    }
+    batch = [("image", (name, b"", "image/jpeg")) for name in sent]
+    job = _wait_job(server, _post(server, "/v1/batch", files=batch).json()["url"])
+    rows = [json.loads(x) for x in httpx.get(server.url(job["result_url"])).text.splitlines()]
+    assert sorted(r["path"] for r in rows) == sorted(sent.values())
+    assert all(r["error"] == "empty file" for r in rows)
