@@ -502,12 +502,17 @@ def test_export_flags_are_checked_before_any_work(tmp_path, capsys):
         (["--export", "colmap"], "--export colmap needs --export-dir"),
         (["--export-dir", str(tmp_path / "o")], "--export-dir needs --export FORMAT"),
         (["--export", "json", "--export-dir", "o", "--camera-height", "0"], "--camera-height 0"),
+        (["--camera-height", "-1"], "it needs --export FORMAT"),  # not silently left unused
     ):
         code, out, err = _run(["calibrate", photo, *argv], capsys)
         assert code == 2 and out == "" and says in err and len(err.strip().splitlines()) == 1
-    with pytest.raises(SystemExit) as exc:
-        main(["calibrate", photo, "--export", "fbx", "--export-dir", "o"])
-    assert exc.value.code == 2 and "invalid choice: 'fbx'" in capsys.readouterr().err
+    for argv, says in (
+        (["--export", "fbx", "--export-dir", "o"], "invalid choice: 'fbx'"),
+        (["--no-exif", "--use-exif"], "not allowed with argument"),
+    ):
+        with pytest.raises(SystemExit) as exc:
+            main(["calibrate", photo, *argv])
+        assert exc.value.code == 2 and says in capsys.readouterr().err
 
 
 def test_outputs_that_cannot_be_written_are_refused_before_any_work(tmp_path, capsys):
@@ -618,3 +623,31 @@ def test_a_reader_that_goes_away_stops_it_quietly(tmp_path):
     )
     out = subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, check=True)
     assert out.stderr == "" and out.stdout.strip() == "141"
+
+
+def test_every_help_text_reads_as_written():
+    # argparse formats help= strings with %, not descriptions: a "%%" must not show.
+    import argparse
+
+    from photocal.cli import build_parser
+
+    def parsers(p):
+        yield p
+        for action in p._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for sub in action.choices.values():
+                    yield from parsers(sub)
+
+    for p in parsers(build_parser()):
+        text = p.format_help()
+        assert "%%" not in text and "%(" not in text, p.prog
+
+
+def test_a_folder_scan_leaves_out_hidden_files_and_hidden_folders_alike(tmp_path, capsys):
+    from photocal.imageio import find_images
+
+    root = tmp_path / ".photos"  # a hidden folder given by name is looked into
+    for rel in ("a.jpg", "sub/b.jpg", "sub/.c.jpg", "sub/.cache/d.jpg", ".thumbs/e.jpg"):
+        (root / rel).parent.mkdir(parents=True, exist_ok=True)
+        _photo(root / rel)
+    assert [p.relative_to(root).as_posix() for p in find_images(root)] == ["a.jpg", "sub/b.jpg"]

@@ -44,6 +44,7 @@ BATCH_FORMATS = {
     "nerfstudio": ("transforms.json",),
 }
 FORMATS = (*PER_PHOTO, *BATCH_FORMATS)
+CAMERA_HEIGHT = 1.6  # metres above the ground, where an export is not told (eye height)
 
 # photocal's camera and world frames (x right, y up, z forward) to OpenCV's (x right, y down,
 # z forward): a flip of y, applied on both sides of R.
@@ -152,7 +153,7 @@ def export_paths(folder: Path, paths: list[str | None], suffix: str) -> list[Pat
 
 
 def export(
-    results: Iterable, fmt: str, folder: str | os.PathLike, camera_height: float = 1.6
+    results: Iterable, fmt: str, folder: str | os.PathLike, camera_height: float = CAMERA_HEIGHT
 ) -> list[Path]:
     """Write ``results`` (calibrate JSON objects or estimates) in format ``fmt`` under
     ``folder``; returns the files written. Each result without a pitch raises ``ValueError``

@@ -55,14 +55,16 @@ def register_heif() -> None:
 
 
 def find_images(folder: str | Path) -> list[Path]:
-    """The image files under ``folder``, recursively (by suffix; hidden files left out), sorted.
-    A link to nothing is listed too, so that reading it says so rather than it going unseen."""
+    """The image files under ``folder``, recursively (by suffix; hidden files and everything in
+    hidden folders below it left out, as a shell's ``*`` would), sorted. A link to nothing is
+    listed too, so that reading it says so rather than it going unseen."""
+    folder = Path(folder)
     return sorted(
         q
-        for q in Path(folder).rglob("*")
+        for q in folder.rglob("*")
         if (q.is_file() or (q.is_symlink() and not q.exists()))
         and q.suffix.lower() in IMAGE_SUFFIXES
-        and not q.name.startswith(".")
+        and not any(part.startswith(".") for part in q.relative_to(folder).parts)
     )
 
 

@@ -166,6 +166,8 @@ def test_a_panorama_too_coarse_for_any_crop_is_an_error_not_a_hang(pano_folder, 
 def test_missing_manifest(tmp_path):
     with pytest.raises(ValueError, match="manifest"):
         build_dataset(tmp_path, tmp_path / "out", _cfg(), progress=False)
+    with pytest.raises(ValueError, match="nowhere: no such folder"):
+        build_dataset(tmp_path / "nowhere", tmp_path / "out", _cfg(), progress=False)
 
 
 def test_extras_lit_by_a_held_out_sky_stay_out(pano_folder, tmp_path):

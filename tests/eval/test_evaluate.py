@@ -154,6 +154,8 @@ def _labelled(tmp_path, labels, images=("a.png",)):
         ([{"file": "a.png", "vfov_deg": 50, "pitch_deg": 0}], "missing 'roll_deg'"),
         ([{"file": "a.png", "vfov_deg": "wide", "pitch_deg": 0, "roll_deg": 0}], "finite number"),
         ([{"file": "b.png", "vfov_deg": 50, "pitch_deg": 0, "roll_deg": 0}], "not found"),
+        ([{"file": "../f/a.png", "vfov_deg": 50, "pitch_deg": 0, "roll_deg": 0}], "lies outside"),
+        ([{"file": 7, "vfov_deg": 50, "pitch_deg": 0, "roll_deg": 0}], "a path within"),
     ],
 )
 def test_bad_labelled_folders_give_one_line_errors(tmp_path, capsys, labels, message):
@@ -228,3 +230,11 @@ def test_report_says_what_produced_it_and_counts_scene_failures(tmp_path, capsys
     rows = {line.split(" | ")[0]: line for line in report.splitlines() if line.startswith("| ")}
     assert "all 1 failed" in rows["| b"] and "–" not in rows["| b"]
     assert "failed" not in rows["| a"]
+
+
+def test_a_method_named_twice_is_a_usage_error(folder, tmp_path, capsys):
+    out = tmp_path / "rep"
+    args = ["evaluate", str(folder), "--methods", "vp,constant,vp", "--out", str(out), "-q"]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "names vp twice" in err[0] and not out.exists()

@@ -17,7 +17,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from ..atomic import atomic_path
-from ..export import FORMATS
+from ..export import CAMERA_HEIGHT, FORMATS
 from .common import UsageError, check_camera_flags, flag_error, set_threads, threads
 
 __all__ = ["register", "expand_inputs", "overlay_paths"]
@@ -100,7 +100,9 @@ def _check_arguments(args) -> None:
         raise ValueError("--overlay is not available with --ray (overlays are local files)")
     if args.ray_workers is not None and args.ray_workers < 1:
         raise ValueError(f"--ray-workers {args.ray_workers} is impossible: give 1 or more")
-    if args.export and not args.camera_height > 0:
+    if args.camera_height is not None and not args.export:
+        raise ValueError("--camera-height is the exports' camera height: it needs --export FORMAT")
+    if args.camera_height is not None and not args.camera_height > 0:
         raise ValueError(f"--camera-height {args.camera_height:g} is impossible: give metres > 0")
     if args.output:
         from ..jsonl import check_jsonl
@@ -390,7 +392,8 @@ def _write_exports(results: list[dict], args) -> int:
             continue
         usable.append(row)
     if usable:
-        written = export(usable, args.export, args.export_dir, camera_height=args.camera_height)
+        height = CAMERA_HEIGHT if args.camera_height is None else args.camera_height
+        written = export(usable, args.export, args.export_dir, camera_height=height)
         print(
             f"photocal: {len(usable)} camera{'s' * (len(usable) != 1)} exported as "
             f"{args.export}: {len(written)} file{'s' * (len(written) != 1)} in {args.export_dir}",
@@ -501,13 +504,14 @@ def register(sub) -> None:
         help="run the network on PyTorch or ONNX Runtime (default: onnx for the shipped model "
         "and .onnx files, torch for a .safetensors checkpoint)",
     )
-    c.add_argument(
+    exif = c.add_mutually_exclusive_group()
+    exif.add_argument(
         "--no-exif",
         action="store_true",
         help="ignore the EXIF focal length (by default it is the field of view's "
         "prior, sigma 2 %%, where the file's dimensions are consistent with it)",
     )
-    c.add_argument(
+    exif.add_argument(
         "--use-exif", action="store_true", help="the default, kept for old scripts (no effect)"
     )
     c.add_argument("--vfov-deg", type=float, help="known vertical field of view (degrees)")
@@ -530,9 +534,8 @@ def register(sub) -> None:
     c.add_argument(
         "--camera-height",
         type=float,
-        default=1.6,
         metavar="M",
-        help="the camera's height above the ground in exports, metres (default 1.6)",
+        help=f"the camera's height above the ground in exports, metres (default {CAMERA_HEIGHT})",
     )
     c.add_argument(
         "--ray",

@@ -41,6 +41,9 @@ def _cmd_evaluate(args) -> int:
     names = [m.strip() for m in args.methods.split(",") if m.strip()]
     if not names:
         raise UsageError("--methods names no method")
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise UsageError(f"--methods names {', '.join(twice)} twice: give each method once")
     known = available_methods()
     for name in names:
         if name not in known:

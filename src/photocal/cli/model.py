@@ -193,7 +193,7 @@ def register(sub) -> None:
     mf = msub.add_parser(
         "fit-uncertainty",
         help="fit the sigma scales, floors and low-confidence threshold on validation images",
-        description="Fit what makes +-1 sigma hold the truth for 68 %% of images, in each third "
+        description="Fit what makes +-1 sigma hold the truth for 68 % of images, in each third "
         "of them by sigma: per source of the answer (the network alone, each model of the line "
         "fusion) and parameter a scale on the sigma and a floor added in quadrature; with "
         "--steep also the low-confidence pitch threshold (without it the threshold follows the "

@@ -60,6 +60,13 @@ def load_labels(folder: str | Path, ignore: str | Path | None = None) -> list[di
             raise ValueError(
                 f"{where}: impossible camera (vfov {r['vfov_deg']}, pitch {r['pitch_deg']})"
             )
+        if not isinstance(r["file"], str) or not r["file"]:
+            raise ValueError(f"{where}: file must be a path within the folder, got {r['file']!r}")
+        if Path(r["file"]).is_absolute() or ".." in Path(r["file"]).parts:
+            raise ValueError(
+                f"{where}: {r['file']!r} lies outside {folder}: a labelled folder names its own "
+                "images, relative to it"
+            )
         if r["file"] in seen:
             raise ValueError(f"{where}: {r['file']!r} is listed twice")
         seen.add(r["file"])

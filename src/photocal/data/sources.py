@@ -122,6 +122,9 @@ class PanoramaRecord:
 
 def read_manifest(folder: str | Path) -> list[dict]:
     path = Path(folder) / MANIFEST
+    if not Path(folder).is_dir():
+        what = "not a folder" if Path(folder).exists() else "no such folder"
+        raise ValueError(f"{folder}: {what} (make one with 'photocal data fetch {folder}')")
     if not path.exists():
         raise ValueError(f"{folder}: no {MANIFEST} (run 'photocal data fetch {folder}' first)")
     manifest = read_json(path, "manifest")
