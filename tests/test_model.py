@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -182,6 +184,14 @@ def test_cli_model_pair(bins, tmp_path, capsys):
     assert main(args + ["--vfov", str(tmp_path / "a.safetensors")]) == 0
     assert isinstance(load_checkpoint(out)[0], PairedNet)
     assert "fit-uncertainty" in capsys.readouterr().err
+    # Its sigmas are raw until they are fitted, and both info and calibrate say so.
+    assert main(["model", "info", str(out)]) == 0
+    assert "its sigmas are not calibrated" in capsys.readouterr().err
+    photo = Path(__file__).parent / "fixtures" / "canon-6d.jpg"
+    assert main(["calibrate", str(photo), "--model", str(out), "-q", "--no-refine"]) == 0
+    assert "its sigmas are not calibrated" in capsys.readouterr().err
+    assert main(["model", "info"]) == 0  # the shipped model's are
+    assert "not calibrated" not in capsys.readouterr().err
     assert main(args + ["--vfov", str(tmp_path / "missing.safetensors")]) == 1
     err = capsys.readouterr().err.strip()
     assert "missing.safetensors: no such checkpoint" in err and "\n" not in err

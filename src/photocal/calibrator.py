@@ -52,6 +52,18 @@ MIN_SIDE = 32  # pixels: a smaller image holds no camera to speak of
 BACKENDS = ("torch", "onnx")
 
 
+UNCALIBRATED = (
+    "its sigmas are not calibrated ('photocal model fit-uncertainty' fits them): +-1 sigma "
+    "need not hold the truth 68 % of the time"
+)
+
+
+def sigmas_calibrated(info: Mapping) -> bool:
+    """Whether a checkpoint's ``info`` calibrates its sigmas; one without (a new training run,
+    a pair) reports them raw."""
+    return bool(info.get("uncertainty_scale") or info.get("uncertainty_floor_deg"))
+
+
 def check_min_side(width: int, height: int, name: str, task: str = "calibrate") -> None:
     """ValueError naming ``name`` when a ``width x height`` image is under ``MIN_SIDE``."""
     if min(width, height) < MIN_SIDE:
@@ -278,6 +290,7 @@ class Calibrator:
         # added in quadrature (photocal.eval.uncertainty, stored in the checkpoint).
         self.std_scale = (info or {}).get("uncertainty_scale", {})
         self.std_floor = (info or {}).get("uncertainty_floor_deg", {})
+        self.sigmas_calibrated = sigmas_calibrated(info or {})
         # A calibrated pitch sigma above this (radians) earns the "low confidence" warning.
         self.low_confidence_pitch_std = math.radians(
             float((info or {}).get("low_confidence_pitch_std_deg", LOW_CONFIDENCE_PITCH_STD_DEG))

@@ -194,6 +194,10 @@ def _cmd_calibrate(args) -> int:
             ) from None
         if args.threads:
             set_threads(args.threads)
+        if not calib.sigmas_calibrated:
+            from ..calibrator import UNCALIBRATED
+
+            print(f"photocal: warning: --model {args.model}: {UNCALIBRATED}", file=sys.stderr)
     files, errors = expand_inputs(paths, allow_uris=args.ray)
     overlays = (
         dict(zip(files, overlay_paths(Path(args.overlay), files, example))) if args.overlay else {}

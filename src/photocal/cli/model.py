@@ -34,6 +34,10 @@ def _cmd_model_info(args) -> int:
         print(f"{path.name}: quantized, {quantized['scheme']}; float: {quantized['float']}; "
               f"calibrated on {_photos(quantized['calibration_photos'])} and their mirrors",
               file=sys.stderr)  # fmt: skip
+    from ..calibrator import UNCALIBRATED, sigmas_calibrated
+
+    if not sigmas_calibrated(info):
+        print(f"{path.name}: {UNCALIBRATED}", file=sys.stderr)
     if "paired" in info:
         a, v = (info["paired"][r] for r in ("angles", "vfov"))
         print(f"{path.name}: a pair of networks: roll and horizon from {a['file']} (sha256 "
