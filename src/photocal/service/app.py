@@ -264,15 +264,20 @@ def create_app(config: ServiceConfig):
             except RuntimeError:  # broken before this task came, or stopping
                 pool = await renew_pool(key, pool)
                 future = pool.schedule(function, args=args, timeout=timeout)
-            return await _within(future, timeout)
-        except (RuntimeError, BrokenProcessPool, ProcessExpired) as exc:
-            if not isinstance(exc, ProcessExpired):
-                await renew_pool(key, pool)
-            if state["stopping"]:
-                LOG.info("a %s worker ended with the shutdown: left for the restart", what)
-            else:
-                LOG.error("%s worker failed: %s", what, type(exc).__name__)
-            raise WorkerLost(state["stopping"], what) from None
+        except RuntimeError as exc:
+            failure = exc
+        else:
+            try:
+                return await _within(future, timeout)
+            except (BrokenProcessPool, ProcessExpired) as exc:  # not the task's own errors
+                failure = exc
+        if not isinstance(failure, ProcessExpired):
+            await renew_pool(key, pool)
+        if state["stopping"]:
+            LOG.info("a %s worker ended with the shutdown: left for the restart", what)
+        else:
+            LOG.error("%s worker failed: %s", what, type(failure).__name__)
+        raise WorkerLost(state["stopping"], what)
 
     async def renew_pool(key: str, broken):
         """The pool ``state[key]``, a fresh one in place of ``broken`` (not while stopping:
