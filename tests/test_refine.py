@@ -279,3 +279,21 @@ def test_an_uncertain_field_of_view_is_said_in_words(tmp_path, capsys):
     cam = Camera.from_vfov(640, 480, *rad([55, 6, -3]))
     sure = Calibrator.load().calibrate(manhattan_image(cam, seed=4, yaw_deg=30))
     assert not any(w.startswith("field of view uncertain") for w in sure.warnings)
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_lines_of_a_steep_view_put_the_horizon_beyond_the_range_unbent(seed):
+    """The outermost horizon bins hold every offset beyond their range (a camera pitched far up
+    or down), so their mass is spread beyond it: the lines of a steep view place the horizon
+    there without the prior pulling it back (it fell off within a tenth of a half-height)."""
+    bins = default_bins()
+    cam = Camera.from_vfov(640, 480, *rad([50, 55, 2]))
+    assert pitch_to_rho(rad(55), rad(50)) < bins["rho"].range[0]  # beyond the last bin
+    psi = np.exp(-0.5 * ((bins["psi"].centers - rad(0)) / rad(4)) ** 2)
+    vfov = np.exp(-0.5 * ((bins["vfov"].centers - rad(50)) / rad(8)) ** 2)
+    rho = np.exp(-0.5 * ((bins["rho"].centers - pitch_to_rho(rad(20), rad(50))) / 0.1) ** 2)
+    rho = 0.6 * rho / rho.sum()
+    rho[0] += 0.4  # "beyond", on the side of a camera pitched up
+    belief = Belief.from_distributions({"psi": psi, "rho": rho, "vfov": vfov}, bins)
+    r = refine_camera(manhattan_image(cam, seed=seed, n=20, yaw_deg=30), belief, *rad([0, 20, 50]))
+    assert r.model == "manhattan" and math.degrees(r.pitch) == pytest.approx(55, abs=0.5)

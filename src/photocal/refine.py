@@ -21,7 +21,9 @@ which geometric model the lines follow:
 **Prior.** The network's whole belief (``Belief``): its 256-bin distributions over roll, the
 horizon offset rho and the vertical field of view, as smooth densities (a Gaussian kernel on
 each bin) with a small uniform share (its tails are never exactly zero), carried to (roll,
-pitch, log focal) with the Jacobian of that change of variables. A flat or two-peaked
+pitch, log focal) with the Jacobian of that change of variables. The horizon offset's outermost
+bins hold every offset beyond its range, so their mass also continues beyond it: the lines of a
+view pitched far up or down may place the horizon that far out. A flat or two-peaked
 field-of-view belief lets the lines decide; a sharp one holds them.
 
 **Likelihood.** Each line segment (OpenCV's fast line detector, ``DETECTOR``) is explained by
@@ -80,6 +82,10 @@ NOISE_PX = 1.0  # endpoint noise, pixels of the working image: sigma of a short 
 LINE_WEIGHT = 1.0
 PRIOR_FLOOR = 0.001  # share of each network distribution spread uniformly over its range
 KERNEL_WIDTH = 1.5  # the belief's smoothing kernel, in bin widths (docs/EXPERIMENTS.md)
+# How far beyond its range (half-heights) the horizon offset's outermost bins spread their mass
+# (an exponential's length): a camera pitched far up or down, which the network can only call
+# "beyond". Set, not tuned: validation moves by under 0.3 % between no tail and this one.
+EXP_TAIL = 2.0
 # Prior log-odds of a structure of lines against the network alone, by whether it has a
 # vertical direction. Chance alignments of a few segments on terrain and foliage (ridges,
 # furrows, shadows: nearly horizontal, never vertical) look like horizontal vanishing points,
@@ -119,6 +125,8 @@ class _Density:
     step: float  # finite-difference step for its derivatives
     tail: float
     cell: np.ndarray | None = None  # None: the grid's spacing
+    # log-masses beyond lo and hi spread as exponential tails EXP_TAIL long (-inf: none)
+    beyond: tuple[float, float] = (-math.inf, -math.inf)
     _kernels: tuple = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
@@ -205,6 +213,8 @@ class _Densities:
         self.lo, self.hi, self.tail = (
             np.array([getattr(d, k) for d in densities])[:, None] for k in ("lo", "hi", "tail")
         )
+        self.beyond = np.array([d.beyond for d in densities]) - math.log(EXP_TAIL)
+        self.any_beyond = bool(np.isfinite(self.beyond).any())
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """Log-densities ``(D, M)`` at points ``x`` ``(D, M)``, row ``i`` in density ``i``."""
@@ -224,16 +234,28 @@ class _Densities:
         # slower than its normal path; e^-60 of the largest term is nothing)
         out = top + np.log(np.exp(np.maximum(terms - top[..., None], _EXP_FLOOR)).sum(-1))
         beyond = np.maximum(np.maximum(self.lo - x, x - self.hi), 0.0)
-        return out - 0.5 * (beyond / self.tail) ** 2
+        out = out - 0.5 * (beyond / self.tail) ** 2
+        if self.any_beyond and beyond.any():  # what the outermost bins hold beyond the range
+            side = np.where(x < self.lo, self.beyond[:, :1], self.beyond[:, 1:])
+            tail = np.where(beyond > 0, side - beyond / EXP_TAIL, -np.inf)
+            out = np.logaddexp(out, tail)
+        return out
 
 
-def _density_from_bins(p: np.ndarray, bins: Bins, floor: float, tail: float) -> _Density:
+def _density_from_bins(
+    p: np.ndarray, bins: Bins, floor: float, tail: float, open_ends: bool = False
+) -> _Density:
+    """``open_ends``: the outermost bins hold everything beyond the range (a horizon far out of
+    the image), so their mass is also spread beyond it, over ``EXP_TAIL``."""
     p = np.asarray(p, float)
     p = p / p.sum()
     width = np.diff(bins.edges)
     lo, hi = bins.range
     dens = (1.0 - floor) * p / width + floor / (hi - lo)
-    return _Density(bins.centers, np.log(dens), lo, hi, float(np.median(width)), tail, width)
+    beyond = (math.log(p[0]), math.log(p[-1])) if open_ends else (-math.inf, -math.inf)
+    return _Density(
+        bins.centers, np.log(dens), lo, hi, float(np.median(width)), tail, width, beyond
+    )
 
 
 def _gaussian_density(mean: float, sigma: float) -> _Density:
@@ -260,11 +282,12 @@ class Belief:
         cls, probs: dict[str, np.ndarray], bins: dict[str, Bins], floor: float = PRIOR_FLOOR
     ) -> Belief:
         """From the softmax distributions ``{"psi", "rho", "vfov"}`` of one image."""
-        # Beyond its range: roll cannot be, and rho and the field of view fade within a few bins
-        # (a horizon beyond the range is flagged before the fusion and not refined).
+        # Beyond its range: roll cannot be, the field of view fades within a few bins, and the
+        # horizon offset's outermost bins, which hold every offset beyond (a camera pitched far
+        # up or down), spread their mass over EXP_TAIL half-heights beyond.
         return cls(
             *(
-                _density_from_bins(np.ravel(probs[k]), bins[k], floor, tail)
+                _density_from_bins(np.ravel(probs[k]), bins[k], floor, tail, k == "rho")
                 for k, tail in (("psi", 0.02), ("rho", 0.1), ("vfov", 0.01))
             )
         )
