@@ -18,6 +18,7 @@ import os
 import re
 import threading
 import time
+import unicodedata
 from collections.abc import Callable
 from pathlib import Path
 
@@ -320,20 +321,28 @@ def _jpeg_without_gps(data: bytes) -> bytes:
     return b"".join(out)
 
 
-_UNSAFE = re.compile(r"[^A-Za-z0-9._ -]+")
+def safe_filename(name: str | None, limit: int = 100) -> str | None:
+    r"""An uploaded file's name as results report it: its last path component, in NFC; letters,
+    digits and marks of any script, spaces and ``._-`` kept, each run of anything else
+    (controls, other separators, symbols) one ``_``; at most ``limit`` characters, keeping a
+    short suffix; None when nothing but dots is left. The name never reaches the file system.
 
-
-def safe_filename(name: str | None) -> str | None:
-    """An uploaded file's name for display: its last path component, printable characters only,
-    at most 100 characters; None when nothing is left.
-
-    >>> safe_filename("../../etc/passwd"), safe_filename("C:\\\\x\\\\photo 1.jpg")
-    ('passwd', 'photo 1.jpg')
-    >>> safe_filename(""), safe_filename("..")
-    (None, None)
+    >>> safe_filename("../../Été 1.jpg"), safe_filename(".jpg"), safe_filename("x\u202egnp\n.jpg")
+    ('Été 1.jpg', '.jpg', 'x_gnp_.jpg')
+    >>> safe_filename("C:\\写真\\東京.png"), safe_filename("..")
+    ('東京.png', None)
+    >>> long = safe_filename("é" * 300 + ".jpg"); len(long), long[-6:]
+    (100, 'éé.jpg')
     """
     if not name:
         return None
-    base = re.split(r"[\\\\/]", name)[-1]
-    base = _UNSAFE.sub("_", base).strip(" .")[:100]
-    return base or None
+    base = unicodedata.normalize("NFC", re.split(r"[\\/]", name)[-1])
+    kept = (c if c in "._- " or unicodedata.category(c)[0] in "LNM" else "\0" for c in base)
+    base = re.sub("\0+", "_", "".join(kept)).strip(" ")
+    if not base.strip("."):
+        return None
+    if len(base) > limit:
+        stem, dot, suffix = base.rpartition(".")
+        tail = dot + suffix if stem and len(suffix) < 10 else ""
+        base = base[: limit - len(tail)] + tail
+    return base

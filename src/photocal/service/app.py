@@ -13,9 +13,7 @@ import json
 import logging
 import math
 import os
-import re
 import sys
-import unicodedata
 import zipfile
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
@@ -33,6 +31,7 @@ from ..web import (
     RateLimit,
     bearer_token,
     image_size,
+    safe_filename,
     secret_matches,
     sniff_image,
     strip_gps,
@@ -371,7 +370,7 @@ def create_app(config: ServiceConfig):
             )
         if not uploads:
             return options, None, None
-        return options, await uploads[0].read(), _upload_name(uploads[0].filename)
+        return options, await uploads[0].read(), safe_filename(uploads[0].filename)
 
     # ------------------------------------------------------------- jobs
     def job_view(job: dict) -> dict:
@@ -704,7 +703,7 @@ def create_app(config: ServiceConfig):
             if data[:4] == b"PK\x03\x04":
                 entries += await asyncio.to_thread(_zip_entries, data, config)
             else:
-                entries.append((_upload_name(upload.filename) or "image", data))
+                entries.append((safe_filename(upload.filename) or "image", data))
         if len(entries) > config.batch_max_files:
             raise ApiError(413, f"too many files ({len(entries)}, limit {config.batch_max_files})")
         if not entries:
@@ -825,33 +824,6 @@ def _draw_overlay(photo: Path, result: dict, target: Path) -> None:
     write_atomic(target, buf.getvalue())
 
 
-def _upload_name(name: str | None, limit: int = 100) -> str | None:
-    r"""An uploaded file's name as results report it: its last path component, in NFC; letters,
-    digits and marks of any script, spaces and ``._-`` kept, each run of anything else
-    (controls, other separators, symbols) one ``_``; at most ``limit`` characters, keeping a
-    short suffix; None when nothing but dots is left. The name never reaches the file system.
-
-    >>> _upload_name("../../Été 1.jpg"), _upload_name(".jpg"), _upload_name("x\u202egnp\n.jpg")
-    ('Été 1.jpg', '.jpg', 'x_gnp_.jpg')
-    >>> _upload_name("C:\\写真\\東京.png"), _upload_name("..")
-    ('東京.png', None)
-    >>> long = _upload_name("é" * 300 + ".jpg"); len(long), long[-6:]
-    (100, 'éé.jpg')
-    """
-    if not name:
-        return None
-    base = unicodedata.normalize("NFC", re.split(r"[\\/]", name)[-1])
-    kept = (c if c in "._- " or unicodedata.category(c)[0] in "LNM" else "\0" for c in base)
-    base = re.sub("\0+", "_", "".join(kept)).strip(" ")
-    if not base.strip("."):
-        return None
-    if len(base) > limit:
-        stem, dot, suffix = base.rpartition(".")
-        tail = dot + suffix if stem and len(suffix) < 10 else ""
-        base = base[: limit - len(tail)] + tail
-    return base
-
-
 def _zip_entries(data: bytes, config: ServiceConfig) -> list[tuple[str, bytes]]:
     """The photos of a zip upload as (name, bytes). Any entry whose name is absolute or climbs
     out fails the whole archive; then, as in a folder given to the CLI, hidden entries (and
@@ -885,7 +857,7 @@ def _zip_entries(data: bytes, config: ServiceConfig) -> list[tuple[str, bytes]]:
         total += len(body)
         if len(body) > info.file_size or total > limit:  # a size the header lied about
             raise ApiError(413, f"zip inflates beyond {config.zip_max_total_mb:g} MB")
-        parts = [_upload_name(p) or "_" for p in name.parts]
+        parts = [safe_filename(p) or "_" for p in name.parts]
         out.append(("/".join(parts), body))
     return out
 
