@@ -509,6 +509,8 @@ def test_export_flags_are_checked_before_any_work(tmp_path, capsys):
     for argv, says in (
         (["--export", "fbx", "--export-dir", "o"], "invalid choice: 'fbx'"),
         (["--no-exif", "--use-exif"], "not allowed with argument"),
+        (["--export", "json", "--export-dir", "o", "--camera-height", "inf"], "not a finite"),
+        (["--vfov-deg", "nan"], "nan is not a finite number"),
     ):
         with pytest.raises(SystemExit) as exc:
             main(["calibrate", photo, *argv])

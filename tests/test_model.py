@@ -192,6 +192,9 @@ def test_cli_model_pair(bins, tmp_path, capsys):
     assert "its sigmas are not calibrated" in capsys.readouterr().err
     assert main(["model", "info"]) == 0  # the shipped model's are
     assert "not calibrated" not in capsys.readouterr().err
+    again = ["model", "pair", "--angles", str(out), "--vfov", str(out), "-o", str(out)]
+    assert main(again) == 2  # refused before either network is read
+    assert "-o " + str(out) + ": would overwrite the input" in capsys.readouterr().err
     assert main(args + ["--vfov", str(tmp_path / "missing.safetensors")]) == 1
     err = capsys.readouterr().err.strip()
     assert "missing.safetensors: no such checkpoint" in err and "\n" not in err

@@ -73,6 +73,8 @@ def test_cli_prints_json(capsys):
     assert "strictly between 0 and 180" in err and len(err.splitlines()) == 1
     assert main(["perceptual", "--truth", "60,0,0", "--estimate", "60,95,0"]) == 2
     assert "--estimate 60,95,0 (VFOV,PITCH,ROLL): the pitch must" in capsys.readouterr().err
+    assert main(["perceptual", "--truth", "60,10,0", "--estimate", "60,10,360"]) == 2
+    assert "the roll must lie strictly between -90 and 90" in capsys.readouterr().err
 
 
 def test_a_mirror_image_is_judged_alike():

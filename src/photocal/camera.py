@@ -189,6 +189,10 @@ def check_camera(vfov: float, pitch: float, roll: float) -> None:
         raise ValueError(
             f"the pitch must lie strictly between -90 and 90 degrees, got {math.degrees(pitch):g}"
         )
+    if abs(roll) >= math.pi / 2:  # beyond, the photo is on its side: another roll and pitch
+        raise ValueError(
+            f"the roll must lie strictly between -90 and 90 degrees, got {math.degrees(roll):g}"
+        )
 
 
 def check_given(

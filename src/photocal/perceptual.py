@@ -211,6 +211,8 @@ def perceptual_sensitivity(
             )
         if np.any(np.abs(np.asarray(cam[1], float)) >= 90):
             raise ValueError(f"{name} pitch must lie strictly between -90 and 90 degrees")
+        if np.any(np.abs(np.asarray(cam[2], float)) >= 90):  # as calibrate's given roll
+            raise ValueError(f"{name} roll must lie strictly between -90 and 90 degrees")
     s = (measure or default_measure()).sensitivity(features(ground_truth, estimate))
     return float(s) if np.ndim(s) == 0 else s
 

@@ -148,6 +148,13 @@ def test_retrieval_finds_photos_with_a_like_true_horizon(crops, tmp_path, capsys
     montage = tmp_path / "m.jpg"
     assert main(["search", "--db", str(db), "--horizon", "0.5,0.5", "--montage", str(montage)]) == 0
     assert montage.stat().st_size > 5000
+    capsys.readouterr()  # never written over a photo it shows
+    assert main(["search", "--db", str(db), "--horizon", "0.5,0.5", "-k", "1", "--json"]) == 0
+    shown = Path(json.loads(capsys.readouterr().out)["path"])
+    before = shown.read_bytes()
+    at = ["search", "--db", str(db), "--horizon", "0.5,0.5", "-k", "1", "--montage", str(shown)]
+    assert main(at) == 2 and "would overwrite the catalogued photo" in capsys.readouterr().err
+    assert shown.read_bytes() == before
     capsys.readouterr()  # a search nothing matches says so, and is not an error
     assert main(["search", "--db", str(db), "--horizon", "0.5,0.5", "--vfov-deg", "170"]) == 0
     out, err = capsys.readouterr()

@@ -187,6 +187,8 @@ def test_cli_insert_and_its_errors(tmp_path, capsys):
         (["--at", "100,120", "--camera-height", "-1"], "--camera-height -1 is impossible", 2),
         (["--at", "100,120", "--light", str(src)], "twice as wide as it is tall", 1),
         (["--at", "100,120", "-o", str(src)], "would overwrite the input", 2),
+        (["--at", "100,120", "--object-height", "inf"], "inf is not a finite number", 2),
+        (["--at", "100,120", "--yaw-deg", "inf"], "inf is not a finite number", 2),
         (["--at", "100,120", "-o", str(tmp_path / "x.txt")], "unsupported output format", 2),
     ]
     for extra, message, code in cases:
@@ -207,7 +209,11 @@ def test_cli_insert_and_its_errors(tmp_path, capsys):
         ]
         if "--vfov-deg" in extra:
             args = ["insert", str(src), "--mesh", "cone", "-o", str(out), *extra]
-        assert main(args) == code
+        try:
+            got = main(args)
+        except SystemExit as stop:  # argparse's own usage errors
+            got = stop.code
+        assert got == code
         err = capsys.readouterr().err.strip()
         assert message in err and len(err.splitlines()) == 1
     bad = tmp_path / "bad.jpg"

@@ -101,7 +101,13 @@ def test_cli_transfer_pastes_and_refuses_a_mismatched_target(tmp_path, capsys):
     # before either photo is calibrated.
     copy = tmp_path / "target.jpg"
     copy.write_bytes(photo.read_bytes())
-    for o, message in ((copy, "would overwrite the input"), (tmp_path / "x.txt", "'.txt'")):
+    hard = tmp_path / "hard.jpg"  # the same file under another name
+    hard.hardlink_to(copy)
+    for o, message in (
+        (copy, "would overwrite the input"),
+        (hard, "would overwrite the input"),
+        (tmp_path / "x.txt", "'.txt'"),
+    ):
         args = ["transfer", str(photo), "--box", box, "--to", str(copy), "-o", str(o)]
         assert main(args) == 2
         err = capsys.readouterr().err.strip()

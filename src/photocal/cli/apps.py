@@ -12,6 +12,7 @@ from .common import (
     Parser,
     UsageError,
     check_camera_flags,
+    finite,
     flag_error,
     output_file,
 )
@@ -250,13 +251,13 @@ def register(sub) -> None:
         help="a mesh name (photocal meshes list) or an OBJ/PLY/GLB/OFF file in metres",
     )
     i.add_argument("-o", "--output", required=True, help="output image (same size as IMAGE)")
-    i.add_argument("--camera-height", type=float, default=1.6, help="metres above ground (1.6)")
-    i.add_argument("--object-height", type=float, help="scale the object to this height (m)")
-    i.add_argument("--yaw-deg", type=float, default=0.0, help="turn the object about its axis")
+    i.add_argument("--camera-height", type=finite, default=1.6, help="metres above ground (1.6)")
+    i.add_argument("--object-height", type=finite, help="scale the object to this height (m)")
+    i.add_argument("--yaw-deg", type=finite, default=0.0, help="turn the object about its axis")
     i.add_argument("--up", choices=("y", "z"), default="y", help="the mesh file's up axis (y)")
-    i.add_argument("--vfov-deg", type=float)
-    i.add_argument("--pitch-deg", type=float)
-    i.add_argument("--roll-deg", type=float)
+    i.add_argument("--vfov-deg", type=finite)
+    i.add_argument("--pitch-deg", type=finite)
+    i.add_argument("--roll-deg", type=finite)
     i.add_argument(
         "--light",
         default=None,
@@ -267,7 +268,7 @@ def register(sub) -> None:
     i.add_argument("--envmap", metavar="PANO", help="the same as --light PANO")
     i.add_argument(
         "--envmap-yaw-deg",
-        type=float,
+        type=finite,
         default=0.0,
         help="the panorama longitude the photo faces (for crops of it)",
     )
@@ -296,9 +297,9 @@ def register(sub) -> None:
     which.add_argument("--box", type=_box, metavar="X0,Y0,X1,Y1", help="a box around it")
     t.add_argument("--to", required=True, metavar="TARGET", help="the photo to paste into")
     t.add_argument("--at", type=_point, metavar="X,Y", help="where it stands in TARGET (pixels)")
-    t.add_argument("--camera-height", type=float, help="both cameras' height, metres (1.6)")
-    t.add_argument("--source-camera-height", type=float, help="metres above the ground")
-    t.add_argument("--target-camera-height", type=float, help="metres above the ground")
+    t.add_argument("--camera-height", type=finite, help="both cameras' height, metres (1.6)")
+    t.add_argument("--source-camera-height", type=finite, help="metres above the ground")
+    t.add_argument("--target-camera-height", type=finite, help="metres above the ground")
     t.add_argument("--blend", choices=("alpha", "poisson"), default="alpha")
     t.add_argument("--force", action="store_true", help="paste even into a mismatched photo")
     t.add_argument("--model", help="checkpoint for calibrating the photos")

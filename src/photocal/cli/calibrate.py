@@ -18,7 +18,7 @@ from pathlib import Path
 
 from ..atomic import atomic_path
 from ..export import CAMERA_HEIGHT, FORMATS
-from .common import UsageError, check_camera_flags, flag_error, set_threads, threads
+from .common import UsageError, check_camera_flags, finite, flag_error, set_threads, threads
 
 __all__ = ["register", "expand_inputs", "overlay_paths"]
 
@@ -518,10 +518,10 @@ def register(sub) -> None:
     exif.add_argument(
         "--use-exif", action="store_true", help="the default, kept for old scripts (no effect)"
     )
-    c.add_argument("--vfov-deg", type=float, help="known vertical field of view (degrees)")
-    c.add_argument("--focal-px", type=float, help="known focal length in pixels")
-    c.add_argument("--roll-deg", type=float, help="known roll (e.g. from the phone's gravity)")
-    c.add_argument("--pitch-deg", type=float, help="known pitch (e.g. from the phone's gravity)")
+    c.add_argument("--vfov-deg", type=finite, help="known vertical field of view (degrees)")
+    c.add_argument("--focal-px", type=finite, help="known focal length in pixels")
+    c.add_argument("--roll-deg", type=finite, help="known roll (e.g. from the phone's gravity)")
+    c.add_argument("--pitch-deg", type=finite, help="known pitch (e.g. from the phone's gravity)")
     c.add_argument(
         "--no-refine",
         action="store_true",
@@ -537,7 +537,7 @@ def register(sub) -> None:
     c.add_argument("--export-dir", metavar="DIR", help="where --export writes its files")
     c.add_argument(
         "--camera-height",
-        type=float,
+        type=finite,
         metavar="M",
         help=f"the camera's height above the ground in exports, metres (default {CAMERA_HEIGHT})",
     )

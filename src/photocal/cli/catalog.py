@@ -7,7 +7,7 @@ import math
 import sys
 from pathlib import Path
 
-from .common import IMAGE_OUTPUTS, UsageError, output_file
+from .common import IMAGE_OUTPUTS, UsageError, finite, output_file, same_file
 
 __all__ = ["register", "write_montage"]
 
@@ -102,6 +102,12 @@ def _cmd_search(args) -> int:
         filters = " within the field-of-view range given" if args.vfov_deg is not None else ""
         print(f"photocal: no catalogued photo matches{filters}", file=sys.stderr)
     if args.montage:
+        for m in matches:  # nor a photo the montage shows
+            if same_file(args.montage, m.path):
+                raise UsageError(
+                    f"--montage {args.montage}: would overwrite the catalogued photo {m.path}: "
+                    "give another name"
+                )
         write_montage(args.montage, query_path, points, matches)
         print(f"montage: {args.montage}", file=sys.stderr)
     return 0
@@ -176,8 +182,8 @@ def register(sub) -> None:
     q.add_argument("--like", metavar="PHOTO", help="a photo (catalogued or calibrated now)")
     q.add_argument("--horizon", type=_pair, metavar="LEFT,RIGHT", help="border points")
     s.add_argument("-k", type=int, default=8, help="how many results (8)")
-    s.add_argument("--vfov-deg", type=float, help="only photos with about this field of view")
-    s.add_argument("--vfov-tol", type=float, help="tolerance for --vfov-deg, degrees (5)")
+    s.add_argument("--vfov-deg", type=finite, help="only photos with about this field of view")
+    s.add_argument("--vfov-tol", type=finite, help="tolerance for --vfov-deg, degrees (5)")
     s.add_argument("--json", action="store_true", help="JSON Lines on stdout, best first")
     s.add_argument("--montage", metavar="OUT.jpg", help="the query and results side by side")
     s.add_argument("--model", help="checkpoint for calibrating a --like photo not catalogued")

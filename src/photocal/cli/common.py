@@ -14,8 +14,10 @@ __all__ = [
     "RENDER_OUTPUTS",
     "Parser",
     "UsageError",
+    "finite",
     "flag_error",
     "output_file",
+    "same_file",
     "size",
     "triple",
     "threads",
@@ -71,6 +73,18 @@ def flag_error(flag: str, value, exc: Exception) -> str:
     return f"{flag} {value}: {said}"
 
 
+def same_file(a, b) -> bool:
+    """Whether paths ``a`` and ``b`` name one file: the same path once links are followed, or
+    (both existing) the same file by its device and inode, as a hard link is."""
+    import os
+    from pathlib import Path
+
+    a, b = Path(a), Path(b)
+    if a.resolve() == b.resolve():
+        return True
+    return a.exists() and b.exists() and os.path.samefile(a, b)
+
+
 def output_file(flag: str, path, suffixes=(), inputs=()) -> None:
     """Refuse, before any work, an output ``path`` (given to ``flag``) that cannot be written:
     its folder is made, as the writers would, and a scratch file tried in it (permission bits
@@ -91,7 +105,7 @@ def output_file(flag: str, path, suffixes=(), inputs=()) -> None:
             else f"{flag} {path}: give a {suffixes[0]} file"
         )
     for given in inputs:
-        if given is not None and path.resolve() == Path(given).resolve():
+        if given is not None and same_file(path, given):
             raise UsageError(f"{flag} {path}: would overwrite the input {given}: give another name")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -99,6 +113,19 @@ def output_file(flag: str, path, suffixes=(), inputs=()) -> None:
             pass
     except OSError as exc:
         raise UsageError(f"{flag} {path}: cannot write there ({exc.strerror})") from None
+
+
+def finite(text: str) -> float:
+    """A number flag: finite (``inf`` and ``nan`` parse as floats and then poison the work)."""
+    import math
+
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(x):
+        raise argparse.ArgumentTypeError(f"{text} is not a finite number")
+    return x
 
 
 def threads(text: str) -> int:

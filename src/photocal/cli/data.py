@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from ..extras import needs
-from .common import Parser, UsageError, check_camera_flags, size
+from .common import Parser, UsageError, check_camera_flags, finite, size
 
 __all__ = ["register"]
 
@@ -174,14 +174,14 @@ def register(sub) -> None:
 
     c = dsub.add_parser("crop", help="cut a pinhole crop out of an equirectangular panorama")
     c.add_argument("panorama")
-    c.add_argument("--vfov-deg", type=float, required=True)
-    c.add_argument("--pitch-deg", type=float, default=0.0)
-    c.add_argument("--roll-deg", type=float, default=0.0)
-    c.add_argument("--yaw-deg", type=float, default=0.0)
+    c.add_argument("--vfov-deg", type=finite, required=True)
+    c.add_argument("--pitch-deg", type=finite, default=0.0)
+    c.add_argument("--roll-deg", type=finite, default=0.0)
+    c.add_argument("--yaw-deg", type=finite, default=0.0)
     c.add_argument("--size", type=size, default=(640, 480), help="WIDTHxHEIGHT (640x480)")
     c.add_argument(
         "--exposure",
-        type=float,
+        type=finite,
         default=0.0,
         help="exposure in stops for HDR panoramas written as PNG/JPEG (0)",
     )
@@ -248,7 +248,7 @@ def register(sub) -> None:
     )
     b.add_argument(
         "--extreme-pitch-share",
-        type=float,
+        type=finite,
         default=0.0,
         help="share of cameras pitched 35-85 deg up or down, beyond Table 1 (0)",
     )

@@ -37,7 +37,7 @@ def _cmd_model_info(args) -> int:
     from ..calibrator import UNCALIBRATED, sigmas_calibrated
 
     if not sigmas_calibrated(info):
-        print(f"{path.name}: {UNCALIBRATED}", file=sys.stderr)
+        print(f"photocal: warning: {path.name}: {UNCALIBRATED}", file=sys.stderr)
     if "paired" in info:
         a, v = (info["paired"][r] for r in ("angles", "vfov"))
         print(f"{path.name}: a pair of networks: roll and horizon from {a['file']} (sha256 "
@@ -170,6 +170,7 @@ def _calibration_photos(folder: Path, n: int) -> list:
 def _cmd_model_pair(args) -> int:
     from ..model import pair_checkpoints
 
+    output_file("-o", args.out, (".safetensors",), inputs=(args.angles, args.vfov))
     pair_checkpoints(args.angles, args.vfov, args.out)  # a missing file: "no such checkpoint"
     print(f"{args.out}: roll and horizon from {args.angles}, field of view from {args.vfov}; "
           "fit its sigmas with 'photocal model fit-uncertainty'", file=sys.stderr)  # fmt: skip
@@ -179,6 +180,7 @@ def _cmd_model_pair(args) -> int:
 def _cmd_model_unpair(args) -> int:
     from ..model import unpair_checkpoint
 
+    output_file("-o", args.out, (".safetensors",), inputs=(args.pair,))
     src = unpair_checkpoint(args.pair, args.part, args.out)
     print(f"{args.out}: the {args.part} network of {args.pair} ({src['file']} when paired, "
           "its weights and training info; its sigmas' calibration was not kept: "

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from ..extras import needs
-from .common import UsageError
+from .common import UsageError, finite
 
 __all__ = ["register"]
 
@@ -121,14 +121,14 @@ def register(sub) -> None:
     )
     s.add_argument(
         "--keep-results-s",
-        type=float,
+        type=finite,
         default=3600.0,
         metavar="S",
         help="how long results, overlays and finished jobs are kept (3600)",
     )
-    s.add_argument("--max-upload-mb", type=float, default=25.0, help="request size limit (25)")
+    s.add_argument("--max-upload-mb", type=finite, default=25.0, help="request size limit (25)")
     s.add_argument(
-        "--max-megapixels", type=float, default=50.0, help="image size limit, megapixels (50)"
+        "--max-megapixels", type=finite, default=50.0, help="image size limit, megapixels (50)"
     )
     s.add_argument(
         "--max-queue",
@@ -137,7 +137,7 @@ def register(sub) -> None:
     )
     s.add_argument(
         "--rate-per-minute",
-        type=float,
+        type=finite,
         default=600.0,
         help="requests per minute per client address, in bursts of at most a sixth of it "
         "(10 seconds' worth); 0 for no limit (600)",
@@ -152,7 +152,7 @@ def register(sub) -> None:
         "--batch-max-files", type=int, default=1000, help="files in one batch or zip (1000)"
     )
     s.add_argument(
-        "--zip-max-mb", type=float, default=1000.0, help="a zip's size once inflated (1000)"
+        "--zip-max-mb", type=finite, default=1000.0, help="a zip's size once inflated (1000)"
     )
     s.add_argument(
         "--insert-spp", type=int, default=32, help="samples per pixel of insertions (32, denoised)"

@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 from ..extras import needs
-from .common import UsageError
+from .common import UsageError, finite
 
 __all__ = ["register"]
 
@@ -58,7 +58,7 @@ def register(sub) -> None:
     )
     t.add_argument("--epochs", type=int)
     t.add_argument("--no-pretrained", action="store_true", help="random initialisation")
-    t.add_argument("--max-minutes", type=float, help="stop resumably after this long")
+    t.add_argument("--max-minutes", type=finite, help="stop resumably after this long")
     t.add_argument(
         "--device",
         help="auto (default: a CUDA GPU where there is one), cpu, cuda or cuda:N; "
