@@ -228,6 +228,8 @@ def test_options_come_as_fields_or_query_parameters_and_none_is_ignored(server):
     assert given["vfov_source"] == "given" and math.isclose(given["vfov_deg"], 63.5, abs_tol=1e-3)
     same = _post(server, "/v1/calibrate?refine=false", files=files, data={"refine": "false"})
     assert same.status_code == 200 and same.json()["refined"] is False
+    one = _post(server, "/v1/calibrate?vfov_deg=50", files=files, data={"vfov_deg": "50.0"})
+    assert one.status_code == 200 and math.isclose(one.json()["vfov_deg"], 50, abs_tol=1e-3)
     two = [("image", ("a.jpg", jpeg, "image/jpeg")), ("image", ("b.png", _photo_bytes(fmt="PNG")))]
     for route, kwargs, status, says in (
         ("/v1/calibrate?vfov_deg=wide", {"content": jpeg, "headers": raw}, 422,
@@ -248,12 +250,15 @@ def test_options_come_as_fields_or_query_parameters_and_none_is_ignored(server):
         ("/v1/batch", {"files": two, "data": {"bogus": "1"}}, 422,
          "unknown field 'bogus': this route takes image, zip, vfov_deg"),
         ("/v1/batch?pitch_deg=95", {"files": two}, 422, "pitch_deg 95 is out of range"),
+        ("/v1/calibrate?roll_deg=120", {"files": files}, 422, "roll_deg 120 is out of range"),
     ):  # fmt: skip
         r = _post(server, route, **kwargs)
         assert _is_error(r, status) and says in r.json()["error"], (route, r.text)
-    job = _post(server, "/v1/batch?refine=false", files=two).json()
+    twins = [two[0], two[0]]  # one name twice: numbered before the suffix
+    job = _post(server, "/v1/batch?refine=false", files=twins).json()
     rows = httpx.get(server.url(_wait_job(server, job["url"])["result_url"])).text.splitlines()
     assert [json.loads(row)["refined"] for row in rows] == [False, False]
+    assert sorted(json.loads(row)["path"] for row in rows) == ["a-2.jpg", "a.jpg"]
 
 
 def test_insert_takes_its_options_as_fields_or_query_parameters_alike(server):

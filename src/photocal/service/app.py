@@ -165,10 +165,19 @@ def _request_options(form, query, names: tuple[str, ...], files: tuple[str, ...]
             if value.strip():
                 given.setdefault(key, []).append(value.strip())
     for key, values in given.items():
-        if len(set(values)) > 1:
+        if len({_same_value(v) for v in values}) > 1:
             said = ", ".join(repr(v[:40]) for v in dict.fromkeys(values))
             raise ApiError(422, f"{key} is given more than once, differently: {said}")
     return {key: values[0] for key, values in given.items()}
+
+
+def _same_value(text: str):
+    """What an option's value says, for telling a repeat from a conflict: ``50`` and ``50.0``
+    are one number, ``True`` and ``true`` one word."""
+    try:
+        return float(text)
+    except ValueError:
+        return text.lower()
 
 
 def _uploads(form, key: str) -> list:
@@ -183,7 +192,7 @@ def _camera_options(form) -> dict:
     options = {
         "vfov_deg": _float(form, "vfov_deg", 0, 180),
         "focal_px": _float(form, "focal_px", 0),
-        "roll_deg": _float(form, "roll_deg", -180, 180),
+        "roll_deg": _float(form, "roll_deg", -90, 90),  # as the command line's
         "pitch_deg": _float(form, "pitch_deg", -90, 90),
         "exif": _bool(form, "exif", True),
         "refine": _bool(form, "refine", True),
@@ -687,8 +696,8 @@ def create_app(config: ServiceConfig):
 
     @app.post("/v1/batch", status_code=202)
     async def batch(request: Request):
-        """Calibrate several photos: repeated ``image`` fields, or one zip (field ``image`` or
-        ``zip``), with ``/v1/calibrate``'s options for all of them. Answers 202 and a job
+        """Calibrate several photos: ``image`` fields, zips (field ``image`` or ``zip``) or
+        both, with ``/v1/calibrate``'s options for all of them. Answers 202 and a job
         whose result is the CLI's JSON Lines."""
         given, form = await read_request(request, CAMERA_OPTIONS, ("image", "zip"))
         if form is None:
@@ -869,9 +878,10 @@ def _save_items(folder: Path, entries, check) -> list[dict]:
     items, names = [], set()
     for k, (name, data) in enumerate(entries):
         unique, n = name, 1
-        while unique in names:
+        while unique in names:  # a number before the suffix: a-2.jpg
             n += 1
-            unique = f"{name}-{n}"
+            path = PurePosixPath(name)
+            unique = str(path.with_name(f"{path.stem}-{n}{path.suffix}"))
         names.add(unique)
         try:
             if not data:
