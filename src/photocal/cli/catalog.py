@@ -162,7 +162,9 @@ def register(sub) -> None:
     )
     i.add_argument("folder", metavar="DIR")
     i.add_argument("--db", required=True, help="the catalogue file (created if new)")
-    i.add_argument("--model", help="a .safetensors checkpoint (default: the shipped model)")
+    i.add_argument(
+        "--model", help="a .safetensors checkpoint or .onnx export (default: the shipped model)"
+    )
     i.add_argument(
         "--keep-model",
         action="store_true",
