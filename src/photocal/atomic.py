@@ -8,7 +8,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-__all__ = ["atomic_path", "write_atomic"]
+__all__ = ["atomic_path", "same_file", "write_atomic"]
 
 
 @contextmanager
@@ -29,3 +29,13 @@ def write_atomic(path: str | Path, data: bytes) -> None:
     """``data`` written to ``path`` whole or not at all."""
     with atomic_path(path) as partial:
         partial.write_bytes(data)
+
+
+def same_file(a: str | Path, b: str | Path) -> bool:
+    """Whether paths ``a`` and ``b`` name one file (so that writing ``a`` would replace ``b``):
+    the same path once links are followed, or, both existing, one file by its device and
+    inode, as a hard link is."""
+    a, b = Path(a), Path(b)
+    if a.resolve() == b.resolve():
+        return True
+    return a.exists() and b.exists() and os.path.samefile(a, b)

@@ -290,7 +290,6 @@ class Calibrator:
         # added in quadrature (photocal.eval.uncertainty, stored in the checkpoint).
         self.std_scale = (info or {}).get("uncertainty_scale", {})
         self.std_floor = (info or {}).get("uncertainty_floor_deg", {})
-        self.sigmas_calibrated = sigmas_calibrated(info or {})
         # A calibrated pitch sigma above this (radians) earns the "low confidence" warning.
         self.low_confidence_pitch_std = math.radians(
             float((info or {}).get("low_confidence_pitch_std_deg", LOW_CONFIDENCE_PITCH_STD_DEG))
@@ -298,6 +297,11 @@ class Calibrator:
         psi = bins["psi"].edges
         if flip_tta and not np.allclose(psi, -psi[::-1]):
             raise ValueError("mirror averaging needs slope bins symmetric about zero")
+
+    @property
+    def sigmas_calibrated(self) -> bool:
+        """Whether its checkpoint calibrates the sigmas (else they are reported raw)."""
+        return sigmas_calibrated(self.info)
 
     @classmethod
     def load(

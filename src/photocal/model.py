@@ -288,8 +288,10 @@ def _check_written(out: str | Path, what: str, **inputs: str | Path) -> None:
     one of the ``inputs`` it is made from (named by their role)."""
     if Path(out).suffix != ".safetensors":
         raise ValueError(f"{out}: {what} is written as a .safetensors checkpoint")
+    from .atomic import same_file
+
     for role, path in inputs.items():
-        if Path(out).resolve() == Path(path).resolve():
+        if same_file(out, path):
             raise ValueError(f"{out}: the {role} checkpoint itself; write {what} to another file")
 
 

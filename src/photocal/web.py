@@ -186,12 +186,19 @@ class AccessLog:
 class RateLimit:
     """A token bucket per client address: ``per_minute`` requests, bursts of ``burst``; over it,
     429 with ``Retry-After``. ``per_minute`` 0 turns it off. Paths in ``exempt`` (health checks)
-    are never limited."""
+    are never limited, nor, with ``only`` (path prefixes), any path outside them."""
 
-    def __init__(self, app, per_minute: float, burst: int | None = None, exempt=("/healthz",)):
+    def __init__(
+        self,
+        app,
+        per_minute: float,
+        burst: int | None = None,
+        exempt=("/healthz",),
+        only: tuple[str, ...] = ("/",),
+    ):
         self.app, self.rate = app, per_minute / 60.0
         self.burst = float(burst if burst is not None else max(1, math.ceil(per_minute / 6)))
-        self.exempt = set(exempt)
+        self.exempt, self.only = set(exempt), tuple(only)
         self._buckets: dict[str, tuple[float, float]] = {}
         self._lock = threading.Lock()
 
@@ -210,7 +217,13 @@ class RateLimit:
             return (1 - tokens) / self.rate
 
     async def __call__(self, scope, receive, send):
-        if scope["type"] != "http" or self.rate <= 0 or scope.get("path") in self.exempt:
+        path = scope.get("path", "")
+        if (
+            scope["type"] != "http"
+            or self.rate <= 0
+            or path in self.exempt
+            or not path.startswith(self.only)
+        ):
             return await self.app(scope, receive, send)
         client = (scope.get("client") or ("-", 0))[0]
         wait = self._take(client)

@@ -7,7 +7,8 @@ import math
 import sys
 from pathlib import Path
 
-from .common import IMAGE_OUTPUTS, UsageError, finite, output_file, same_file
+from ..atomic import same_file
+from .common import IMAGE_OUTPUTS, UsageError, finite, output_file
 
 __all__ = ["register", "write_montage"]
 

@@ -17,7 +17,6 @@ __all__ = [
     "finite",
     "flag_error",
     "output_file",
-    "same_file",
     "size",
     "triple",
     "threads",
@@ -73,18 +72,6 @@ def flag_error(flag: str, value, exc: Exception) -> str:
     return f"{flag} {value}: {said}"
 
 
-def same_file(a, b) -> bool:
-    """Whether paths ``a`` and ``b`` name one file: the same path once links are followed, or
-    (both existing) the same file by its device and inode, as a hard link is."""
-    import os
-    from pathlib import Path
-
-    a, b = Path(a), Path(b)
-    if a.resolve() == b.resolve():
-        return True
-    return a.exists() and b.exists() and os.path.samefile(a, b)
-
-
 def output_file(flag: str, path, suffixes=(), inputs=()) -> None:
     """Refuse, before any work, an output ``path`` (given to ``flag``) that cannot be written:
     its folder is made, as the writers would, and a scratch file tried in it (permission bits
@@ -93,6 +80,8 @@ def output_file(flag: str, path, suffixes=(), inputs=()) -> None:
     files the command reads: an output never replaces them)."""
     import tempfile
     from pathlib import Path
+
+    from ..atomic import same_file
 
     path = Path(path)
     if path.is_dir():

@@ -24,7 +24,6 @@ def _labelled(panel, text: str):
 
 
 def _cmd_explain(args) -> int:
-
     import numpy as np
 
     from ..calibrator import Calibrator, check_min_side

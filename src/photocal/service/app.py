@@ -779,24 +779,12 @@ def create_app(config: ServiceConfig):
             allow_methods=["GET", "POST"],
             allow_headers=["Authorization", "Content-Type"],
         )
-    app.add_middleware(_ApiRateLimit, per_minute=config.rate_per_minute)
+    # the API alone: the page and its static files, the schema, /healthz and /metrics load at
+    # any rate
+    app.add_middleware(RateLimit, per_minute=config.rate_per_minute, only=("/v1/",))
     app.add_middleware(BodyLimit, max_bytes=int(config.max_upload_mb * 1e6))
     app.add_middleware(AccessLog, observe=observe)
     return app
-
-
-class _ApiRateLimit:
-    """``photocal.web``'s rate limit on the API (``/v1/...``) alone: the page and its static
-    files, the schema, ``/healthz`` and ``/metrics`` are not counted, so that the page loads
-    whatever the rate."""
-
-    def __init__(self, app, per_minute: float):
-        self.app, self.limited = app, RateLimit(app, per_minute=per_minute)
-
-    async def __call__(self, scope, receive, send):
-        if scope["type"] == "http" and scope["path"].startswith("/v1/"):
-            return await self.limited(scope, receive, send)
-        return await self.app(scope, receive, send)
 
 
 def _version() -> str:
